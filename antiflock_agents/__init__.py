@@ -1,0 +1,20 @@
+"""antiflock agents: the pure anti-flocking core and (later) the agent runtime."""
+
+from .core import AgentCore, Pose
+from .coverage import CoverageMap, Delta, decode_delta, encode_delta
+from .errors import AntiflockError, ConfigError, DeltaDecodeError, ProtocolError
+from .params import Params
+
+__all__ = [
+           "AgentCore",
+           "AntiflockError",
+           "ConfigError",
+           "CoverageMap",
+           "Delta",
+           "DeltaDecodeError",
+           "Params",
+           "Pose",
+           "ProtocolError",
+           "decode_delta",
+           "encode_delta",
+]

@@ -1,0 +1,24 @@
+"""The radio beacon: what a UAV broadcasts each tick (pose + map delta + sync state).
+
+This is the in-memory form shared by the agent core, the single-process engine and
+the wire schema (which adds the msgpack codec and validation on top).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+__all__ = ["Beacon"]
+
+
+@dataclass(frozen=True, slots=True)
+class Beacon:
+    sender: int
+    tick: int  # the tick at which it was sent
+    x: float
+    y: float
+    phi: float
+    seq: int  # 1, 2, 3, … per sender process; a restarted agent starts again at 1
+    keyframe: bool  # ``delta`` is the sender's full map at ``seq``
+    resync: tuple[int, ...]  # peers from which the sender wants a keyframe
+    delta: bytes  # encoded coverage-map delta (``coverage.encode_delta``)

@@ -1,0 +1,1 @@
+"""Launching: the command line, plots, and (later) router, launcher and scenarios."""

@@ -1,0 +1,1 @@
+"""The world side: kinematics, ground truth, the single-process engine, recording."""

@@ -1,0 +1,76 @@
+"""What a run is asked to do: parameters, swarm, obstacles, seed and stop condition."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+from antiflock_agents.errors import ConfigError
+from antiflock_agents.geometry import Circle, Obstacle, Rect
+from antiflock_agents.params import Params
+from antiflock_agents.policy import POLICIES
+
+__all__ = ["PAPER_OBSTACLES", "MissionSpec"]
+
+# §4.3: circles r = 90 m at (590, 790) and r = 110 m at (1410, 610); a 200 m square
+# "located at (1600, 1300)", read as its centre.
+PAPER_OBSTACLES: tuple[Obstacle, ...] = (
+    Circle(590.0, 790.0, 90.0),
+    Circle(1410.0, 610.0, 110.0),
+    Rect.centred(1600.0, 1300.0, 200.0, 200.0),
+)
+
+
+@dataclass(frozen=True, slots=True)
+class MissionSpec:
+    params: Params = field(default_factory=Params)
+    uavs: int = 5
+    seed: int = 1
+    duration_s: float = 1200.0
+    stop_coverage: float | None = 0.99  # None: run for the whole duration
+    obstacles: tuple[Obstacle, ...] = ()
+    policies: tuple[str, ...] = ("antiflock",)  # one for all, or one per UAV
+    initial: tuple[tuple[float, float, float], ...] | None = None  # explicit (x, y, φ) per UAV
+    name: str = "paper"
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.uavs, int) or self.uavs < 1:
+            raise ConfigError("uavs", f"must be an integer >= 1, got {self.uavs!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise ConfigError("seed", f"must be an integer >= 0, got {self.seed!r}")
+        if not self.duration_s > 0:
+            raise ConfigError("duration", f"must be > 0 s, got {self.duration_s!r}")
+        if self.stop_coverage is not None and not 0 < self.stop_coverage <= 1:
+            raise ConfigError("stop_coverage", f"must be in (0, 1], got {self.stop_coverage!r}")
+        if len(self.policies) not in (1, self.uavs):
+            raise ConfigError("policies", f"give one policy or one per UAV ({self.uavs}), got {len(self.policies)}")
+        for p in self.policies:
+            if p not in POLICIES:
+                raise ConfigError("policy", f"unknown policy {p!r} (known: {', '.join(POLICIES)})")
+        if self.initial is not None and len(self.initial) != self.uavs:
+            raise ConfigError("initial", f"needs one pose per UAV ({self.uavs}), got {len(self.initial)}")
+
+    def policy_of(self, uav: int) -> str:
+        return self.policies[0] if len(self.policies) == 1 else self.policies[uav]
+
+    @property
+    def max_ticks(self) -> int:
+        return round(self.duration_s / self.params.T)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "name": self.name,
+            "uavs": self.uavs,
+            "seed": self.seed,
+            "duration_s": self.duration_s,
+            "stop_coverage": self.stop_coverage,
+            "policies": list(self.policies),
+            "initial": [list(p) for p in self.initial] if self.initial else None,
+            "obstacles": [ob.to_dict() for ob in self.obstacles],
+            "params": self.params.to_dict(),
+        }
+
+    def with_obstacles(self, obstacles: Sequence[Obstacle]) -> MissionSpec:
+        from dataclasses import replace
+        return replace(self, obstacles=tuple(obstacles))

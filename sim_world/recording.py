@@ -1,0 +1,104 @@
+"""The run directory, written as the run goes so that a dead run keeps its ticks.
+
+Files (see docs/outputs.md):
+``scenario.json`` resolved mission; ``metrics.csv`` one row per tick;
+``trajectory.csv`` one row per UAV per tick; ``events.jsonl`` one event per line;
+``summary.json`` rewritten atomically every ``summary_every`` ticks and at the end
+(``"complete": false`` until the run ends); ``maps.npz`` the final coverage maps.
+Every CSV/JSONL line is flushed at the end of its tick.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping
+from pathlib import Path
+from typing import IO, Any
+
+import numpy as np
+
+from .metrics import GroundTruth, TickMetrics
+
+__all__ = ["RunRecorder"]
+
+METRICS_HEADER = "tick,t,coverage,instantaneous,alive,min_separation,out_of_area\n"
+TRAJ_HEADER = "tick,t,uav,x,y,phi,w,alive,target_x,target_y\n"
+
+
+def _num(v: float) -> str:
+    return repr(float(v)) if math.isfinite(v) else ""
+
+
+def write_json_atomic(path: Path, data: Any) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(data, f, indent=2, sort_keys=False, allow_nan=False)
+        f.write("\n")
+    os.replace(tmp, path)
+
+
+class RunRecorder:
+    def __init__(self, out: Path, scenario: Mapping[str, Any], *, summary_every: int = 50) -> None:
+        self.out = Path(out)
+        self.out.mkdir(parents=True, exist_ok=True)
+        write_json_atomic(self.out / "scenario.json", dict(scenario))
+        # long-lived on purpose: closed by close() / the context manager
+        self._metrics: IO[str] = open(self.out / "metrics.csv", "w")  # noqa: SIM115
+        self._traj: IO[str] = open(self.out / "trajectory.csv", "w")  # noqa: SIM115
+        self._events: IO[str] = open(self.out / "events.jsonl", "w")  # noqa: SIM115
+        self._metrics.write(METRICS_HEADER)
+        self._traj.write(TRAJ_HEADER)
+        self.summary_every = summary_every
+        self.event_counts: dict[str, int] = {}
+        self._closed = False
+
+    def event(self, tick: int, t: float, kind: str, **fields: Any) -> None:
+        rec = {"tick": tick, "t": round(t, 6), "event": kind, **fields}
+        self._events.write(json.dumps(rec, sort_keys=False) + "\n")
+        self.event_counts[kind] = self.event_counts.get(kind, 0) + 1
+
+    def tick(self, m: TickMetrics, x: np.ndarray, y: np.ndarray, phi: np.ndarray, w: np.ndarray,
+             alive: np.ndarray, targets: np.ndarray) -> None:
+        self._metrics.write(f"{m.tick},{m.t!r},{m.coverage!r},{m.instantaneous!r},{m.alive},"
+                            f"{_num(m.min_separation)},{m.out_of_area}\n")
+        rows = []
+        xs, ys, ps, ws, al, tg = x.tolist(), y.tolist(), phi.tolist(), w.tolist(), alive.tolist(), targets.tolist()
+        for i in range(len(xs)):
+            rows.append(f"{m.tick},{m.t!r},{i},{xs[i]!r},{ys[i]!r},{ps[i]!r},{ws[i]!r},{int(al[i])},"
+                        f"{_num(tg[i][0])},{_num(tg[i][1])}\n")
+        self._traj.write("".join(rows))
+        for i in m.entered_obstacle:
+            self.event(m.tick, m.t, "obstacle_entry", uav=i, x=float(x[i]), y=float(y[i]))
+        for i in m.left_area:
+            self.event(m.tick, m.t, "boundary_exit", uav=i, x=float(x[i]), y=float(y[i]))
+        for th in m.reached:
+            self.event(m.tick, m.t, "coverage_reached", threshold=th, coverage=m.coverage)
+        # one flush per file per tick: a run that dies keeps every complete tick
+        self._metrics.flush()
+        self._traj.flush()
+        self._events.flush()
+
+    def summary(self, data: Mapping[str, Any]) -> None:
+        write_json_atomic(self.out / "summary.json", dict(data))
+
+    def maps(self, truth: GroundTruth, agent_maps: Mapping[int, np.ndarray]) -> None:
+        g = truth.grid
+        arrays: dict[str, Any] = {f"uav{i}": m.reshape(g.ny, g.nx) for i, m in agent_maps.items()}
+        arrays["covered"] = truth.covered.reshape(g.ny, g.nx)
+        arrays["coverable"] = truth.coverable.reshape(g.ny, g.nx)
+        np.savez_compressed(self.out / "maps.npz", **arrays)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for f in (self._metrics, self._traj, self._events):
+            f.close()
+
+    def __enter__(self) -> RunRecorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

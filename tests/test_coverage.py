@@ -1,0 +1,170 @@
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from antiflock_agents.coverage import (
+    FORMAT_DENSE,
+    FORMAT_RUNS,
+    CoverageMap,
+    Delta,
+    decode_delta,
+    encode_delta,
+)
+from antiflock_agents.errors import DeltaDecodeError
+from antiflock_agents.geometry import Grid
+from antiflock_agents.params import Params
+
+NX, NY = 12, 9
+
+
+def maps(nx=NX, ny=NY):
+    return st.lists(st.integers(0, 50), min_size=nx * ny, max_size=nx * ny).map(
+        lambda v: _map_of(np.array(v, dtype=np.uint32), nx, ny))
+
+
+def _map_of(stamps, nx=NX, ny=NY):
+    m = CoverageMap(nx, ny)
+    m.merge(Delta.from_cells(np.arange(stamps.size), stamps))
+    return m
+
+
+def deltas(nx=NX, ny=NY):
+    return st.dictionaries(st.integers(0, nx * ny - 1), st.integers(1, 2**32 - 1), max_size=nx * ny).map(
+        lambda d: Delta.from_cells(list(d.keys()), list(d.values())))
+
+
+def merged(*ms):
+    out = CoverageMap(NX, NY)
+    for m in ms:
+        out.merge_map(m)
+    return out
+
+
+@given(maps(), maps())
+def test_merge_commutative(a, b):
+    assert merged(a, b) == merged(b, a)
+
+
+@given(maps(), maps(), maps())
+def test_merge_associative(a, b, c):
+    ab = merged(a, b)
+    bc = merged(b, c)
+    assert merged(ab, c) == merged(a, bc)
+
+
+@given(maps())
+def test_merge_idempotent(a):
+    m = a.copy()
+    assert m.merge_map(a) == 0
+    assert m == a
+
+
+@given(maps(), maps())
+def test_merge_is_elementwise_max(a, b):
+    assert np.array_equal(merged(a, b).stamps, np.maximum(a.stamps, b.stamps))
+
+
+@given(deltas())
+def test_codec_roundtrip(d):
+    assert decode_delta(encode_delta(d, NX, NY), NX, NY) == d
+
+
+@given(st.lists(st.tuples(st.floats(0, 2000), st.floats(0, 2000)), min_size=1, max_size=40))
+def test_codec_roundtrip_on_sensor_disks(points):
+    p = Params()
+    g = Grid.from_params(p)
+    m = CoverageMap(g.nx, g.ny)
+    for k, (x, y) in enumerate(points):
+        m.mark(g.disk_indices(x, y, p.Rs), k + 1)
+    d = m.full()
+    assert decode_delta(encode_delta(d, g.nx, g.ny), g.nx, g.ny) == d
+
+
+@given(st.lists(st.tuples(st.integers(0, NX * NY - 1), st.integers(1, 30), st.booleans()), max_size=60))
+def test_replaying_deltas_equals_merging_full_maps(ops):
+    """A map that ships a delta after each change; a receiver that merges the encoded
+    deltas (in reverse order, to show order does not matter) ends equal to one that merged
+    the sender's full map."""
+    sender = CoverageMap(NX, NY)
+    sent = 0
+    wire = []
+    for cell, stamp, ship in ops:
+        sender.mark(np.array([cell]), stamp)
+        if ship:
+            wire.append(encode_delta(sender.delta_since(sent), NX, NY))
+            sent = sender.version
+    wire.append(encode_delta(sender.delta_since(sent), NX, NY))
+    rx = CoverageMap(NX, NY)
+    for blob in reversed(wire):
+        rx.merge(decode_delta(blob, NX, NY))
+    assert rx == merged(sender)
+
+
+def test_delta_since_is_exactly_the_raised_cells():
+    m = CoverageMap(NX, NY)
+    m.mark(np.array([1, 2, 3]), 5)
+    v = m.version
+    m.mark(np.array([3, 4]), 7)
+    m.mark(np.array([1]), 2)  # lower stamp: no change
+    d = m.delta_since(v)
+    assert d.indices.tolist() == [3, 4] and d.stamps.tolist() == [7, 7]
+
+
+def test_disk_delta_is_small():
+    p = Params()
+    g = Grid.from_params(p)
+    m = CoverageMap(g.nx, g.ny)
+    m.mark(g.disk_indices(1000, 1000, p.Rs), 10)
+    blob = encode_delta(m.full(), g.nx, g.ny)
+    assert blob[0] == FORMAT_RUNS
+    assert len(blob) < 80  # 112 cells under one disk, one stamp
+    assert len(blob) < 0.01 * 4 * g.size
+
+
+def test_fragmented_map_uses_dense_form_and_roundtrips():
+    p = Params()
+    g = Grid.from_params(p)
+    rng = np.random.default_rng(3)
+    m = CoverageMap(g.nx, g.ny)
+    m.merge(Delta.from_cells(np.arange(g.size), rng.integers(1, 5000, g.size)))
+    blob = encode_delta(m.full(), g.nx, g.ny)
+    assert blob[0] == FORMAT_DENSE
+    assert decode_delta(blob, g.nx, g.ny) == m.full()
+
+
+@pytest.mark.parametrize("blob", [
+    b"",
+    b"\x07" + b"\x90",
+    b"\x01\xc1",  # msgpack never-used byte
+    b"\x01" + bytes([0x93, 9, 12, 0x90]),  # wrong arity
+    b"\x01" + bytes([0x95, 8, 12, 0x90, 0x90, 0x90]),  # wrong grid
+])
+def test_decode_rejects_garbage(blob):
+    with pytest.raises(DeltaDecodeError):
+        decode_delta(blob, NX, NY)
+
+
+def test_decode_rejects_out_of_grid_runs_and_duplicates():
+    import msgpack
+    leaves_row = b"\x01" + msgpack.packb([NY, NX, [5], [1], [0, 10, 5]])
+    with pytest.raises(DeltaDecodeError, match="leaves its row"):
+        decode_delta(leaves_row, NX, NY)
+    below = b"\x01" + msgpack.packb([NY, NX, [5], [1], [NY, 0, 1]])
+    with pytest.raises(DeltaDecodeError, match="below the grid"):
+        decode_delta(below, NX, NY)
+    twice = b"\x01" + msgpack.packb([NY, NX, [5, 6], [1, 1], [0, 0, 2, 0, 1, 2]])
+    with pytest.raises(DeltaDecodeError, match="twice"):
+        decode_delta(twice, NX, NY)
+    zero = b"\x01" + msgpack.packb([NY, NX, [0], [1], [0, 0, 1]])
+    with pytest.raises(DeltaDecodeError, match="stamps"):
+        decode_delta(zero, NX, NY)
+
+
+def test_digest_tracks_content():
+    a, b = CoverageMap(NX, NY), CoverageMap(NX, NY)
+    assert a.digest() == b.digest()
+    a.mark(np.array([5]), 3)
+    assert a.digest() != b.digest()
+    b.merge_map(a)
+    assert a.digest() == b.digest()

@@ -1,0 +1,114 @@
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from antiflock_agents.params import Params
+from deploy.cli import main
+from sim_world.engine import InprocEngine
+from sim_world.initial import initial_poses
+from sim_world.mission import PAPER_OBSTACLES, MissionSpec
+
+SHORT = dict(duration_s=40.0, stop_coverage=None)
+
+
+def test_same_seed_same_trajectories():
+    a = InprocEngine(MissionSpec(seed=7, **SHORT)).run()
+    b = InprocEngine(MissionSpec(seed=7, **SHORT)).run()
+    assert np.array_equal(a.trajectory, b.trajectory)
+    assert np.array_equal(a.commands, b.commands)
+
+
+def test_different_seeds_differ():
+    a = InprocEngine(MissionSpec(seed=7, **SHORT)).run()
+    b = InprocEngine(MissionSpec(seed=8, **SHORT)).run()
+    assert not np.array_equal(a.trajectory, b.trajectory)
+
+
+def test_random_policy_is_seeded_too():
+    a = InprocEngine(MissionSpec(seed=3, policies=("random",), **SHORT)).run()
+    b = InprocEngine(MissionSpec(seed=3, policies=("random",), **SHORT)).run()
+    c = InprocEngine(MissionSpec(seed=4, policies=("random",), **SHORT)).run()
+    assert np.array_equal(a.trajectory, b.trajectory)
+    assert not np.array_equal(a.trajectory, c.trajectory)
+
+
+def test_initial_poses_are_apart_and_inside():
+    p = Params()
+    poses = initial_poses(p, 20, 5)
+    assert ((poses[:, :2] >= 0) & (poses[:, :2] <= 2000)).all()
+    d = np.hypot(poses[:, None, 0] - poses[None, :, 0], poses[:, None, 1] - poses[None, :, 1])
+    d[np.diag_indices(20)] = np.inf
+    assert d.min() >= p.d_o
+
+
+def test_turn_rate_never_exceeds_w_max():
+    r = InprocEngine(MissionSpec(seed=2, **SHORT)).run()
+    assert np.abs(r.commands).max() <= Params().w_max
+    dphi = np.angle(np.exp(1j * np.diff(r.trajectory[:, :, 2], axis=0)))
+    assert np.abs(dphi).max() <= Params().w_max * Params().T + 1e-12
+
+
+def test_maps_agree_with_ground_truth():
+    """Whatever the ground truth says is covered, the union of the agents' maps knows."""
+    r = InprocEngine(MissionSpec(seed=2, **SHORT)).run()
+    union = np.maximum.reduce([a.map.stamps for a in r.agents.values()]) > 0
+    assert (union >= r.truth.covered).all()
+    assert r.truth.covered.sum() > 0
+
+
+def test_connected_agents_maps_converge():
+    """With everyone in range of each other (small area), maps agree up to the last ticks."""
+    p = Params(area_w=600, area_h=600, layer=100, Rc=2000)
+    r = InprocEngine(MissionSpec(params=p, uavs=4, seed=1, duration_s=20, stop_coverage=None)).run()
+    stamps = [a.map.stamps for a in r.agents.values()]
+    last = r.summary["ticks"]  # stamps of the final 2 ticks may still be in flight
+    clipped = [np.where(s >= last - 1, 0, s) for s in stamps]
+    for s in clipped[1:]:
+        assert np.array_equal(s, clipped[0])
+
+
+def test_obstacle_intrusions_are_counted_not_hidden():
+    r = InprocEngine(MissionSpec(seed=0, obstacles=PAPER_OBSTACLES, duration_s=320, stop_coverage=None)).run()
+    s = r.summary
+    assert s["obstacle_intrusions"] == sum(s["obstacle_intrusions_per_uav"])
+    assert s["coverage_final"] <= s["coverage_max_possible"] < 1.0
+
+
+def test_cli_run_writes_the_run_directory(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", "--engine", "inproc", "--seed", "1", "--duration", "30", "--out", str(out),
+                 "--quiet", "--set", "k_s=0.6"]) == 0
+    assert capsys.readouterr().out.strip() == str(out)
+    for f in ("summary.json", "metrics.csv", "trajectory.csv", "events.jsonl", "scenario.json", "maps.npz",
+              "coverage.png", "trajectories.png"):
+        assert (out / f).stat().st_size > 0, f
+    s = json.loads((out / "summary.json").read_text())
+    for key in ("uavs", "seed", "engine", "ticks", "sim_time_s", "wall_s", "coverage_final", "t90_s", "t95_s",
+                "t99_s", "out_of_area_s", "out_of_area_per_uav_s", "min_separation_m", "obstacle_intrusions"):
+        assert key in s, key
+    assert s["engine"] == "inproc" and s["uavs"] == 5 and s["t99_s"] is None and s["complete"] is True
+    assert s["ticks"] == 151 and s["sim_time_s"] == pytest.approx(30.0)
+    rows = list(csv.DictReader((out / "metrics.csv").read_text().splitlines()))
+    assert len(rows) == s["ticks"] and {"t", "coverage", "instantaneous", "alive"} <= rows[0].keys()
+    assert float(rows[-1]["coverage"]) == pytest.approx(s["coverage_final"])
+    traj = list(csv.DictReader((out / "trajectory.csv").read_text().splitlines()))
+    assert len(traj) == 5 * s["ticks"]
+    assert json.loads((out / "scenario.json").read_text())["params"]["k_s"] == 0.6
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    assert events[0]["event"] == "run_started" and events[-1] == {
+        "tick": 150, "t": 30.0, "event": "run_ended", "reason": "duration"}
+
+
+def test_cli_rejects_bad_parameter(tmp_path, capsys):
+    assert main(["run", "--out", str(tmp_path / "x"), "--set", "v=-3"]) == 2
+    assert "v: must be > 0" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_default_out_dir(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", "--duration", "2", "--quiet", "--no-plots"]) == 0
+    printed = capsys.readouterr().out.strip()
+    assert printed.startswith("runs/") and (tmp_path / printed / "summary.json").exists()

@@ -1,0 +1,64 @@
+import math
+
+import numpy as np
+
+from antiflock_agents.geometry import Grid
+from antiflock_agents.params import Params
+from antiflock_agents.targets import benefit, select_target
+
+P = Params()
+G = Grid.from_params(P)
+
+
+def _fresh(tick=100):
+    """All cells last seen at tick ``tick`` (stamp tick+1), so only the bracket differs."""
+    return np.full(G.size, tick + 1, dtype=np.uint32)
+
+
+def test_prefers_the_oldest_cell():
+    stamps = _fresh()
+    stamps[G.cell_of(1500, 1500)] = 1
+    cell = select_target(P, G, stamps, 200, 1000.0, 1000.0, 0.0, (1000.0, 1000.0), [])
+    assert cell == G.cell_of(1500, 1500)
+
+
+def test_candidate_excludes_cells_under_the_sensor_and_nearer_a_neighbour():
+    stamps = _fresh()
+    stamps[G.cell_of(1012, 1012)] = 1  # under my own sensor: never a candidate
+    stamps[G.cell_of(1700, 1000)] = 1  # nearer my neighbour at (1600, 1000)
+    stamps[G.cell_of(400, 1000)] = 2
+    cell = select_target(P, G, stamps, 200, 1000.0, 1000.0, 0.0, (1000.0, 1000.0), [(1600.0, 1000.0)])
+    assert cell == G.cell_of(400, 1000)
+
+
+def test_far_cells_tie_exactly_and_the_smallest_turn_wins():
+    stamps = np.zeros(G.size, dtype=np.uint32)
+    px, py = 1000.0, 1000.0
+    near = G.disk_indices(px, py, 1300.0)
+    stamps[near] = 50  # everything within 1.3 km recently seen
+    lam, _ = benefit(P, G, stamps, 100, px, py, px, py)
+    far = np.setdiff1d(np.arange(G.size), near)
+    assert np.unique(lam[far]).size == 1  # exact ties: exp() below float resolution of ρ
+    phi = math.radians(40.0)
+    cell = select_target(P, G, stamps, 100, px, py, phi, (px, py), [])
+    assert cell in far
+    turn = np.abs(np.arctan2(G.cy[far] - py, G.cx[far] - px) - phi)
+    assert abs(math.atan2(G.cy[cell] - py, G.cx[cell] - px) - phi) == turn.min()
+    assert turn.min() < math.radians(3)  # nearly dead ahead, towards the corner
+
+
+def test_tie_on_turn_prefers_the_right():
+    # two unvisited cells symmetric about the heading; everything else fresh
+    stamps = _fresh()
+    a, b = G.cell_of(1512.5, 1212.5), G.cell_of(1512.5, 787.5)
+    stamps[a] = stamps[b] = 1
+    px, py = 1012.5, 1000.0
+    cell = select_target(P, G, stamps, 200, px, py, 0.0, (px, py), [])
+    assert cell == b  # clockwise: below the eastward heading
+
+
+def test_falls_back_when_no_candidate():
+    stamps = _fresh()
+    nbrs = [(1000.0 + dx, 1000.0 + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy]
+    cell = select_target(P, G, stamps, 200, 1000.0, 1000.0, 0.0, (1000.0, 1000.0), nbrs)
+    assert math.hypot(G.cx[cell] - 1000, G.cy[cell] - 1000) > P.Rs
