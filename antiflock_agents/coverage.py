@@ -202,12 +202,19 @@ def encode_delta(delta: Delta, nx: int, ny: int) -> bytes:
 
 
 def _int_list(value: object, what: str, lo: int, hi: int) -> IntArray:
-    if not isinstance(value, list) or not all(type(v) is int for v in value):
+    if not isinstance(value, list):
         raise DeltaDecodeError(f"{what}: expected a list of integers")
-    arr = np.array(value, dtype=np.int64) if value else np.empty(0, np.int64)
-    if arr.size and (arr.min() < lo or arr.max() > hi):
+    if not value:
+        return np.empty(0, np.int64)
+    if set(map(type, value)) != {int}:  # floats, bools, strings, nesting (C-speed check)
+        raise DeltaDecodeError(f"{what}: expected a list of integers")
+    try:
+        arr = np.array(value, dtype=np.int64)
+    except OverflowError:
+        raise DeltaDecodeError(f"{what}: value out of range [{lo}, {hi}]") from None
+    if arr.min() < lo or arr.max() > hi:
         raise DeltaDecodeError(f"{what}: value out of range [{lo}, {hi}]")
-    return arr
+    return arr.astype(np.int64)
 
 
 def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1024) -> Delta:

@@ -27,17 +27,65 @@ from .params import Params
 __all__ = ["benefit", "select_target"]
 
 
+class _Workspace:
+    """Preallocated per-grid buffers: on large grids, fresh temporaries per tick cost
+    more (allocation, page faults) than the arithmetic."""
+
+    __slots__ = ("d2", "a", "b", "lam", "cand", "tmpb")
+
+    def __init__(self, n: int) -> None:
+        self.d2 = np.empty(n)
+        self.a = np.empty(n)
+        self.b = np.empty(n)
+        self.lam = np.empty(n)
+        self.cand = np.empty(n, dtype=bool)
+        self.tmpb = np.empty(n, dtype=bool)
+
+
+_WS: dict[int, _Workspace] = {}
+
+
+def _workspace(n: int) -> _Workspace:
+    ws = _WS.get(n)
+    if ws is None:
+        ws = _WS[n] = _Workspace(n)
+    return ws
+
+
+def _benefit_into(ws: _Workspace, params: Params, grid: Grid, stamps: npt.NDArray[np.uint32], tick: int,
+                  px: float, py: float, sx: float, sy: float) -> None:
+    """Eq. 12 for every cell into ``ws.lam``; squared distance to the UAV into ``ws.d2``."""
+    d2, a, b, lam = ws.d2, ws.a, ws.b, ws.lam
+    np.subtract(grid.cx, px, out=a)
+    np.multiply(a, a, out=d2)
+    np.subtract(grid.cy, py, out=a)
+    np.multiply(a, a, out=a)
+    np.add(d2, a, out=d2)
+    np.subtract(grid.cx, sx, out=a)
+    np.multiply(a, a, out=a)
+    np.subtract(grid.cy, sy, out=b)
+    np.multiply(b, b, out=b)
+    np.add(a, b, out=a)
+    np.sqrt(a, out=a)  # ‖p_i^s − p‖
+    np.multiply(a, params.beta, out=a)
+    np.sqrt(d2, out=b)  # ‖p_i − p‖
+    np.multiply(b, -params.alpha, out=b)
+    np.subtract(b, a, out=b)
+    np.exp(b, out=b)
+    np.multiply(b, 1.0 - params.rho, out=b)
+    np.add(b, params.rho, out=b)
+    # a stamp is k+1 for a visit at tick k, 0 for never: t − I^p = (k + 1 − stamp)·T
+    np.subtract(tick + 1.0, stamps, out=lam)
+    np.multiply(lam, params.T, out=lam)
+    np.multiply(lam, b, out=lam)
+
+
 def benefit(params: Params, grid: Grid, stamps: npt.NDArray[np.uint32], tick: int,
             px: float, py: float, sx: float, sy: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
-    """Eq. 12 for every cell; returns (λ, squared distance to the UAV)."""
-    dx = grid.cx - px
-    dy = grid.cy - py
-    d2 = dx * dx + dy * dy
-    ds = np.hypot(grid.cx - sx, grid.cy - sy)
-    bracket = params.rho + (1.0 - params.rho) * np.exp(-params.alpha * np.sqrt(d2) - params.beta * ds)
-    # a stamp is k+1 for a visit at tick k, 0 for never: t − I^p = (k + 1 − stamp)·T
-    age = ((tick + 1.0) - stamps) * params.T
-    return age * bracket, d2
+    """Eq. 12 for every cell; returns fresh arrays (λ, squared distance to the UAV)."""
+    ws = _Workspace(grid.size)
+    _benefit_into(ws, params, grid, stamps, tick, px, py, sx, sy)
+    return ws.lam, ws.d2
 
 
 def select_target(params: Params, grid: Grid, stamps: npt.NDArray[np.uint32], tick: int,
@@ -45,23 +93,34 @@ def select_target(params: Params, grid: Grid, stamps: npt.NDArray[np.uint32], ti
                   neighbours: Sequence[tuple[float, float]],
                   excluded: npt.NDArray[np.bool_] | None = None) -> int:
     """Eqs. 12–14: the flat index of the next target cell."""
-    lam, d2 = benefit(params, grid, stamps, tick, px, py, prev_target[0], prev_target[1])
-    beyond = d2 > params.Rs * params.Rs
-    cand = beyond.copy()
-    for qx, qy in neighbours:
-        ex = grid.cx - qx
-        ey = grid.cy - qy
-        cand &= (ex * ex + ey * ey) >= d2
+    ws = _workspace(grid.size)
+    _benefit_into(ws, params, grid, stamps, tick, px, py, prev_target[0], prev_target[1])
+    d2, lam, cand, tmpb, a, b = ws.d2, ws.lam, ws.cand, ws.tmpb, ws.a, ws.b
+    rs2 = params.Rs * params.Rs
+    np.greater(d2, rs2, out=cand)
     if excluded is not None:
-        cand &= ~excluded
-        beyond &= ~excluded
+        np.logical_and(cand, ~excluded, out=cand)
+    for qx, qy in neighbours:
+        np.subtract(grid.cx, qx, out=a)
+        np.multiply(a, a, out=a)
+        np.subtract(grid.cy, qy, out=b)
+        np.multiply(b, b, out=b)
+        np.add(a, b, out=a)
+        np.greater_equal(a, d2, out=tmpb)
+        np.logical_and(cand, tmpb, out=cand)
     if not cand.any():
-        cand = beyond if beyond.any() else (np.ones_like(beyond) if excluded is None else ~excluded)
+        np.greater(d2, rs2, out=cand)
+        if excluded is not None:
+            np.logical_and(cand, ~excluded, out=cand)
         if not cand.any():
-            cand = np.ones_like(beyond)
-    masked = np.where(cand, lam, -np.inf)
-    best = masked.max()
-    ties = np.flatnonzero(masked == best)
+            cand[:] = True if excluded is None else ~excluded
+            if not cand.any():
+                cand[:] = True
+    np.logical_not(cand, out=tmpb)
+    np.copyto(lam, -np.inf, where=tmpb)
+    best = lam.max()
+    np.equal(lam, best, out=tmpb)
+    ties = np.flatnonzero(tmpb)
     if ties.size == 1:
         return int(ties[0])
     # eq. 14: smallest |θ| between the heading and the direction to the cell

@@ -168,3 +168,11 @@ def test_digest_tracks_content():
     assert a.digest() != b.digest()
     b.merge_map(a)
     assert a.digest() == b.digest()
+
+
+@pytest.mark.parametrize("runs", [[0, 1.5, 1], [0, True, 1], [0, "a", 1], [[0], 1, 1], [0, 2**64 - 1, 1]])
+def test_decode_rejects_non_integer_fields(runs):
+    import msgpack
+    blob = b"\x01" + msgpack.packb([NY, NX, [5], [1], runs])
+    with pytest.raises(DeltaDecodeError, match="runs"):
+        decode_delta(blob, NX, NY)
