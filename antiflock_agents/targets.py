@@ -31,7 +31,7 @@ class _Workspace:
     """Preallocated per-grid buffers: on large grids, fresh temporaries per tick cost
     more (allocation, page faults) than the arithmetic."""
 
-    __slots__ = ("d2", "a", "b", "lam", "cand", "tmpb")
+    __slots__ = ("a", "b", "cand", "d2", "lam", "tmpb")
 
     def __init__(self, n: int) -> None:
         self.d2 = np.empty(n)

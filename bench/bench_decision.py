@@ -12,13 +12,13 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from antiflock_agents.core import AgentCore, Pose  # noqa: E402
-from antiflock_agents.geometry import Grid  # noqa: E402
-from antiflock_agents.params import Params  # noqa: E402
-from antiflock_agents.policy import Observation  # noqa: E402
-from bench._common import machine, table  # noqa: E402
+from antiflock_agents.core import AgentCore, Pose
+from antiflock_agents.geometry import Grid
+from antiflock_agents.params import Params
+from antiflock_agents.policy import Observation
+from bench._common import machine, table
 
 
 def run(cell: float, ticks: int = 300) -> tuple[int, float, float, float]:

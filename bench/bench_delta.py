@@ -7,10 +7,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from antiflock_agents.coverage import encode_delta  # noqa: E402
-from bench._common import machine, table  # noqa: E402
-from sim_world.engine import InprocEngine  # noqa: E402
-from sim_world.mission import MissionSpec  # noqa: E402
+from antiflock_agents.coverage import encode_delta
+from bench._common import machine, table
+from sim_world.engine import InprocEngine
+from sim_world.mission import MissionSpec
 
 
 def main() -> None:
