@@ -11,6 +11,8 @@ from antiflock_agents.geometry import Circle, Obstacle, Rect
 from antiflock_agents.params import Params
 from antiflock_agents.policy import POLICIES
 
+from .radio import RadioConfig
+
 __all__ = ["PAPER_OBSTACLES", "MissionSpec"]
 
 # §4.3: circles r = 90 m at (590, 790) and r = 110 m at (1410, 610); a 200 m square
@@ -33,6 +35,9 @@ class MissionSpec:
     policies: tuple[str, ...] = ("antiflock",)  # one for all, or one per UAV
     initial: tuple[tuple[float, float, float], ...] | None = None  # explicit (x, y, φ) per UAV
     name: str = "paper"
+    radio: RadioConfig = field(default_factory=RadioConfig)
+    on_failure: str = "remove"  # a killed agent's UAV: "remove" (stops) or "fly_on" (last command)
+    deadline_s: float = 5.0  # lockstep: how long the world waits for an agent's answer (wall s)
 
     def __post_init__(self) -> None:
         if not isinstance(self.uavs, int) or self.uavs < 1:
@@ -48,6 +53,10 @@ class MissionSpec:
         for p in self.policies:
             if p not in POLICIES:
                 raise ConfigError("policy", f"unknown policy {p!r} (known: {', '.join(POLICIES)})")
+        if self.on_failure not in ("remove", "fly_on"):
+            raise ConfigError("on_failure", f"must be remove or fly_on, got {self.on_failure!r}")
+        if not self.deadline_s > 0:
+            raise ConfigError("deadline", f"must be > 0 s, got {self.deadline_s!r}")
         if self.initial is not None and len(self.initial) != self.uavs:
             raise ConfigError("initial", f"needs one pose per UAV ({self.uavs}), got {len(self.initial)}")
 
@@ -69,7 +78,24 @@ class MissionSpec:
             "initial": [list(p) for p in self.initial] if self.initial else None,
             "obstacles": [ob.to_dict() for ob in self.obstacles],
             "params": self.params.to_dict(),
+            "radio": self.radio.to_dict(),
+            "on_failure": self.on_failure,
+            "deadline_s": self.deadline_s,
         }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> MissionSpec:
+        """Inverse of ``to_dict`` (the resolved scenario agents and the world read)."""
+        from antiflock_agents.geometry import obstacle_from_dict
+
+        return cls(
+            params=Params(**d["params"]), uavs=int(d["uavs"]), seed=int(d["seed"]),
+            duration_s=float(d["duration_s"]), stop_coverage=d["stop_coverage"],
+            obstacles=tuple(obstacle_from_dict(o) for o in d["obstacles"]),
+            policies=tuple(d["policies"]),
+            initial=tuple(tuple(p) for p in d["initial"]) if d.get("initial") else None,  # type: ignore[misc]
+            name=d.get("name", "paper"), radio=RadioConfig(**d.get("radio", {})),
+            on_failure=d.get("on_failure", "remove"), deadline_s=float(d.get("deadline_s", 5.0)))
 
     def with_obstacles(self, obstacles: Sequence[Obstacle]) -> MissionSpec:
         from dataclasses import replace

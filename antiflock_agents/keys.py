@@ -1,0 +1,90 @@
+"""Every Zenoh key expression of the project, built in this one place.
+
+All keys live under ``antiflock/<run-id>/`` so that two runs never hear each other.
+See docs/protocol.md for the payload on each key.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+
+__all__ = ["RunKeys", "valid_run_id"]
+
+ROOT = "antiflock"
+_RUN_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+
+
+def valid_run_id(run_id: str) -> bool:
+    return bool(_RUN_ID.match(run_id))
+
+
+@dataclass(frozen=True, slots=True)
+class RunKeys:
+    run: str
+
+    def __post_init__(self) -> None:
+        if not valid_run_id(self.run):
+            raise ValueError(f"run id must match {_RUN_ID.pattern}, got {self.run!r}")
+
+    @property
+    def base(self) -> str:
+        return f"{ROOT}/{self.run}"
+
+    # world → agent i: pose and delivered radio beacons for one tick (msgpack)
+    def tick(self, uav: int) -> str:
+        return f"{self.base}/world/tick/{uav}"
+
+    # agent i → world: turn-rate command and radio broadcast for one tick (msgpack)
+    def command(self, uav: int) -> str:
+        return f"{self.base}/agent/{uav}/command"
+
+    @property
+    def all_commands(self) -> str:
+        return f"{self.base}/agent/*/command"
+
+    # liveliness tokens
+    def agent_alive(self, uav: int) -> str:
+        return f"{self.base}/alive/agent/{uav}"
+
+    @property
+    def all_agents_alive(self) -> str:
+        return f"{self.base}/alive/agent/*"
+
+    @property
+    def world_alive(self) -> str:
+        return f"{self.base}/alive/world"
+
+    # world → everyone: lifecycle (msgpack): ready, ended
+    @property
+    def world_status(self) -> str:
+        return f"{self.base}/world/status"
+
+    # telemetry for people and stock tools (JSON)
+    @property
+    def telemetry_swarm(self) -> str:
+        return f"{self.base}/telemetry/swarm"
+
+    def telemetry_uav(self, uav: int) -> str:
+        return f"{self.base}/telemetry/uav/{uav}"
+
+    @property
+    def telemetry_events(self) -> str:
+        return f"{self.base}/telemetry/events"
+
+    @property
+    def telemetry_all(self) -> str:
+        return f"{self.base}/telemetry/**"
+
+    @staticmethod
+    def uav_of(key: str, kind: str) -> int | None:
+        """The UAV id in an ``agent/<id>/command`` or ``alive/agent/<id>`` key, else None."""
+        parts = key.split("/")
+        try:
+            if kind == "command" and len(parts) == 5 and parts[2] == "agent" and parts[4] == "command":
+                return int(parts[3])
+            if kind == "alive" and len(parts) == 5 and parts[2] == "alive" and parts[3] == "agent":
+                return int(parts[4])
+        except ValueError:
+            return None
+        return None

@@ -1,0 +1,203 @@
+"""The radio medium: range filter, latency, loss, bandwidth, per-link counters.
+
+Pure and seeded (a ``numpy.random.Generator`` passed in): the world calls
+``send`` for every broadcast of tick k and ``deliver(k)`` for what arrives at tick k.
+
+- Range: receivers strictly within ``Rc`` of the sender *at send time*, live, not the
+  sender, and not separated from it by a partition.
+- Latency: ``latency_ticks`` (≥ 1), or a distribution in milliseconds — ``constant``,
+  ``uniform`` (``latency_ms`` to ``latency_ms_max``) or ``exponential`` (mean
+  ``latency_ms``) — rounded up to whole ticks, never below one tick.
+- Loss: Bernoulli ``loss`` per reception, plus ``loss_edge·(d/Rc)²``, a distance-dependent
+  rate that rises towards the edge of the range.
+- Bandwidth: ``bandwidth_bps`` per sender; a beacon waits for the sender's earlier ones
+  (queueing adds delay); one that would wait longer than ``queue_s`` is dropped.
+Random draws happen in (sender, receiver) order, so a run is a function of its seed.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from collections.abc import Iterable
+from dataclasses import dataclass, field, replace
+from typing import Any, Generic, TypeVar
+
+import numpy as np
+
+from antiflock_agents.errors import ConfigError
+
+__all__ = ["RadioConfig", "RadioMedium", "LinkStats"]
+
+M = TypeVar("M")
+LATENCY_KINDS = ("ticks", "constant", "uniform", "exponential")
+
+
+@dataclass(frozen=True, slots=True)
+class RadioConfig:
+    latency: str = "ticks"
+    latency_ticks: int = 1
+    latency_ms: float = 0.0
+    latency_ms_max: float = 0.0
+    loss: float = 0.0
+    loss_edge: float = 0.0
+    bandwidth_bps: float | None = None
+    queue_s: float = 1.0
+    range_m: float | None = None  # None: the mission's Rc
+
+    def __post_init__(self) -> None:
+        if self.latency not in LATENCY_KINDS:
+            raise ConfigError("radio.latency", f"must be one of {', '.join(LATENCY_KINDS)}, got {self.latency!r}")
+        if not isinstance(self.latency_ticks, int) or self.latency_ticks < 1:
+            raise ConfigError("radio.latency_ticks", f"must be an integer >= 1, got {self.latency_ticks!r}")
+        for name in ("latency_ms", "latency_ms_max", "queue_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ConfigError(f"radio.{name}", f"must be a finite number >= 0, got {v!r}")
+        if self.latency == "uniform" and self.latency_ms_max < self.latency_ms:
+            raise ConfigError("radio.latency_ms_max", "must be >= radio.latency_ms for a uniform latency")
+        for name in ("loss", "loss_edge"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
+                raise ConfigError(f"radio.{name}", f"must be in [0, 1], got {v!r}")
+        if self.bandwidth_bps is not None and not self.bandwidth_bps > 0:
+            raise ConfigError("radio.bandwidth_bps", f"must be > 0, got {self.bandwidth_bps!r}")
+        if self.range_m is not None and not self.range_m > 0:
+            raise ConfigError("radio.range_m", f"must be > 0, got {self.range_m!r}")
+
+    @property
+    def ideal(self) -> bool:
+        return (self.latency == "ticks" and self.latency_ticks == 1 and self.loss == 0 and self.loss_edge == 0
+                and self.bandwidth_bps is None)
+
+    def with_overrides(self, overrides: dict[str, str]) -> RadioConfig:
+        kinds = {"latency": str, "latency_ticks": int, "latency_ms": float, "latency_ms_max": float,
+                 "loss": float, "loss_edge": float, "bandwidth_bps": float, "queue_s": float, "range_m": float}
+        parsed: dict[str, Any] = {}
+        for k, text in overrides.items():
+            if k not in kinds:
+                raise ConfigError(f"radio.{k}", f"unknown radio setting (known: {', '.join(kinds)})")
+            try:
+                parsed[k] = kinds[k](text)
+            except ValueError:
+                raise ConfigError(f"radio.{k}", f"cannot read {text!r} as {kinds[k].__name__}") from None
+        return replace(self, **parsed)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {f: getattr(self, f) for f in self.__dataclass_fields__}
+
+
+@dataclass(slots=True)
+class LinkStats:
+    messages: int = 0
+    bytes: int = 0
+    drops: int = 0
+    latency_ms_sum: float = 0.0
+
+
+@dataclass(slots=True)
+class RadioMedium(Generic[M]):
+    config: RadioConfig
+    Rc: float
+    T: float
+    rng: np.random.Generator
+    partition: dict[int, int] = field(default_factory=dict)  # uav → group; absent: group 0
+    links: dict[tuple[int, int], LinkStats] = field(default_factory=lambda: defaultdict(LinkStats))
+    latencies_ms: list[float] = field(default_factory=list)
+    sent: int = 0
+    delivered: int = 0
+    dropped: int = 0
+    bytes_sent: int = 0
+    _queue: dict[int, list[tuple[int, int, M]]] = field(default_factory=lambda: defaultdict(list))
+    _busy_until: dict[int, float] = field(default_factory=dict)
+
+    def _latency_s(self) -> float:
+        c = self.config
+        if c.latency == "ticks":
+            return c.latency_ticks * self.T
+        if c.latency == "constant":
+            ms = c.latency_ms
+        elif c.latency == "uniform":
+            ms = float(self.rng.uniform(c.latency_ms, c.latency_ms_max))
+        else:
+            ms = float(self.rng.exponential(c.latency_ms)) if c.latency_ms > 0 else 0.0
+        return ms / 1000.0
+
+    def send(self, tick: int, sender: int, message: M, size: int, x: np.ndarray, y: np.ndarray,
+             alive: np.ndarray) -> None:
+        """Schedule one broadcast sent at ``tick`` (positions are those at send time)."""
+        c = self.config
+        rc = c.range_m if c.range_m is not None else self.Rc
+        self.sent += 1
+        self.bytes_sent += size
+        now = tick * self.T
+        depart = now
+        if c.bandwidth_bps is not None:
+            start = max(now, self._busy_until.get(sender, now))
+            if start - now > c.queue_s:
+                # queue overflow: the broadcast never leaves; count it on every would-be link
+                self._count_drops(sender, x, y, alive, rc)
+                return
+            depart = start + size * 8.0 / c.bandwidth_bps
+            self._busy_until[sender] = depart
+        dx = x - x[sender]
+        dy = y - y[sender]
+        d = np.hypot(dx, dy)
+        group = self.partition.get(sender, 0)
+        for j in np.flatnonzero(alive & (d < rc)).tolist():
+            if j == sender or self.partition.get(j, 0) != group:
+                continue
+            link = self.links[(sender, j)]
+            p_loss = c.loss + c.loss_edge * (float(d[j]) / rc) ** 2
+            if p_loss > 0 and self.rng.random() < p_loss:
+                link.drops += 1
+                self.dropped += 1
+                continue
+            arrive = depart + self._latency_s()
+            at = max(tick + 1, math.ceil(arrive / self.T - 1e-9))
+            lat_ms = (at - tick) * self.T * 1000.0
+            link.messages += 1
+            link.bytes += size
+            link.latency_ms_sum += lat_ms
+            self.latencies_ms.append(lat_ms)
+            self.delivered += 1
+            self._queue[at].append((j, sender, message))
+
+    def _count_drops(self, sender: int, x: np.ndarray, y: np.ndarray, alive: np.ndarray, rc: float) -> None:
+        d = np.hypot(x - x[sender], y - y[sender])
+        for j in np.flatnonzero(alive & (d < rc)).tolist():
+            if j != sender:
+                self.links[(sender, j)].drops += 1
+                self.dropped += 1
+
+    def deliver(self, tick: int) -> dict[int, list[M]]:
+        """Everything arriving at ``tick``, per receiver, in (sender, send order) order."""
+        out: dict[int, list[M]] = defaultdict(list)
+        for j, _sender, m in sorted(self._queue.pop(tick, ()), key=lambda e: (e[0], e[1])):
+            out[j].append(m)
+        return out
+
+    def pending(self) -> int:
+        return sum(len(v) for v in self._queue.values())
+
+    def forget(self, receivers: Iterable[int]) -> None:
+        """Drop queued deliveries to UAVs that are gone."""
+        gone = set(receivers)
+        for k in list(self._queue):
+            self._queue[k] = [e for e in self._queue[k] if e[0] not in gone]
+
+    def stats(self, uavs: int, sim_s: float) -> dict[str, Any]:
+        lat = np.array(self.latencies_ms) if self.latencies_ms else np.zeros(1)
+        return {
+            "messages_sent": self.sent,
+            "messages_delivered": self.delivered,
+            "messages_dropped": self.dropped,
+            "bytes_per_uav_s": round(self.bytes_sent / max(uavs, 1) / max(sim_s, self.T), 3),
+            "latency_ms_p50": round(float(np.percentile(lat, 50)), 3),
+            "latency_ms_p99": round(float(np.percentile(lat, 99)), 3),
+        }
+
+    def link_table(self) -> list[dict[str, Any]]:
+        return [{"from": a, "to": b, "messages": s.messages, "bytes": s.bytes, "drops": s.drops,
+                 "latency_ms_mean": round(s.latency_ms_sum / s.messages, 3) if s.messages else None}
+                for (a, b), s in sorted(self.links.items())]

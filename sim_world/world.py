@@ -1,0 +1,145 @@
+"""The world's per-tick logic, shared by the single-process engine and the world process.
+
+``WorldSim`` owns the true poses, the radio medium, the ground truth and the recording.
+An engine drives it per tick k:
+
+1. ``deliveries = sim.deliver(k)`` — the beacons arriving at k, per receiver;
+2. the agents (in-process cores, or processes over Zenoh) answer with commands;
+3. ``sim.end_tick(k, answers)`` — metrics, recording, radio routing of the beacons sent
+   at k, kinematics to k + 1; returns why the run ends, or None.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from antiflock_agents.beacon import Beacon
+from antiflock_agents.core import Pose
+from antiflock_agents.geometry import Grid
+
+from .initial import initial_poses, world_rng
+from .kinematics import step_unicycle
+from .metrics import GroundTruth, TickMetrics
+from .mission import MissionSpec
+from .radio import RadioMedium
+from .recording import RunRecorder
+
+__all__ = ["WorldSim", "Answer", "BEACON_OVERHEAD_BYTES", "beacon_size"]
+
+# sender, tick, pose, seq, flags on the wire (msgpack), beside the delta bytes
+BEACON_OVERHEAD_BYTES = 48
+
+
+def beacon_size(b: Beacon) -> int:
+    return len(b.delta) + BEACON_OVERHEAD_BYTES + 2 * len(b.resync)
+
+
+@dataclass(frozen=True, slots=True)
+class Answer:
+    w: float
+    target_x: float
+    target_y: float
+    beacon: Beacon | None
+
+
+class WorldSim:
+    def __init__(self, spec: MissionSpec, out: Path | None, engine: str) -> None:
+        self.spec = spec
+        self.engine = engine
+        p = spec.params
+        self.grid = Grid.from_params(p)
+        init = np.array(spec.initial, dtype=float) if spec.initial else initial_poses(p, spec.uavs, spec.seed)
+        self.x, self.y, self.phi = init[:, 0].copy(), init[:, 1].copy(), init[:, 2].copy()
+        self.alive = np.ones(spec.uavs, dtype=bool)  # flying and sensing
+        self.failed = np.zeros(spec.uavs, dtype=bool)
+        self.w = np.zeros(spec.uavs)
+        self.targets = np.full((spec.uavs, 2), np.nan)
+        self.truth = GroundTruth(p, self.grid, spec.obstacles, spec.uavs)
+        self.radio: RadioMedium[Beacon] = RadioMedium(spec.radio, p.Rc, p.T, world_rng(spec.seed, 1))
+        self.rec = RunRecorder(out, spec.to_dict() | {"engine": engine}) if out else None
+        self.ticks = 0
+        self.start = time.perf_counter()
+        self.extra: dict[str, Any] = {}
+        self.trajectory: list[np.ndarray] = []
+        self.commands: list[np.ndarray] = []
+        if self.rec:
+            self.rec.event(0, 0.0, "run_started", uavs=spec.uavs, seed=spec.seed, engine=engine)
+
+    def pose(self, i: int) -> Pose:
+        return Pose(float(self.x[i]), float(self.y[i]), float(self.phi[i]))
+
+    def live(self) -> list[int]:
+        return np.flatnonzero(self.alive).tolist()
+
+    def deliver(self, k: int) -> dict[int, list[Beacon]]:
+        return self.radio.deliver(k)
+
+    def event(self, k: int, kind: str, **fields: Any) -> None:
+        if self.rec:
+            self.rec.event(k, k * self.spec.params.T, kind, **fields)
+
+    def fail(self, k: int, i: int, reason: str) -> None:
+        """A UAV is lost (its agent died). ``remove``: it stops; ``fly_on``: it keeps its last command."""
+        if self.failed[i]:
+            return
+        self.failed[i] = True
+        if self.spec.on_failure == "remove":
+            self.alive[i] = False
+            self.radio.forget([i])
+        self.event(k, "uav_failed", uav=i, reason=reason, action=self.spec.on_failure)
+
+    def end_tick(self, k: int, answers: dict[int, Answer]) -> tuple[TickMetrics, str | None]:
+        spec, p = self.spec, self.spec.params
+        for i, a in answers.items():
+            self.w[i] = a.w
+            self.targets[i] = (a.target_x, a.target_y)
+        m = self.truth.update(k, self.x, self.y, self.alive)
+        self.trajectory.append(np.stack([self.x, self.y, self.phi], axis=1))
+        self.commands.append(self.w.copy())
+        if self.rec:
+            self.rec.tick(m, self.x, self.y, self.phi, self.w, self.alive, self.targets)
+        self.ticks = k + 1
+        for i in sorted(answers):
+            b = answers[i].beacon
+            if b is not None and self.alive[i] and not self.failed[i]:
+                self.radio.send(k, i, b, beacon_size(b), self.x, self.y, self.alive & ~self.failed)
+        reason = None
+        if spec.stop_coverage is not None and m.coverage >= spec.stop_coverage:
+            reason = "coverage_target"
+        elif k >= spec.max_ticks:
+            reason = "duration"
+        elif not self.alive.any():
+            reason = "no_uav_left"
+        if reason is None:
+            self.x, self.y, self.phi = step_unicycle(self.x, self.y, self.phi, self.w, p.v, p.T, p.w_max, self.alive)
+            if self.rec and k % self.rec.summary_every == 0:
+                self.rec.summary(self.summary(False))
+        return m, reason
+
+    def summary(self, complete: bool, reason: str | None = None) -> dict[str, Any]:
+        from .engine import build_summary
+
+        sim = max(self.ticks - 1, 1) * self.spec.params.T
+        s = build_summary(self.spec, self.truth, engine=self.engine, ticks=self.ticks,
+                          wall_s=time.perf_counter() - self.start, complete=complete,
+                          **self.radio.stats(self.spec.uavs, sim), **self.extra)
+        s["uavs_failed"] = int(self.failed.sum())
+        if reason is not None:
+            s["end_reason"] = reason
+        return s
+
+    def finish(self, reason: str, agent_maps: dict[int, np.ndarray] | None = None) -> dict[str, Any]:
+        s = self.summary(True, reason)
+        if self.rec:
+            last = max(self.ticks - 1, 0)
+            self.rec.event(last, last * self.spec.params.T, "run_ended", reason=reason)
+            self.rec.summary(s)
+            (self.rec.out / "links.json").write_text(__import__("json").dumps(self.radio.link_table(), indent=1))
+            self.rec.maps(self.truth, agent_maps or {})
+            self.rec.close()
+        return s
