@@ -19,8 +19,19 @@ import msgpack
 from .beacon import Beacon
 from .errors import ProtocolError
 
-__all__ = ["SCHEMA_VERSION", "TickMsg", "CommandMsg", "StatusMsg", "encode", "decode_tick",
-           "decode_command", "decode_status", "MSGPACK", "JSON", "MAX_PAYLOAD"]
+__all__ = [
+    "JSON",
+    "MAX_PAYLOAD",
+    "MSGPACK",
+    "SCHEMA_VERSION",
+    "CommandMsg",
+    "StatusMsg",
+    "TickMsg",
+    "decode_command",
+    "decode_status",
+    "decode_tick",
+    "encode",
+]
 
 SCHEMA_VERSION = 1
 MSGPACK = "application/msgpack"

@@ -93,7 +93,7 @@ class MissionSpec:
             duration_s=float(d["duration_s"]), stop_coverage=d["stop_coverage"],
             obstacles=tuple(obstacle_from_dict(o) for o in d["obstacles"]),
             policies=tuple(d["policies"]),
-            initial=tuple(tuple(p) for p in d["initial"]) if d.get("initial") else None,  # type: ignore[misc]
+            initial=tuple(tuple(p) for p in d["initial"]) if d.get("initial") else None,
             name=d.get("name", "paper"), radio=RadioConfig(**d.get("radio", {})),
             on_failure=d.get("on_failure", "remove"), deadline_s=float(d.get("deadline_s", 5.0)))
 

@@ -27,7 +27,7 @@ import numpy as np
 
 from antiflock_agents.errors import ConfigError
 
-__all__ = ["RadioConfig", "RadioMedium", "LinkStats"]
+__all__ = ["LinkStats", "RadioConfig", "RadioMedium"]
 
 M = TypeVar("M")
 LATENCY_KINDS = ("ticks", "constant", "uniform", "exponential")

@@ -29,7 +29,7 @@ from .mission import MissionSpec
 from .radio import RadioMedium
 from .recording import RunRecorder
 
-__all__ = ["WorldSim", "Answer", "BEACON_OVERHEAD_BYTES", "beacon_size"]
+__all__ = ["BEACON_OVERHEAD_BYTES", "Answer", "WorldSim", "beacon_size"]
 
 # sender, tick, pose, seq, flags on the wire (msgpack), beside the delta bytes
 BEACON_OVERHEAD_BYTES = 48
