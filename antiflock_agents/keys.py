@@ -43,6 +43,18 @@ class RunKeys:
     def all_commands(self) -> str:
         return f"{self.base}/agent/*/command"
 
+    # agent i → world, once at exit: final map (msgpack)
+    def report(self, uav: int) -> str:
+        return f"{self.base}/agent/{uav}/report"
+
+    @property
+    def all_reports(self) -> str:
+        return f"{self.base}/agent/*/report"
+
+    # world → agent i, realtime mode: one delayed radio beacon (msgpack)
+    def radio(self, uav: int) -> str:
+        return f"{self.base}/world/radio/{uav}"
+
     # liveliness tokens
     def agent_alive(self, uav: int) -> str:
         return f"{self.base}/alive/agent/{uav}"
@@ -68,6 +80,13 @@ class RunKeys:
     def telemetry_uav(self, uav: int) -> str:
         return f"{self.base}/telemetry/uav/{uav}"
 
+    def telemetry_agent(self, uav: int) -> str:
+        return f"{self.base}/telemetry/agent/{uav}"
+
+    @property
+    def all_agent_telemetry(self) -> str:
+        return f"{self.base}/telemetry/agent/*"
+
     @property
     def telemetry_events(self) -> str:
         return f"{self.base}/telemetry/events"
@@ -81,8 +100,10 @@ class RunKeys:
         """The UAV id in an ``agent/<id>/command`` or ``alive/agent/<id>`` key, else None."""
         parts = key.split("/")
         try:
-            if kind == "command" and len(parts) == 5 and parts[2] == "agent" and parts[4] == "command":
+            if kind in ("command", "report") and len(parts) == 5 and parts[2] == "agent" and parts[4] == kind:
                 return int(parts[3])
+            if kind == "telemetry" and len(parts) == 5 and parts[2] == "telemetry" and parts[3] == "agent":
+                return int(parts[4])
             if kind == "alive" and len(parts) == 5 and parts[2] == "alive" and parts[3] == "agent":
                 return int(parts[4])
         except ValueError:

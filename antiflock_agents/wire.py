@@ -25,9 +25,13 @@ __all__ = [
     "MSGPACK",
     "SCHEMA_VERSION",
     "CommandMsg",
+    "RadioMsg",
+    "ReportMsg",
     "StatusMsg",
     "TickMsg",
     "decode_command",
+    "decode_radio",
+    "decode_report",
     "decode_status",
     "decode_tick",
     "encode",
@@ -41,7 +45,7 @@ MAX_UAV = 100_000
 MAX_BEACONS = 10_000
 MAX_DELTA = 4 * 1024 * 1024
 
-T_TICK, T_COMMAND, T_STATUS = "tick", "cmd", "status"
+T_TICK, T_COMMAND, T_STATUS, T_REPORT, T_RADIO = "tick", "cmd", "status", "report", "radio"
 
 
 @dataclass(frozen=True, slots=True)
@@ -77,11 +81,29 @@ class StatusMsg:
     reason: str
 
 
+@dataclass(frozen=True, slots=True)
+class ReportMsg:
+    """Agent → world, once at exit: its final coverage map (an encoded full-map delta)."""
+
+    uav: int
+    tick: int
+    digest: str
+    map: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class RadioMsg:
+    """World → agent ``uav`` in realtime mode: one beacon, delivered after its radio delay."""
+
+    uav: int
+    beacon: Beacon
+
+
 def _beacon_list(b: Beacon) -> list[Any]:
     return [b.sender, b.tick, b.x, b.y, b.phi, b.seq, b.keyframe, list(b.resync), b.delta]
 
 
-def encode(msg: TickMsg | CommandMsg | StatusMsg) -> bytes:
+def encode(msg: TickMsg | CommandMsg | StatusMsg | ReportMsg | RadioMsg) -> bytes:
     if isinstance(msg, TickMsg):
         body: list[Any] = [SCHEMA_VERSION, T_TICK, msg.uav, msg.tick, msg.x, msg.y, msg.phi,
                            [_beacon_list(b) for b in msg.beacons]]
@@ -90,6 +112,10 @@ def encode(msg: TickMsg | CommandMsg | StatusMsg) -> bytes:
                 _beacon_list(msg.beacon)]
     elif isinstance(msg, StatusMsg):
         body = [SCHEMA_VERSION, T_STATUS, msg.state, msg.tick, msg.reason]
+    elif isinstance(msg, ReportMsg):
+        body = [SCHEMA_VERSION, T_REPORT, msg.uav, msg.tick, msg.digest, msg.map]
+    elif isinstance(msg, RadioMsg):
+        body = [SCHEMA_VERSION, T_RADIO, msg.uav, _beacon_list(msg.beacon)]
     else:  # local misuse
         raise TypeError(f"not a message: {msg!r}")
     return msgpack.packb(body, use_bin_type=True)
@@ -174,3 +200,21 @@ def decode_status(data: bytes) -> StatusMsg:
     if b[2] not in ("ready", "ended") or not isinstance(b[4], str):
         raise ProtocolError(f"status: unknown state {b[2]!r:.20}")
     return StatusMsg(b[2], _int(b[3], "tick"), b[4])
+
+
+def decode_report(data: bytes, key_uav: int | None = None) -> ReportMsg:
+    b = _unpack(data, T_REPORT, 6)
+    uav = _int(b[2], "uav", 0, MAX_UAV)
+    if key_uav is not None and uav != key_uav:
+        raise ProtocolError(f"uav {uav} in a payload on the key of uav {key_uav} (spoofed sender)")
+    if not isinstance(b[4], str) or len(b[4]) > 64 or not isinstance(b[5], bytes):
+        raise ProtocolError("report: expected a digest string and map bytes")
+    return ReportMsg(uav, _int(b[3], "tick"), b[4], b[5])
+
+
+def decode_radio(data: bytes, key_uav: int | None = None) -> RadioMsg:
+    b = _unpack(data, T_RADIO, 4)
+    uav = _int(b[2], "uav", 0, MAX_UAV)
+    if key_uav is not None and uav != key_uav:
+        raise ProtocolError(f"uav {uav} in a payload on the key of uav {key_uav}")
+    return RadioMsg(uav, _beacon(b[3], "beacon"))

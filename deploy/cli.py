@@ -3,18 +3,24 @@
 from __future__ import annotations
 
 import argparse
+import asyncio
 import datetime as _dt
 import json
+import logging
+import re
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 from antiflock_agents.errors import ConfigError
 from antiflock_agents.params import Params
 from antiflock_agents.policy import POLICIES
 from sim_world.metrics import TickMetrics
 from sim_world.mission import PAPER_OBSTACLES, MissionSpec
+from sim_world.radio import RadioConfig
 
 __all__ = ["main"]
 
@@ -50,45 +56,178 @@ class Progress:
             if m.coverage >= self.target:
                 self.next_mark = 2.0
 
+    def simple(self, t: float, coverage: float) -> None:
+        self.stream.write(f"\r  t={t:7.1f} s  AC={100 * coverage:6.2f}%  " if self.tty else "")
+        if not self.tty and coverage >= self.next_mark:
+            self.stream.write(f"  t={t:7.1f} s  AC={100 * coverage:6.2f}%\n")
+            self.next_mark = min(self.next_mark + 0.1, self.target) if coverage < self.target else 2.0
+        self.stream.flush()
+
     def done(self) -> None:
         if self.tty:
             self.stream.write("\n")
 
 
+def parse_latency(text: str) -> dict[str, Any]:
+    """``3`` or ``3t`` (ticks), ``200ms`` (constant), ``uniform:100-300ms``, ``exp:150ms``."""
+    t = text.strip().lower()
+    if m := re.fullmatch(r"(\d+)t?", t):
+        return {"latency": "ticks", "latency_ticks": int(m[1])}
+    if m := re.fullmatch(r"(?:constant:)?(\d+(?:\.\d*)?)ms", t):
+        return {"latency": "constant", "latency_ms": float(m[1])}
+    if m := re.fullmatch(r"uniform:(\d+(?:\.\d*)?)-(\d+(?:\.\d*)?)ms", t):
+        return {"latency": "uniform", "latency_ms": float(m[1]), "latency_ms_max": float(m[2])}
+    if m := re.fullmatch(r"exp(?:onential)?:(\d+(?:\.\d*)?)ms", t):
+        return {"latency": "exponential", "latency_ms": float(m[1])}
+    raise ConfigError("radio.latency", f"cannot read {text!r}: use 3t, 200ms, uniform:100-300ms or exp:150ms")
+
+
 def _spec_from_args(a: argparse.Namespace) -> MissionSpec:
-    params = Params().with_overrides(dict(a.set or []))
+    sets = dict(a.set or [])
+    radio_sets = {k.split(".", 1)[1]: v for k, v in sets.items() if k.startswith("radio.")}
+    params = Params().with_overrides({k: v for k, v in sets.items() if not k.startswith("radio.")})
+    radio = RadioConfig()
+    if getattr(a, "radio_latency", None):
+        radio = replace(radio, **parse_latency(a.radio_latency))
+    if getattr(a, "radio_loss", None) is not None:
+        radio = replace(radio, loss=a.radio_loss)
+    if getattr(a, "radio_bandwidth", None) is not None:
+        radio = replace(radio, bandwidth_bps=a.radio_bandwidth)
+    radio = radio.with_overrides(radio_sets)
     return MissionSpec(
         params=params, uavs=a.uavs, seed=a.seed, duration_s=a.duration,
         stop_coverage=None if a.target <= 0 else a.target,
         obstacles=PAPER_OBSTACLES if a.obstacles == "paper" else (),
-        policies=(a.policy,), name="paper-obstacles" if a.obstacles == "paper" else "paper")
+        policies=(a.policy,), name="paper-obstacles" if a.obstacles == "paper" else "paper",
+        radio=radio, deadline_s=a.deadline)
 
 
 def cmd_run(a: argparse.Namespace) -> int:
     from sim_world.engine import InprocEngine
 
+    from .launcher import DistributedRunError, run_distributed
     from .plots import plot_run
 
     try:
         spec = _spec_from_args(a)
+        if a.engine == "inproc" and (a.clock != "lockstep" or a.connect):
+            raise ConfigError("engine", "--clock realtime and --connect need --engine zenoh")
     except ConfigError as exc:
         print(f"antiflock: error: {exc}", file=sys.stderr)
         return 2
     out = Path(a.out) if a.out else Path("runs") / (
         _dt.datetime.now().strftime("%Y%m%d-%H%M%S") + f"-{spec.name}-n{spec.uavs}-s{spec.seed}-{a.engine}")
-    print(f"antiflock: {spec.uavs} UAVs, seed {spec.seed}, engine {a.engine}, writing {out}/", file=sys.stderr)
+    print(f"antiflock: {spec.uavs} UAVs, seed {spec.seed}, engine {a.engine}"
+          f"{f' ({a.clock})' if a.engine == 'zenoh' else ''}, writing {out}/", file=sys.stderr)
     prog = Progress(target=spec.stop_coverage or 1.0)
-    result = InprocEngine(spec, out=out, progress=None if a.quiet else prog).run()
+    try:
+        if a.engine == "inproc":
+            s = InprocEngine(spec, out=out, progress=None if a.quiet else prog).run().summary
+        else:
+            s = run_distributed(spec, out, clock=a.clock, speed=a.speed, connect=a.connect or (),
+                                progress=None if a.quiet else prog.simple)
+    except KeyboardInterrupt:
+        prog.done()
+        print(f"antiflock: interrupted; everything up to the last complete tick is in {out}/", file=sys.stderr)
+        return 130
+    except DistributedRunError as exc:
+        prog.done()
+        print(f"antiflock: error: {exc}", file=sys.stderr)
+        return 1
     prog.done()
     if not a.no_plots:
         plot_run(out)
-    s = result.summary
     t99 = f"{s['t99_s']:.1f} s" if s["t99_s"] is not None else "not reached"
     print(f"antiflock: coverage {100 * s['coverage_final']:.2f}% after {s['sim_time_s']:.1f} s simulated "
           f"({s['wall_s']:.1f} s wall); t99 {t99}; out of area {s['out_of_area_s']:.1f} s; "
           f"obstacle intrusions {s['obstacle_intrusions']}", file=sys.stderr)
     print(str(out))
     return 0
+
+
+def _zenoh_conf(a: argparse.Namespace, mode: str, lease_ms: int | None = None) -> Any:
+    from antiflock_agents.bus import zenoh_config
+
+    overrides = []
+    for item in a.cfg or []:
+        if ":" not in item:
+            raise ConfigError("--cfg", f"expected KEY:VALUE, got {item!r}")
+        k, v = item.split(":", 1)
+        overrides.append((k, v))
+    return zenoh_config(mode=mode, connect=a.connect or [], listen=getattr(a, "listen", None) or [],
+                        lease_ms=lease_ms, config_file=a.zenoh_config, overrides=overrides)
+
+
+def _logging(verbose: bool) -> None:
+    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
+
+
+def _load_scenario_json(path: str) -> dict[str, Any]:
+    try:
+        data = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError("--scenario", f"cannot read {path}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError("--scenario", f"{path} is not a JSON object")
+    return data
+
+
+def cmd_router(a: argparse.Namespace) -> int:
+    from .router import serve
+
+    try:
+        conf = _zenoh_conf(a, "router")
+    except ConfigError as exc:
+        print(f"antiflock router: error: {exc}", file=sys.stderr)
+        return 2
+    from antiflock_agents.bus import BusError
+
+    try:
+        return serve(conf, a.listen or [])
+    except BusError as exc:
+        print(f"antiflock router: error: {exc}", file=sys.stderr)
+        return 1
+
+
+def cmd_world(a: argparse.Namespace) -> int:
+    from sim_world.world_proc import WorldConfig, run_world
+
+    _logging(a.verbose)
+    try:
+        spec = MissionSpec.from_dict(_load_scenario_json(a.scenario))
+        conf = _zenoh_conf(a, "client")
+    except (ConfigError, KeyError, TypeError) as exc:
+        print(f"antiflock world: error: {exc}", file=sys.stderr)
+        return 2
+    cfg = WorldConfig(run_id=a.run_id, out=Path(a.out), clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents)
+    try:
+        s = asyncio.run(run_world(spec, cfg, conf))
+    except (RuntimeError, ConnectionError) as exc:
+        print(f"antiflock world: error: {exc}", file=sys.stderr)
+        return 1
+    print(f"antiflock world: {s['end_reason']} after {s['ticks']} ticks", file=sys.stderr)
+    return 0
+
+
+def cmd_agent(a: argparse.Namespace) -> int:
+    from antiflock_agents.runtime import AgentConfig, run_agent
+
+    _logging(a.verbose)
+    try:
+        scenario = _load_scenario_json(a.scenario)
+        if not 0 <= a.id < int(scenario["uavs"]):
+            raise ConfigError("--id", f"must be in [0, {scenario['uavs']}), got {a.id}")
+        conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms)
+    except (ConfigError, KeyError, TypeError, ValueError) as exc:
+        print(f"antiflock agent: error: {exc}", file=sys.stderr)
+        return 2
+    cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout)
+    try:
+        return asyncio.run(run_agent(cfg, conf))
+    except ConnectionError as exc:
+        print(f"antiflock agent {a.id}: error: {exc}", file=sys.stderr)
+        return 1
 
 
 def cmd_params(a: argparse.Namespace) -> int:
@@ -100,13 +239,24 @@ def cmd_params(a: argparse.Namespace) -> int:
     return 0
 
 
+def _zenoh_args(p: argparse.ArgumentParser, connect_required: bool = False) -> None:
+    p.add_argument("--connect", action="append", metavar="ENDPOINT", required=connect_required,
+                   help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7447 (repeatable)")
+    p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh configuration file (json5), applied first")
+    p.add_argument("--cfg", action="append", metavar="KEY:VALUE",
+                   help="Zenoh configuration override, applied last (repeatable)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="antiflock", description="Distributed anti-flocking UAV coverage.")
     sub = ap.add_subparsers(dest="command", required=True)
 
     r = sub.add_parser("run", help="run a mission and write a run directory")
-    r.add_argument("--engine", choices=["inproc"], default="inproc",
-                   help="inproc: every UAV in this process with an ideal radio")
+    r.add_argument("--engine", choices=["zenoh", "inproc"], default="zenoh",
+                   help="zenoh (default): router, world and one process per UAV; inproc: all in this process")
+    r.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
+                   help="lockstep (default, deterministic) or realtime (wall clock × --speed)")
+    r.add_argument("--speed", type=float, default=1.0, help="realtime speed factor (default 1)")
     r.add_argument("--uavs", type=int, default=5, help="swarm size (default 5)")
     r.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
     r.add_argument("--duration", type=float, default=1200.0, help="simulated seconds at most (default 1200)")
@@ -115,12 +265,47 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--policy", choices=POLICIES, default="antiflock", help="policy of every UAV")
     r.add_argument("--obstacles", choices=["none", "paper"], default="none",
                    help="paper: the three obstacles of §4.3")
+    r.add_argument("--radio-latency", metavar="L", help="3t (ticks), 200ms, uniform:100-300ms or exp:150ms")
+    r.add_argument("--radio-loss", type=float, metavar="P", help="Bernoulli loss per reception, 0..1")
+    r.add_argument("--radio-bandwidth", type=float, metavar="BPS", help="per-sender cap, bits per second")
+    r.add_argument("--deadline", type=float, default=5.0,
+                   help="lockstep: seconds the world waits for an agent's answer (default 5)")
     r.add_argument("--set", action="append", type=_kv, metavar="NAME=VALUE",
-                   help="override a parameter (see `antiflock params`); repeatable")
+                   help="override a parameter (see `antiflock params`) or radio.<field>; repeatable")
+    r.add_argument("--connect", action="append", metavar="ENDPOINT",
+                   help="use these running routers instead of embedding one")
     r.add_argument("--out", help="run directory (default runs/<timestamp>-…)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--quiet", action="store_true", help="no progress line")
     r.set_defaults(func=cmd_run)
+
+    ro = sub.add_parser("router", help="run an embedded Zenoh router")
+    ro.add_argument("--listen", action="append", metavar="ENDPOINT", default=None,
+                    help="endpoint to listen on (default tcp/127.0.0.1:7447; repeatable)")
+    _zenoh_args(ro)
+    ro.set_defaults(func=cmd_router)
+
+    w = sub.add_parser("world", help="run the world process (physics, radio, recording)")
+    w.add_argument("--scenario", required=True, help="resolved scenario JSON (as written in a run directory)")
+    w.add_argument("--run-id", required=True, help="the run's namespace: antiflock/<run-id>/…")
+    w.add_argument("--out", required=True, help="run directory to write")
+    w.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
+    w.add_argument("--speed", type=float, default=1.0)
+    w.add_argument("--wait-agents", type=float, default=60.0, help="seconds to wait for every agent (default 60)")
+    w.add_argument("-v", "--verbose", action="store_true")
+    _zenoh_args(w, connect_required=False)
+    w.set_defaults(func=cmd_world)
+
+    ag = sub.add_parser("agent", help="run one UAV's agent process")
+    ag.add_argument("--id", type=int, required=True, help="UAV id, 0 … N−1")
+    ag.add_argument("--scenario", required=True, help="resolved scenario JSON")
+    ag.add_argument("--run-id", required=True)
+    ag.add_argument("--lease-ms", type=int, default=3000,
+                    help="Zenoh link lease: a frozen agent is declared gone after this (default 3000)")
+    ag.add_argument("--world-timeout", type=float, default=60.0, help="exit if no world appears (default 60 s)")
+    ag.add_argument("-v", "--verbose", action="store_true")
+    _zenoh_args(ag, connect_required=False)
+    ag.set_defaults(func=cmd_agent)
 
     p = sub.add_parser("params", help="list the parameters and their defaults")
     p.add_argument("--json", action="store_true")
@@ -130,6 +315,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command == "router" and not args.listen:
+        args.listen = ["tcp/127.0.0.1:7447"]
     return int(args.func(args))
 
 

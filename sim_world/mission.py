@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 from antiflock_agents.errors import ConfigError
@@ -38,6 +38,8 @@ class MissionSpec:
     radio: RadioConfig = field(default_factory=RadioConfig)
     on_failure: str = "remove"  # a killed agent's UAV: "remove" (stops) or "fly_on" (last command)
     deadline_s: float = 5.0  # lockstep: how long the world waits for an agent's answer (wall s)
+    # (t_s, {radio field: value}): the medium changes from that simulated time on
+    radio_changes: tuple[tuple[float, dict[str, Any]], ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.uavs, int) or self.uavs < 1:
@@ -57,6 +59,12 @@ class MissionSpec:
             raise ConfigError("on_failure", f"must be remove or fly_on, got {self.on_failure!r}")
         if not self.deadline_s > 0:
             raise ConfigError("deadline", f"must be > 0 s, got {self.deadline_s!r}")
+        last = -1.0
+        for t, change in self.radio_changes:
+            if t < last:
+                raise ConfigError("radio_changes", f"times must not decrease ({t:g} after {last:g})")
+            last = t
+            replace(self.radio, **change)  # validates the fields and values
         if self.initial is not None and len(self.initial) != self.uavs:
             raise ConfigError("initial", f"needs one pose per UAV ({self.uavs}), got {len(self.initial)}")
 
@@ -81,6 +89,7 @@ class MissionSpec:
             "radio": self.radio.to_dict(),
             "on_failure": self.on_failure,
             "deadline_s": self.deadline_s,
+            "radio_changes": [[t, dict(c)] for t, c in self.radio_changes],
         }
 
     @classmethod
@@ -95,8 +104,8 @@ class MissionSpec:
             policies=tuple(d["policies"]),
             initial=tuple(tuple(p) for p in d["initial"]) if d.get("initial") else None,
             name=d.get("name", "paper"), radio=RadioConfig(**d.get("radio", {})),
-            on_failure=d.get("on_failure", "remove"), deadline_s=float(d.get("deadline_s", 5.0)))
+            on_failure=d.get("on_failure", "remove"), deadline_s=float(d.get("deadline_s", 5.0)),
+            radio_changes=tuple((float(t), dict(c)) for t, c in d.get("radio_changes", [])))
 
     def with_obstacles(self, obstacles: Sequence[Obstacle]) -> MissionSpec:
-        from dataclasses import replace
         return replace(self, obstacles=tuple(obstacles))

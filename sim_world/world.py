@@ -11,8 +11,10 @@ An engine drives it per tick k:
 
 from __future__ import annotations
 
+import json
 import time
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +69,8 @@ class WorldSim:
         self.extra: dict[str, Any] = {}
         self.trajectory: list[np.ndarray] = []
         self.commands: list[np.ndarray] = []
+        self.finished = False
+        self.on_event: Callable[[dict[str, Any]], None] | None = None
         if self.rec:
             self.rec.event(0, 0.0, "run_started", uavs=spec.uavs, seed=spec.seed, engine=engine)
 
@@ -77,13 +81,22 @@ class WorldSim:
         return np.flatnonzero(self.alive).tolist()
 
     def deliver(self, k: int) -> dict[int, list[Beacon]]:
+        """Beacons arriving at tick k; radio changes scheduled for k take effect first."""
+        T = self.spec.params.T
+        for t, change in self.spec.radio_changes:
+            if round(t / T) == k:
+                self.radio.config = replace(self.radio.config, **change)
+                self.event(k, "radio_changed", **change)
         return self.radio.deliver(k)
 
     def event(self, k: int, kind: str, **fields: Any) -> None:
+        t = k * self.spec.params.T
         if self.rec:
-            self.rec.event(k, k * self.spec.params.T, kind, **fields)
+            self.rec.event(k, t, kind, **fields)
+        if self.on_event:
+            self.on_event({"tick": k, "t": round(t, 6), "event": kind, **fields})
 
-    def fail(self, k: int, i: int, reason: str) -> None:
+    def fail(self, k: int, i: int, reason: str, **fields: Any) -> None:
         """A UAV is lost (its agent died). ``remove``: it stops; ``fly_on``: it keeps its last command."""
         if self.failed[i]:
             return
@@ -91,7 +104,15 @@ class WorldSim:
         if self.spec.on_failure == "remove":
             self.alive[i] = False
             self.radio.forget([i])
-        self.event(k, "uav_failed", uav=i, reason=reason, action=self.spec.on_failure)
+        self.event(k, "uav_failed", uav=i, reason=reason, action=self.spec.on_failure, **fields)
+
+    def rejoin(self, k: int, i: int) -> None:
+        """A failed UAV's agent is back (restarted or thawed past its lease): it flies again."""
+        if not self.failed[i]:
+            return
+        self.failed[i] = False
+        self.alive[i] = True
+        self.event(k, "uav_rejoined", uav=i)
 
     def end_tick(self, k: int, answers: dict[int, Answer]) -> tuple[TickMetrics, str | None]:
         spec, p = self.spec, self.spec.params
@@ -134,12 +155,13 @@ class WorldSim:
         return s
 
     def finish(self, reason: str, agent_maps: dict[int, np.ndarray] | None = None) -> dict[str, Any]:
+        self.finished = True
         s = self.summary(True, reason)
         if self.rec:
             last = max(self.ticks - 1, 0)
             self.rec.event(last, last * self.spec.params.T, "run_ended", reason=reason)
             self.rec.summary(s)
-            (self.rec.out / "links.json").write_text(__import__("json").dumps(self.radio.link_table(), indent=1))
+            (self.rec.out / "links.json").write_text(json.dumps(self.radio.link_table(), indent=1))
             self.rec.maps(self.truth, agent_maps or {})
             self.rec.close()
         return s

@@ -63,10 +63,11 @@ def test_connected_agents_maps_converge():
     p = Params(area_w=600, area_h=600, layer=100, Rc=2000)
     r = InprocEngine(MissionSpec(params=p, uavs=4, seed=1, duration_s=20, stop_coverage=None)).run()
     stamps = [a.map.stamps for a in r.agents.values()]
-    last = r.summary["ticks"]  # stamps of the final 2 ticks may still be in flight
-    clipped = [np.where(s >= last - 1, 0, s) for s in stamps]
-    for s in clipped[1:]:
-        assert np.array_equal(s, clipped[0])
+    last = r.summary["ticks"] - 1
+    clip = last + 1 - 4  # documented bound: D + 3 ticks, D = 1 hop (everyone in range)
+    older = np.maximum.reduce([np.where(s > clip, 0, s) for s in stamps])
+    for s in stamps:
+        assert (s >= older).all()
 
 
 def test_obstacle_intrusions_are_counted_not_hidden():

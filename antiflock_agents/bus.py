@@ -1,0 +1,167 @@
+"""The bus seam: a thin asyncio adapter around a Zenoh session.
+
+Zenoh callbacks run on Zenoh's threads. Each does exactly one thing — hand the sample
+to the event loop with ``loop.call_soon_threadsafe`` into a :class:`BoundedQueue` —
+and never calls Zenoh or blocks. Queues are bounded with a stated overflow policy
+and count what they drop. Sessions are closed explicitly (:meth:`ZenohBus.close`,
+or ``async with``): callback subscribers keep a non-daemon thread that would hang
+interpreter exit, and callbacks must be undeclared before the loop ends.
+
+Configuration (:func:`zenoh_config`): multicast scouting off (peers are named
+explicitly), shared-memory transport off (it can silently drop messages of a few KB
+under CPU starvation, and keyframes are that size), and a short link lease on agents
+so that a frozen process is noticed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+__all__ = ["BoundedQueue", "BusError", "LivelinessChange", "Received", "ZenohBus", "open_session", "zenoh_config"]
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+
+@dataclass(frozen=True, slots=True)
+class Received:
+    key: str
+    payload: bytes
+
+
+@dataclass(frozen=True, slots=True)
+class LivelinessChange:
+    key: str
+    alive: bool
+
+
+class BoundedQueue(Generic[T]):
+    """An asyncio queue fed from other threads. ``policy``: ``drop_newest`` refuses the
+    new item when full; ``drop_oldest`` discards the oldest to make room."""
+
+    def __init__(self, maxsize: int, policy: str = "drop_newest") -> None:
+        if policy not in ("drop_newest", "drop_oldest"):
+            raise ValueError(policy)
+        self.q: asyncio.Queue[T] = asyncio.Queue(maxsize)
+        self.policy = policy
+        self.dropped = 0
+        self.received = 0
+
+    def offer(self, item: T) -> None:  # runs on the loop thread
+        self.received += 1
+        if self.q.full():
+            self.dropped += 1
+            if self.policy == "drop_newest":
+                return
+            self.q.get_nowait()
+        self.q.put_nowait(item)
+
+    async def get(self) -> T:
+        return await self.q.get()
+
+    def get_nowait(self) -> T:
+        return self.q.get_nowait()
+
+    def empty(self) -> bool:
+        return self.q.empty()
+
+
+def zenoh_config(*, mode: str = "client", connect: Iterable[str] = (), listen: Iterable[str] = (),
+                 lease_ms: int | None = None, config_file: str | None = None,
+                 overrides: Iterable[tuple[str, str]] = ()) -> zenoh.Config:
+    """Layered as zenoh's own tools do: file → these flags → ``KEY:VALUE`` overrides."""
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    conf.insert_json5("transport/shared_memory/enabled", "false")
+    connect, listen = list(connect), list(listen)
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(connect))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(listen))
+    if lease_ms is not None:
+        conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
+    for key, value in overrides:
+        conf.insert_json5(key, value)
+    return conf
+
+
+class BusError(ConnectionError):
+    """No Zenoh session could be opened (nothing listening where we connect, a bad config)."""
+
+
+def open_session(config: zenoh.Config) -> zenoh.Session:
+    try:
+        return zenoh.open(config)
+    except zenoh.ZError as exc:
+        where = config.get_json("connect/endpoints") or config.get_json("listen/endpoints")
+        first = str(exc).split(" at ")[0]
+        raise BusError(f"cannot open a Zenoh session ({where}): {first}") from None
+
+
+class ZenohBus:
+    """One Zenoh session, owned by one asyncio loop."""
+
+    def __init__(self, config: zenoh.Config) -> None:
+        self.loop = asyncio.get_running_loop()
+        self.session = open_session(config)
+        self._declared: list[Any] = []
+        self._closed = False
+
+    async def __aenter__(self) -> ZenohBus:
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.close()
+
+    def _hand_over(self, queue: BoundedQueue[Any], item: Any) -> None:
+        with contextlib.suppress(RuntimeError):  # the loop is closing; the sample has nowhere to go
+            self.loop.call_soon_threadsafe(queue.offer, item)
+
+    def subscribe(self, key: str, queue: BoundedQueue[Received]) -> None:
+        def on_sample(sample: zenoh.Sample) -> None:
+            self._hand_over(queue, Received(str(sample.key_expr), sample.payload.to_bytes()))
+
+        self._declared.append(self.session.declare_subscriber(key, on_sample))
+
+    def watch_liveliness(self, key: str, queue: BoundedQueue[LivelinessChange], history: bool = True) -> None:
+        def on_change(sample: zenoh.Sample) -> None:
+            self._hand_over(queue, LivelinessChange(str(sample.key_expr), sample.kind != zenoh.SampleKind.DELETE))
+
+        self._declared.append(self.session.liveliness().declare_subscriber(key, on_change, history=history))
+
+    def token(self, key: str) -> None:
+        self._declared.append(self.session.liveliness().declare_token(key))
+
+    def publisher(self, key: str, encoding: str, *, block: bool = True, express: bool | None = None) -> zenoh.Publisher:
+        """``block``: control traffic blocks rather than drops under congestion (lockstep
+        must not lose a tick); telemetry drops. ``express`` (default: same as ``block``)
+        sends at once instead of batching: lockstep is latency-bound."""
+        cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
+        pub = self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding), congestion_control=cc,
+                                             express=False if express is None else express)
+        self._declared.append(pub)
+        return pub
+
+    def put(self, key: str, payload: bytes, encoding: str) -> None:
+        self.session.put(key, payload, encoding=zenoh.Encoding(encoding))
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        for d in reversed(self._declared):
+            try:
+                d.undeclare()
+            except Exception:  # already gone with a dying session; closing anyway
+                log.debug("undeclare failed", exc_info=True)
+        self._declared.clear()
+        self.session.close()

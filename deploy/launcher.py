@@ -1,0 +1,115 @@
+"""``antiflock run --engine zenoh``: router, world and N agents as real processes.
+
+The launcher embeds nothing but a process group: it starts a router (unless given
+``connect`` endpoints), the world and the agents, waits for the world to finish the
+mission, and tears everything down — on success, on Ctrl-C, and when a child dies.
+The world waits for every agent's liveliness token before tick 0, so readiness is
+event-driven end to end.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as _dt
+import json
+import secrets
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from sim_world.mission import MissionSpec
+from sim_world.recording import write_json_atomic
+
+from .procs import ProcessGroup, free_port, python_cmd
+
+__all__ = ["DistributedRunError", "make_run_id", "run_distributed"]
+
+
+class DistributedRunError(RuntimeError):
+    pass
+
+
+def make_run_id() -> str:
+    return _dt.datetime.now().strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
+
+
+def _last_metrics(out: Path) -> tuple[float, float] | None:
+    """(t, coverage) of the last complete metrics row, for the progress line."""
+    try:
+        with open(out / "metrics.csv", "rb") as f:
+            f.seek(0, 2)
+            size = f.tell()
+            f.seek(max(0, size - 512))
+            lines = f.read().decode(errors="replace").splitlines()
+        for line in reversed(lines):
+            parts = line.split(",")
+            if len(parts) >= 3 and parts[0].isdigit():
+                return float(parts[1]), float(parts[2])
+    except OSError:
+        pass
+    return None
+
+
+def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", speed: float = 1.0,
+                    connect: Sequence[str] = (), run_id: str | None = None, lease_ms: int = 3000,
+                    progress: Callable[[float, float], None] | None = None,
+                    agent_env: dict[str, str] | None = None) -> dict[str, Any]:
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    run_id = run_id or make_run_id()
+    scenario_path = out / "scenario.json"
+    write_json_atomic(scenario_path, spec.to_dict() | {"engine": "zenoh"})
+    with ProcessGroup(out / "logs") as pg:
+        endpoints = list(connect)
+        if not endpoints:
+            for attempt in range(5):  # a free port can be taken between probe and bind
+                ep = f"tcp/127.0.0.1:{free_port()}"
+                router = pg.start("router" if attempt == 0 else f"router-{attempt}",
+                                  python_cmd("router", "--listen", ep), pipe_stdout=True)
+                try:
+                    router.wait_line(lambda s: s.startswith("READY"), timeout=20)
+                    endpoints = [ep]
+                    break
+                except (TimeoutError, RuntimeError):
+                    pg.stop([router], grace=1)
+            else:
+                raise DistributedRunError(f"could not start a router (see {out / 'logs'})")
+        conn: list[str] = []
+        for ep in endpoints:
+            conn += ["--connect", ep]
+        world = pg.start("world", python_cmd("world", "--scenario", str(scenario_path), "--run-id", run_id,
+                                             "--out", str(out), "--clock", clock, "--speed", str(speed), *conn))
+        agents = [pg.start(f"agent-{i}", python_cmd("agent", "--id", str(i), "--scenario", str(scenario_path),
+                                                    "--run-id", run_id, "--lease-ms", str(lease_ms), *conn),
+                           env=agent_env)
+                  for i in range(spec.uavs)]
+        last_shown = 0.0
+        while world.alive():
+            with contextlib.suppress(subprocess.TimeoutExpired):  # still flying the mission
+                world.popen.wait(timeout=0.25)
+            if progress and time.monotonic() - last_shown > 0.25:
+                last_shown = time.monotonic()
+                lm = _last_metrics(out)
+                if lm:
+                    progress(*lm)
+        rc = world.popen.returncode
+        # agents leave on the world's "ended"; give them a moment, then stop the rest
+        deadline = time.monotonic() + 10
+        for a in agents:
+            while a.alive() and time.monotonic() < deadline:
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    a.popen.wait(timeout=0.2)
+        pg.stop_all()
+        if rc != 0:
+            raise DistributedRunError(f"the world exited with status {rc}:\n{world.tail()}")
+    summary_path = out / "summary.json"
+    if not summary_path.exists():
+        raise DistributedRunError(f"the world wrote no summary (see {out / 'logs'})")
+    summary: dict[str, Any] = json.loads(summary_path.read_text())
+    summary["agent_exit_codes"] = {a.name: a.popen.returncode for a in agents}
+    write_json_atomic(summary_path, summary)
+    print(f"antiflock: run {run_id}: world and {len(agents)} agents stopped", file=sys.stderr)
+    return summary

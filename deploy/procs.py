@@ -1,0 +1,146 @@
+"""Owned child processes: started through one helper, killed and reaped in ``finally``.
+
+Children are started with ``subprocess`` (fork+exec: safe after Zenoh has started
+threads, unlike a bare ``fork``), each in its own session so that a terminal's Ctrl-C
+reaches only the launcher, which then stops them in order. Each child's stderr (and
+stdout unless piped for a readiness line) goes to ``<log_dir>/<name>.log``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import select
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO
+
+__all__ = ["Child", "ProcessGroup", "free_port", "python_cmd"]
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free a moment ago (the caller retries if it is taken)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def python_cmd(*args: str) -> list[str]:
+    """Run the antiflock CLI with this interpreter (works in a venv and uninstalled)."""
+    return [sys.executable, "-m", "deploy.cli", *args]
+
+
+@dataclass
+class Child:
+    name: str
+    popen: subprocess.Popen[bytes]
+    log_path: Path
+    _log: IO[bytes]
+
+    @property
+    def pid(self) -> int:
+        return self.popen.pid
+
+    def alive(self) -> bool:
+        return self.popen.poll() is None
+
+    def wait_line(self, predicate: Callable[[str], bool], timeout: float) -> str:
+        """Read stdout lines (piped) until one satisfies ``predicate``; event-driven via select."""
+        assert self.popen.stdout is not None, "start(..., pipe_stdout=True) to wait for a line"
+        deadline = time.monotonic() + timeout
+        fd = self.popen.stdout.fileno()
+        buf = b""
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise TimeoutError(f"{self.name}: no readiness line within {timeout:g} s (see {self.log_path})")
+            ready, _, _ = select.select([fd], [], [], left)
+            if not ready:
+                continue
+            chunk = os.read(fd, 4096)
+            if not chunk:
+                raise RuntimeError(f"{self.name} exited with {self.popen.wait()} before it was ready "
+                                   f"(see {self.log_path})")
+            self._log.write(chunk)
+            self._log.flush()
+            buf += chunk
+            *lines, buf = buf.split(b"\n")
+            for line in lines:
+                text = line.decode(errors="replace")
+                if predicate(text):
+                    return text
+
+    def tail(self, n: int = 20) -> str:
+        try:
+            return "\n".join(self.log_path.read_text(errors="replace").splitlines()[-n:])
+        except OSError:
+            return ""
+
+
+class ProcessGroup:
+    """Every child of a run. Leaving the ``with`` block stops and reaps all of them."""
+
+    def __init__(self, log_dir: Path) -> None:
+        self.log_dir = Path(log_dir)
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        self.children: list[Child] = []
+
+    def __enter__(self) -> ProcessGroup:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop_all()
+
+    def start(self, name: str, argv: Sequence[str], *, pipe_stdout: bool = False,
+              env: dict[str, str] | None = None) -> Child:
+        log_path = self.log_dir / f"{name}.log"
+        log = open(log_path, "ab")  # noqa: SIM115 - owned by the Child, closed in stop_all
+        popen = subprocess.Popen(
+            list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if pipe_stdout else log, stderr=log,
+            start_new_session=True, env={**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"})
+        child = Child(name, popen, log_path, log)
+        self.children.append(child)
+        return child
+
+    def get(self, name: str) -> Child | None:
+        for c in reversed(self.children):
+            if c.name == name:
+                return c
+        return None
+
+    def signal(self, name: str, sig: int) -> bool:
+        c = self.get(name)
+        if c is None or not c.alive():
+            return False
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(c.pid, sig)
+        return True
+
+    def stop(self, children: Sequence[Child], grace: float = 5.0) -> None:
+        """SIGCONT (a frozen child cannot handle SIGTERM), SIGTERM, wait, then SIGKILL; reap all."""
+        living = [c for c in children if c.alive()]
+        for c in living:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(c.pid, signal.SIGCONT)
+                os.kill(c.pid, signal.SIGTERM)
+        deadline = time.monotonic() + grace
+        for c in living:
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                c.popen.wait(timeout=max(0.0, deadline - time.monotonic()))
+        for c in children:
+            if c.alive():
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(c.pid, signal.SIGKILL)
+            c.popen.wait()
+            if c.popen.stdout is not None:
+                c.popen.stdout.close()
+            c._log.close()
+
+    def stop_all(self, grace: float = 5.0) -> None:
+        self.stop(self.children, grace)

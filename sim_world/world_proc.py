@@ -1,0 +1,371 @@
+"""The world process: physics, radio and recording for agents that live elsewhere.
+
+Lockstep (``clock = "lockstep"``), per tick k:
+  1. apply liveliness changes: a vanished token fails the UAV (DESIGN.md failure
+     semantics); a token that comes back makes the UAV eligible to rejoin;
+  2. send every live UAV a ``TickMsg`` with its pose and the beacons delivered at k;
+  3. wait until every *responsive* live agent has answered for k or ``deadline_s`` passes;
+     an agent that misses is marked unresponsive (its last command is held, misses are
+     counted, the world stops waiting for it) and rejoins when it answers a tick again;
+  4. ``WorldSim.end_tick``: metrics, recording, radio routing, kinematics.
+
+Realtime (``clock = "realtime"``): tick k starts at wall time k·T/speed; the world
+sends the pose, waits for the tick's period collecting commands, and uses the last
+command each agent sent, whatever tick it answered. Radio beacons go out on the
+agents' radio keys by real timers (``loop.call_later``) after their sampled latency.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import logging
+import signal
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zenoh
+
+from antiflock_agents.beacon import Beacon
+from antiflock_agents.bus import BoundedQueue, LivelinessChange, Received, ZenohBus
+from antiflock_agents.coverage import decode_delta
+from antiflock_agents.errors import ProtocolError
+from antiflock_agents.keys import RunKeys
+from antiflock_agents.wire import (
+    JSON,
+    MSGPACK,
+    RadioMsg,
+    StatusMsg,
+    TickMsg,
+    decode_command,
+    decode_report,
+    encode,
+)
+
+from .metrics import TickMetrics
+from .mission import MissionSpec
+from .world import Answer, WorldSim
+
+__all__ = ["WorldConfig", "run_world"]
+
+log = logging.getLogger("antiflock.world")
+
+
+@dataclass(frozen=True, slots=True)
+class WorldConfig:
+    run_id: str
+    out: Path
+    clock: str = "lockstep"
+    speed: float = 1.0
+    wait_agents_s: float = 60.0
+    report_grace_s: float = 3.0
+    telemetry_every: int = 5
+
+
+@dataclass(slots=True)
+class _AgentState:
+    token: bool = False  # liveliness token present
+    responsive: bool = True
+    misses: int = 0
+    late: int = 0
+    last_answer_tick: int = -1
+    rejoin_pending: bool = False
+
+
+@dataclass(slots=True)
+class _Counters:
+    rejected: dict[str, int] = field(default_factory=dict)
+
+    def reject(self, reason: str) -> None:
+        n = self.rejected[reason] = self.rejected.get(reason, 0) + 1
+        if n == 1 or n % 100 == 0:
+            log.warning("dropped a malformed message (%s), %d so far", reason, n)
+
+
+class _World:
+    def __init__(self, spec: MissionSpec, cfg: WorldConfig, bus: ZenohBus) -> None:
+        self.spec, self.cfg, self.bus = spec, cfg, bus
+        self.keys = RunKeys(cfg.run_id)
+        self.sim = WorldSim(spec, cfg.out, "zenoh")
+        self.sim.on_event = self._publish_event
+        self.inq: BoundedQueue[Received | LivelinessChange] = BoundedQueue(65536)
+        self.reports: BoundedQueue[Received] = BoundedQueue(4096)
+        self.agents = {i: _AgentState() for i in range(spec.uavs)}
+        self.agent_telemetry: dict[int, dict[str, Any]] = {}
+        self.counters = _Counters()
+        self.stop = asyncio.Event()
+        self.wait_s = 0.0  # wall time spent waiting for agents (lockstep)
+
+    def declare(self) -> None:
+        k, n = self.keys, self.spec.uavs
+        self.bus.subscribe(k.all_commands, self.inq)  # type: ignore[arg-type]
+        self.bus.watch_liveliness(k.all_agents_alive, self.inq)  # type: ignore[arg-type]
+        self.bus.subscribe(k.all_reports, self.reports)
+        self.bus.subscribe(k.all_agent_telemetry, self.inq)  # type: ignore[arg-type]
+        self.tick_pubs = [self.bus.publisher(k.tick(i), MSGPACK) for i in range(n)]
+        self.radio_pubs = [self.bus.publisher(k.radio(i), MSGPACK) for i in range(n)]
+        self.status_pub = self.bus.publisher(k.world_status, MSGPACK)
+        self.swarm_pub = self.bus.publisher(k.telemetry_swarm, JSON, block=False)
+        self.uav_pubs = [self.bus.publisher(k.telemetry_uav(i), JSON, block=False) for i in range(n)]
+        self.event_pub = self.bus.publisher(k.telemetry_events, JSON, block=False)
+        self.bus.token(k.world_alive)
+
+    # -- inbound -----------------------------------------------------------------------
+
+    def _publish_event(self, rec: dict[str, Any]) -> None:
+        self.event_pub.put(json.dumps(rec).encode())
+
+    def _on_liveliness(self, k: int, ch: LivelinessChange) -> None:
+        uav = RunKeys.uav_of(ch.key, "alive")
+        if uav is None or uav not in self.agents:
+            self.counters.reject(f"liveliness: unknown key {ch.key[:80]}")
+            return
+        st = self.agents[uav]
+        st.token = ch.alive
+        if not ch.alive:
+            self.sim.fail(k, uav, "liveliness lost", last_answer_tick=st.last_answer_tick)
+        elif self.sim.failed[uav]:
+            st.rejoin_pending = True
+            self.sim.event(k, "agent_returned", uav=uav)
+
+    def _on_command(self, k: int, r: Received, answers: dict[int, Answer]) -> int | None:
+        """Handle one command; returns the UAV id if it answered tick ``k``."""
+        uav = RunKeys.uav_of(r.key, "command")
+        if uav is None or uav not in self.agents:
+            self.counters.reject(f"command on unknown key {r.key[:80]}")
+            return None
+        try:
+            msg = decode_command(r.payload, uav)
+        except ProtocolError as exc:
+            self.counters.reject(f"command: {exc}")
+            return None
+        st = self.agents[uav]
+        if self.cfg.clock == "lockstep" and msg.tick != k:
+            st.late += 1
+            return None
+        if self.sim.failed[uav] and not st.rejoin_pending:
+            return None
+        st.last_answer_tick = msg.tick
+        answers[uav] = Answer(msg.w, msg.target_x, msg.target_y, msg.beacon)
+        return uav
+
+    def _on_agent_telemetry(self, r: Received) -> None:
+        uav = RunKeys.uav_of(r.key, "telemetry")
+        try:
+            data = json.loads(r.payload)
+            if uav is None or not isinstance(data, dict) or data.get("uav") != uav:
+                raise ValueError("not this agent's telemetry")
+        except ValueError as exc:
+            self.counters.reject(f"agent telemetry: {exc}")
+            return
+        self.agent_telemetry[uav] = data
+
+    def _dispatch(self, k: int, item: Received | LivelinessChange, answers: dict[int, Answer]) -> int | None:
+        if isinstance(item, LivelinessChange):
+            self._on_liveliness(k, item)
+            return None
+        if "/telemetry/" in item.key:
+            self._on_agent_telemetry(item)
+            return None
+        return self._on_command(k, item, answers)
+
+    def _drain(self, k: int, answers: dict[int, Answer]) -> None:
+        while not self.inq.empty():
+            self._dispatch(k, self.inq.get_nowait(), answers)
+
+    # -- outbound ----------------------------------------------------------------------
+
+    def _recipients(self) -> list[int]:
+        return [i for i in range(self.spec.uavs)
+                if (self.sim.alive[i] and not self.sim.failed[i]) or self.agents[i].rejoin_pending]
+
+    def _send_ticks(self, k: int, deliveries: dict[int, list[Beacon]]) -> list[int]:
+        rec = self._recipients()
+        for i in rec:
+            pose = self.sim.pose(i)
+            self.tick_pubs[i].put(encode(TickMsg(i, k, pose.x, pose.y, pose.phi, tuple(deliveries.get(i, ())))))
+        return rec
+
+    def _telemetry(self, k: int, m: TickMetrics) -> None:
+        sim = self.sim
+        status = ["failed" if sim.failed[i] else ("active" if self.agents[i].responsive else "unresponsive")
+                  for i in range(self.spec.uavs)]
+        uavs = [{"id": i, "x": round(float(sim.x[i]), 3), "y": round(float(sim.y[i]), 3),
+                 "phi": round(float(sim.phi[i]), 5), "w": round(float(sim.w[i]), 5), "status": status[i]}
+                for i in range(self.spec.uavs)]
+        r = sim.radio
+        self.swarm_pub.put(json.dumps({
+            "tick": k, "t": round(m.t, 6), "coverage": m.coverage, "instantaneous": m.instantaneous,
+            "alive": m.alive, "uavs": uavs,
+            "radio": {"sent": r.sent, "delivered": r.delivered, "dropped": r.dropped},
+        }).encode())
+        if k % self.cfg.telemetry_every == 0:
+            for i, u in enumerate(uavs):
+                tel = self.agent_telemetry.get(i, {})
+                self.uav_pubs[i].put(json.dumps(u | {"tick": k, "misses": self.agents[i].misses,
+                                                     "neighbours": tel.get("neighbours"),
+                                                     "known": tel.get("known")}).encode())
+
+    # -- phases --------------------------------------------------------------------------
+
+    async def wait_for_agents(self) -> None:
+        answers: dict[int, Answer] = {}
+        try:
+            async with asyncio.timeout(self.cfg.wait_agents_s):
+                while not all(s.token for s in self.agents.values()):
+                    self._dispatch(0, await self.inq.get(), answers)
+        except TimeoutError:
+            missing = [i for i, s in self.agents.items() if not s.token]
+            raise RuntimeError(f"agents {missing} did not appear within {self.cfg.wait_agents_s:g} s") from None
+        self.status_pub.put(encode(StatusMsg("ready", 0, "all agents present")))
+        self.sim.start = time.perf_counter()  # wall_s counts the mission, not the start-up
+        log.info("all %d agents present; starting %s run %s", self.spec.uavs, self.cfg.clock, self.cfg.run_id)
+
+    async def lockstep(self) -> str:
+        sim, spec = self.sim, self.spec
+        for k in range(spec.max_ticks + 1):
+            if self.stop.is_set():
+                return "interrupted"
+            answers: dict[int, Answer] = {}
+            self._drain(k, answers)
+            answers.clear()  # nothing can answer k before k is sent
+            rec = self._send_ticks(k, sim.deliver(k))
+            t0 = time.perf_counter()
+            deadline = t0 + spec.deadline_s
+            waiting = {i for i in rec if self.agents[i].responsive}
+            while waiting:
+                remaining = deadline - time.perf_counter()
+                if remaining <= 0:
+                    break
+                try:
+                    async with asyncio.timeout(remaining):
+                        item = await self.inq.get()
+                except TimeoutError:
+                    break
+                uav = self._dispatch(k, item, answers)
+                waiting.discard(uav)
+                waiting &= {i for i in rec if not sim.failed[i] or self.agents[i].rejoin_pending}
+            self._drain(k, answers)
+            self.wait_s += time.perf_counter() - t0
+            self._account(k, rec, answers)
+            m, end = sim.end_tick(k, answers)
+            self._telemetry(k, m)
+            if end:
+                return end
+        return "duration"
+
+    def _account(self, k: int, recipients: list[int], answers: dict[int, Answer]) -> None:
+        for i in recipients:
+            st = self.agents[i]
+            if i in answers:
+                if st.rejoin_pending:
+                    st.rejoin_pending = False
+                    self.sim.rejoin(k, i)
+                if not st.responsive:
+                    st.responsive = True
+                    self.sim.event(k, "agent_rejoined", uav=i, misses=st.misses)
+            elif not self.sim.failed[i]:
+                st.misses += 1
+                if st.responsive:
+                    st.responsive = False
+                    self.sim.event(k, "deadline_missed", uav=i)
+
+    async def realtime(self) -> str:
+        sim, spec, loop = self.sim, self.spec, asyncio.get_running_loop()
+        period = spec.params.T / self.cfg.speed
+        t_start = loop.time()
+        jitter: list[float] = []
+        latest: dict[int, Answer] = {}
+        for k in range(spec.max_ticks + 1):
+            if self.stop.is_set():
+                return "interrupted"
+            due = t_start + k * period
+            await asyncio.sleep(max(0.0, due - loop.time()))
+            jitter.append((loop.time() - due) * 1000.0)
+            for i, beacons in sim.deliver(k).items():  # latency ≤ one tick: deliver with the tick
+                for b in beacons:
+                    self.radio_pubs[i].put(encode(RadioMsg(i, b)))
+            rec = self._send_ticks(k, {})
+            fresh: dict[int, Answer] = {}
+            while loop.time() < due + period:
+                try:
+                    async with asyncio.timeout(max(0.0, due + period - loop.time())):
+                        item = await self.inq.get()
+                except TimeoutError:
+                    break
+                self._dispatch(k, item, fresh)
+            self._drain(k, fresh)
+            latest.update({i: a for i, a in fresh.items()})
+            self._account(k, rec, fresh)
+            # the last command of each agent holds; a beacon is sent once
+            answers = {i: (fresh[i] if i in fresh else Answer(a.w, a.target_x, a.target_y, None))
+                       for i, a in latest.items()}
+            m, end = sim.end_tick(k, answers)
+            self._telemetry(k, m)
+            if end:
+                sim.extra["tick_jitter_ms_p50"] = round(float(np.percentile(jitter, 50)), 3)
+                sim.extra["tick_jitter_ms_p99"] = round(float(np.percentile(jitter, 99)), 3)
+                return end
+        return "duration"
+
+    async def collect_reports(self, reason: str) -> dict[int, np.ndarray]:
+        self.status_pub.put(encode(StatusMsg("ended", max(self.sim.ticks - 1, 0), reason)))
+        maps: dict[int, np.ndarray] = {}
+        expect = {i for i, s in self.agents.items() if s.token}
+        g = self.sim.grid
+        try:
+            async with asyncio.timeout(self.cfg.report_grace_s):
+                while not expect <= maps.keys():
+                    r = await self.reports.get()
+                    uav = RunKeys.uav_of(r.key, "report")
+                    try:
+                        rep = decode_report(r.payload, uav)
+                        d = decode_delta(rep.map, g.nx, g.ny)
+                    except ProtocolError as exc:
+                        self.counters.reject(f"report: {exc}")
+                        continue
+                    full = np.zeros(g.size, dtype=np.uint32)
+                    full[d.indices] = d.stamps
+                    maps[rep.uav] = full
+        except TimeoutError:
+            log.warning("no final map from agents %s", sorted(expect - maps.keys()))
+        return maps
+
+    def extra(self) -> dict[str, Any]:
+        return {
+            "clock": self.cfg.clock,
+            "deadline_misses": {str(i): s.misses for i, s in self.agents.items()},
+            "late_commands": sum(s.late for s in self.agents.values()),
+            "messages_rejected": sum(self.counters.rejected.values()),
+            "rejected_reasons": self.counters.rejected,
+            "world_wait_s": round(self.wait_s, 3),
+            "agents": {str(i): t for i, t in sorted(self.agent_telemetry.items())},
+        }
+
+
+async def run_world(spec: MissionSpec, cfg: WorldConfig, zconf: zenoh.Config) -> dict[str, Any]:
+    loop = asyncio.get_running_loop()
+    bus = ZenohBus(zconf)
+    world: _World | None = None
+    reason = "interrupted"
+    try:
+        world = _World(spec, cfg, bus)
+        w = world
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, w.stop.set)
+        w.declare()
+        await w.wait_for_agents()
+        reason = await (w.lockstep() if cfg.clock == "lockstep" else w.realtime())
+        maps = await w.collect_reports(reason)
+        w.sim.extra.update(w.extra())
+        return w.sim.finish(reason, maps)
+    finally:
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.remove_signal_handler(sig)
+        if world is not None and not world.sim.finished:
+            world.sim.extra.update(world.extra())
+            world.sim.finish(reason)
+        bus.close()

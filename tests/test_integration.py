@@ -1,0 +1,203 @@
+"""Async integration tests: router, world and agents as real processes over Zenoh.
+
+Loopback only, ports chosen at runtime, multicast scouting off, a run id per run,
+readiness on events, every child stopped and reaped in ``finally``, a hard timeout on
+each test, and a check that no process of the test is left behind.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from antiflock_agents.beacon import Beacon
+from antiflock_agents.params import Params
+from antiflock_agents.wire import SCHEMA_VERSION, CommandMsg, encode
+from deploy.procs import ProcessGroup
+from sim_world.engine import InprocEngine
+from sim_world.mission import MissionSpec
+from sim_world.radio import RadioConfig
+
+from .zharness import Observer, Run, leftovers, start_router
+
+pytestmark = pytest.mark.integration
+
+
+@pytest.fixture
+def pg(tmp_path):
+    group = ProcessGroup(tmp_path / "logs")
+    try:
+        yield group
+    finally:
+        group.stop_all(grace=3)
+        assert leftovers(str(tmp_path)) == [], "a child process was left behind"
+
+
+def trajectory(path: Path) -> str:
+    return (path / "trajectory.csv").read_text()
+
+
+def inproc_trajectory(spec: MissionSpec, tmp: Path) -> str:
+    InprocEngine(spec, out=tmp / "inproc").run()
+    return trajectory(tmp / "inproc")
+
+
+def test_cli_default_run_completes_and_leaves_nothing(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "20",
+                           "--target", "0", "--out", str(out), "--quiet", "--no-plots"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    s = __import__("json").loads((out / "summary.json").read_text())
+    assert s["engine"] == "zenoh" and s["complete"] and s["ticks"] == 101 and s["end_reason"] == "duration"
+    assert s["agent_exit_codes"] == {f"agent-{i}": 0 for i in range(5)}
+    assert s["messages_rejected"] == 0 and s["uavs_failed"] == 0
+    for key in ("bytes_per_uav_s", "messages_sent", "messages_delivered", "messages_dropped",
+                "latency_ms_p50", "latency_ms_p99"):
+        assert key in s
+    assert leftovers(str(out)) == []
+
+
+async def test_equivalence_with_inproc_over_300_ticks(tmp_path, pg):
+    spec = MissionSpec(seed=3, duration_s=64.0, stop_coverage=None)  # 321 ticks
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        run.start_all()
+        assert await run.wait_world(120) == 0
+        assert run.summary()["ticks"] == 321
+        assert trajectory(run.out) == inproc_trajectory(spec, tmp_path)
+
+
+async def test_sigkill_marks_uav_failed_and_the_rest_go_on(tmp_path, pg):
+    spec = MissionSpec(seed=2, duration_s=60.0, stop_coverage=None)
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        async with Observer(ep, run.run_id) as obs:
+            run.start_all()
+            await obs.until_tick(40)
+            os.kill(run.child("agent-2").pid, signal.SIGKILL)
+            failed = await obs.until_event(lambda e: e["event"] == "uav_failed")
+            assert failed["uav"] == 2 and failed["reason"] == "liveliness lost"
+            # the world had not advanced beyond the tick after agent 2's last answer
+            assert failed["tick"] - failed["last_answer_tick"] <= 1
+            assert await run.wait_world(120) == 0
+    s = run.summary()
+    assert s["uavs_failed"] == 1 and s["end_reason"] == "duration" and s["ticks"] == 301
+    assert s["deadline_misses"]["2"] == 0  # seen through liveliness, not a missed deadline
+    import csv
+    rows = list(csv.DictReader(trajectory(run.out).splitlines()))
+    last = [r for r in rows if int(r["tick"]) == 300]
+    assert [r["alive"] for r in last] == ["1", "1", "0", "1", "1"]
+    # removed: it stopped where it failed
+    assert len({(r["x"], r["y"]) for r in rows if r["uav"] == "2" and int(r["tick"]) >= failed["tick"]}) == 1
+
+
+async def test_sigstop_then_sigcont_counts_misses_and_rejoins(tmp_path, pg):
+    spec = MissionSpec(seed=4, duration_s=40.0, stop_coverage=None, deadline_s=0.5)
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        async with Observer(ep, run.run_id) as obs:
+            run.start_all()
+            await obs.until_tick(30)
+            agent = run.child("agent-1")
+            os.kill(agent.pid, signal.SIGSTOP)
+            try:
+                missed = await obs.until_event(lambda e: e["event"] == "deadline_missed")
+                assert missed["uav"] == 1
+                await obs.until_tick(missed["tick"] + 20)  # the others fly on without it
+            finally:
+                os.kill(agent.pid, signal.SIGCONT)
+            back = await obs.until_event(lambda e: e["event"] == "agent_rejoined")
+            assert back["uav"] == 1 and back["misses"] >= 20
+            assert await run.wait_world(120) == 0
+    s = run.summary()
+    assert s["uavs_failed"] == 0 and s["deadline_misses"]["1"] >= 20
+    assert all(v == 0 for k, v in s["deadline_misses"].items() if k != "1")
+
+
+async def test_malformed_payloads_are_counted_and_ignored(tmp_path, pg):
+    spec = MissionSpec(seed=5, duration_s=40.0, stop_coverage=None)
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        keys = __import__("antiflock_agents.keys", fromlist=["RunKeys"]).RunKeys(run.run_id)
+        b = Beacon(1, 0, 1.0, 2.0, 0.0, 1, True, (), b"\x01\x90")
+        good = encode(CommandMsg(0, 10**6, 0.0, 0.0, 0.0, Beacon(0, 0, 1.0, 2.0, 0.0, 1, True, (), b"\x01\x90")))
+        bad_commands = [
+            b"\xc1garbage",  # not msgpack
+            good[: len(good) // 2],  # truncated
+            msgpack.packb([SCHEMA_VERSION + 1, *msgpack.unpackb(good)[1:]]),  # wrong version
+            encode(CommandMsg(1, 5, 0.0, 0.0, 0.0, b)),  # spoofed: uav 1's command on uav 0's key
+            msgpack.packb([SCHEMA_VERSION, "cmd", 0, 5, float("nan"), 0.0, 0.0, []]),  # NaN, bad beacon
+        ]
+        async with Observer(ep, run.run_id) as obs:
+            run.start_all()
+            await obs.until_tick(20)
+            for p in bad_commands:
+                obs.publish(keys.command(0), p)
+            for p in (b"", b"\x93\x01\x02", msgpack.packb([SCHEMA_VERSION, "tick", 2, 25, 0.0, 0.0, 0.0, []])):
+                obs.publish(keys.tick(1), p)  # garbage, wrong arity, and uav 2's tick on uav 1's key
+            await obs.until_tick(60)
+            assert await run.wait_world(120) == 0
+    s = run.summary()
+    assert s["messages_rejected"] == len(bad_commands), s["rejected_reasons"]
+    reasons = " ".join(s["rejected_reasons"])
+    assert "not msgpack" in reasons and "schema version" in reasons and "spoofed" in reasons
+    assert s["agents"]["1"]["messages_rejected"] == 3
+    # the run itself was not disturbed: same trajectories as the single-process engine
+    assert trajectory(run.out) == inproc_trajectory(spec, tmp_path)
+
+
+async def test_maps_converge_after_loss_stops(tmp_path, pg):
+    """30% loss for 30 s, then none: within the documented bound (D + 3 ticks, D = 1 hop
+    here, everyone in range) every agent's map equals the group's element-wise max."""
+    params = Params(area_w=800, area_h=800, layer=100, Rc=3000)
+    spec = MissionSpec(params=params, uavs=5, seed=6, duration_s=40.0, stop_coverage=None,
+                       radio=RadioConfig(loss=0.3), radio_changes=((30.0, {"loss": 0.0}),))
+    bound = 1 + 3
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        run.start_all()
+        assert await run.wait_world(120) == 0
+    s = run.summary()
+    assert s["messages_dropped"] > 0
+    with np.load(run.out / "maps.npz") as z:
+        maps = [z[f"uav{i}"] for i in range(5)]
+    last = s["ticks"] - 1
+    # every stamp that some agent holds and that was made at least ``bound`` ticks before
+    # the end must have reached everybody: each map dominates the group's older knowledge
+    clip = last + 1 - bound
+    older = np.maximum.reduce([np.where(m > clip, 0, m) for m in maps])
+    assert older.max() > 0
+    for m in maps:
+        assert (m >= older).all()
+    assert sum(a["resync_requests"] for a in s["agents"].values()) > 0  # the resync path was exercised
+
+
+async def test_two_runs_on_one_router_do_not_hear_each_other(tmp_path, pg):
+    a_spec = MissionSpec(uavs=3, seed=7, duration_s=30.0, stop_coverage=None)
+    b_spec = MissionSpec(uavs=3, seed=8, duration_s=30.0, stop_coverage=None)
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        a = Run(tmp_path, a_spec, pg, ep, name="a")
+        b = Run(tmp_path, b_spec, pg, ep, name="b")
+        a.start_all()
+        b.start_all()
+        assert await a.wait_world(120) == 0
+        assert await b.wait_world(120) == 0
+    for run, spec in ((a, a_spec), (b, b_spec)):
+        s = run.summary()
+        assert s["messages_rejected"] == 0 and s["late_commands"] == 0
+        assert trajectory(run.out) == inproc_trajectory(spec, tmp_path / run.name)

@@ -1,0 +1,133 @@
+"""Integration-test harness: real processes over Zenoh on loopback.
+
+Free ports picked at runtime, multicast scouting off (``zenoh_config``), a unique run
+id per run, readiness awaited on events (a READY line, liveliness, telemetry), every
+child stopped and reaped in ``finally``, and a check that none is left behind.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import secrets
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from antiflock_agents.bus import BoundedQueue, Received, ZenohBus, zenoh_config
+from antiflock_agents.keys import RunKeys
+from deploy.procs import ProcessGroup, free_port, python_cmd
+from sim_world.mission import MissionSpec
+from sim_world.recording import write_json_atomic
+
+
+def leftovers(marker: str) -> list[str]:
+    """Command lines of live processes that mention ``marker``."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+            stat = Path(f"/proc/{pid}/stat").read_text()
+        except OSError:
+            continue
+        if marker.encode() in raw and stat.split()[2] != "Z":
+            found.append(raw.replace(b"\0", b" ").decode(errors="replace"))
+    return found
+
+
+class Observer:
+    """A Zenoh client in the test process, watching a run's telemetry."""
+
+    def __init__(self, endpoint: str, run_id: str) -> None:
+        self.endpoint = endpoint
+        self.keys = RunKeys(run_id)
+        self.swarm: BoundedQueue[Received] = BoundedQueue(100_000, "drop_oldest")
+        self.events: BoundedQueue[Received] = BoundedQueue(10_000)
+        self.tick = -1
+        self.seen_events: list[dict[str, Any]] = []
+
+    async def __aenter__(self) -> Observer:
+        self.bus = ZenohBus(zenoh_config(connect=[self.endpoint]))
+        self.bus.subscribe(self.keys.telemetry_swarm, self.swarm)
+        self.bus.subscribe(self.keys.telemetry_events, self.events)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        self.bus.close()
+
+    async def until_tick(self, k: int) -> None:
+        while self.tick < k:
+            self.tick = json.loads((await self.swarm.get()).payload)["tick"]
+
+    async def until_event(self, pred: Callable[[dict[str, Any]], bool]) -> dict[str, Any]:
+        for e in self.seen_events:
+            if pred(e):
+                return e
+        while True:
+            e = json.loads((await self.events.get()).payload)
+            self.seen_events.append(e)
+            if pred(e):
+                return e
+
+    def publish(self, key: str, payload: bytes) -> None:
+        self.bus.put(key, payload, "application/octet-stream")
+
+
+class Run:
+    """One router (or a shared one), a world and N agents, all owned by ``pg``."""
+
+    def __init__(self, tmp: Path, spec: MissionSpec, pg: ProcessGroup, endpoint: str, name: str = "run") -> None:
+        self.spec = spec
+        self.pg = pg
+        self.endpoint = endpoint
+        self.run_id = f"t-{secrets.token_hex(4)}"
+        self.out = tmp / name
+        self.out.mkdir(parents=True)
+        self.scenario = self.out / "scenario.json"
+        write_json_atomic(self.scenario, spec.to_dict())
+        self.name = name
+
+    def start_world(self, clock: str = "lockstep") -> None:
+        self.pg.start(f"{self.name}-world", python_cmd(
+            "world", "--scenario", str(self.scenario), "--run-id", self.run_id, "--out", str(self.out),
+            "--clock", clock, "--connect", self.endpoint, "--wait-agents", "60"))
+
+    def start_agent(self, i: int, lease_ms: int = 3000) -> None:
+        self.pg.start(f"{self.name}-agent-{i}", python_cmd(
+            "agent", "--id", str(i), "--scenario", str(self.scenario), "--run-id", self.run_id,
+            "--connect", self.endpoint, "--lease-ms", str(lease_ms)))
+
+    def start_all(self, clock: str = "lockstep") -> None:
+        self.start_world(clock)
+        for i in range(self.spec.uavs):
+            self.start_agent(i)
+
+    def child(self, name: str) -> Any:
+        c = self.pg.get(f"{self.name}-{name}")
+        assert c is not None
+        return c
+
+    async def wait_world(self, timeout: float) -> int:
+        world = self.child("world")
+        return int(await asyncio.wait_for(asyncio.to_thread(world.popen.wait), timeout))
+
+    def summary(self) -> dict[str, Any]:
+        return json.loads((self.out / "summary.json").read_text())
+
+    def events(self) -> list[dict[str, Any]]:
+        return [json.loads(line) for line in (self.out / "events.jsonl").read_text().splitlines()]
+
+
+def start_router(pg: ProcessGroup) -> str:
+    for _ in range(5):
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        r = pg.start(f"router-{ep.rsplit(':', 1)[1]}", python_cmd("router", "--listen", ep), pipe_stdout=True)
+        try:
+            r.wait_line(lambda s: s.startswith("READY"), timeout=20)
+            return ep
+        except (TimeoutError, RuntimeError):
+            pg.stop([r], grace=1)
+    raise RuntimeError("no router")
