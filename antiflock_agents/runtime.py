@@ -21,6 +21,7 @@ import json
 import logging
 import signal
 import sys
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -89,6 +90,8 @@ class _Agent:
         self.control: BoundedQueue[Received | LivelinessChange] = BoundedQueue(64)
         self.pending_radio: list[Beacon] = []
         self.last_tick = -1
+        self.steps = 0
+        self.step_s = 0.0  # time inside AgentCore.step, for "where does a tick go"
         self.rejected: dict[str, int] = {}
         self.stop = asyncio.Event()
         self.exit: _Stop | None = None
@@ -126,7 +129,10 @@ class _Agent:
             newest = max(msgs, key=lambda m: m.tick)
             inbox = [b for m in msgs for b in m.beacons] + self.pending_radio
             self.pending_radio = []
+            t0 = time.perf_counter()
             cmd, beacon = self.core.step(newest.tick, Pose(newest.x, newest.y, newest.phi), inbox)
+            self.step_s += time.perf_counter() - t0
+            self.steps += 1
             self.last_tick = newest.tick
             self.cmd_pub.put(encode(CommandMsg(self.cfg.uav, newest.tick, cmd.w, cmd.target_x, cmd.target_y, beacon)))
             if newest.tick % self.cfg.telemetry_every == 0:
@@ -180,6 +186,7 @@ class _Agent:
             "keyframes_sent": s.keyframes_sent, "keyframes_heard": s.keyframes_heard,
             "resync_requests": s.resync_requests, "bytes_sent": s.bytes_sent,
             "queue_dropped": self.ticks.dropped + self.radio.dropped,
+            "steps": self.steps, "step_ms_mean": round(1000 * self.step_s / max(self.steps, 1), 4),
         }
 
     def publish_telemetry(self) -> None:

@@ -108,6 +108,7 @@ class RadioMedium(Generic[M]):
     delivered: int = 0
     dropped: int = 0
     bytes_sent: int = 0
+    realtime: bool = False  # True: nothing is queued; the caller delivers by timers
     _queue: dict[int, list[tuple[int, int, M]]] = field(default_factory=lambda: defaultdict(list))
     _busy_until: dict[int, float] = field(default_factory=dict)
 
@@ -124,8 +125,12 @@ class RadioMedium(Generic[M]):
         return ms / 1000.0
 
     def send(self, tick: int, sender: int, message: M, size: int, x: np.ndarray, y: np.ndarray,
-             alive: np.ndarray) -> None:
-        """Schedule one broadcast sent at ``tick`` (positions are those at send time)."""
+             alive: np.ndarray) -> list[tuple[int, float]]:
+        """Route one broadcast sent at ``tick`` (positions are those at send time).
+
+        Each surviving reception is queued for ``deliver`` at its arrival tick (at least
+        k + 1); the list of ``(receiver, delay in seconds)`` is also returned, for a
+        realtime world that delivers by timers instead."""
         c = self.config
         rc = c.range_m if c.range_m is not None else self.Rc
         self.sent += 1
@@ -137,13 +142,14 @@ class RadioMedium(Generic[M]):
             if start - now > c.queue_s:
                 # queue overflow: the broadcast never leaves; count it on every would-be link
                 self._count_drops(sender, x, y, alive, rc)
-                return
+                return []
             depart = start + size * 8.0 / c.bandwidth_bps
             self._busy_until[sender] = depart
         dx = x - x[sender]
         dy = y - y[sender]
         d = np.hypot(dx, dy)
         group = self.partition.get(sender, 0)
+        routed: list[tuple[int, float]] = []
         for j in np.flatnonzero(alive & (d < rc)).tolist():
             if j == sender or self.partition.get(j, 0) != group:
                 continue
@@ -161,7 +167,12 @@ class RadioMedium(Generic[M]):
             link.latency_ms_sum += lat_ms
             self.latencies_ms.append(lat_ms)
             self.delivered += 1
-            self._queue[at].append((j, sender, message))
+            if self.realtime:
+                self.latencies_ms[-1] = max(arrive - now, 0.0) * 1000.0
+                routed.append((j, max(arrive - now, 0.0)))
+            else:
+                self._queue[at].append((j, sender, message))
+        return routed
 
     def _count_drops(self, sender: int, x: np.ndarray, y: np.ndarray, alive: np.ndarray, rc: float) -> None:
         d = np.hypot(x - x[sender], y - y[sender])

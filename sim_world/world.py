@@ -71,6 +71,8 @@ class WorldSim:
         self.commands: list[np.ndarray] = []
         self.finished = False
         self.on_event: Callable[[dict[str, Any]], None] | None = None
+        # realtime worlds deliver radio by timers: (receiver, beacon, delay s) per reception
+        self.on_route: Callable[[int, Beacon, float], None] | None = None
         if self.rec:
             self.rec.event(0, 0.0, "run_started", uavs=spec.uavs, seed=spec.seed, engine=engine)
 
@@ -128,7 +130,10 @@ class WorldSim:
         for i in sorted(answers):
             b = answers[i].beacon
             if b is not None and self.alive[i] and not self.failed[i]:
-                self.radio.send(k, i, b, beacon_size(b), self.x, self.y, self.alive & ~self.failed)
+                routed = self.radio.send(k, i, b, beacon_size(b), self.x, self.y, self.alive & ~self.failed)
+                if self.on_route is not None:
+                    for j, delay in routed:
+                        self.on_route(j, b, delay)
         reason = None
         if spec.stop_coverage is not None and m.coverage >= spec.stop_coverage:
             reason = "coverage_target"

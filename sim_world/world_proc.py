@@ -18,6 +18,7 @@ agents' radio keys by real timers (``loop.call_later``) after their sampled late
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import logging
 import signal
@@ -234,20 +235,15 @@ class _World:
             answers.clear()  # nothing can answer k before k is sent
             rec = self._send_ticks(k, sim.deliver(k))
             t0 = time.perf_counter()
-            deadline = t0 + spec.deadline_s
             waiting = {i for i in rec if self.agents[i].responsive}
-            while waiting:
-                remaining = deadline - time.perf_counter()
-                if remaining <= 0:
-                    break
-                try:
-                    async with asyncio.timeout(remaining):
-                        item = await self.inq.get()
-                except TimeoutError:
-                    break
-                uav = self._dispatch(k, item, answers)
-                waiting.discard(uav)
-                waiting &= {i for i in rec if not sim.failed[i] or self.agents[i].rejoin_pending}
+            # one timer per tick, not per message: the wait is the hot path of lockstep
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(spec.deadline_s):
+                    while waiting:
+                        uav = self._dispatch(k, await self.inq.get(), answers)
+                        waiting.discard(uav)
+                        if sim.failed.any():
+                            waiting = {i for i in waiting if not sim.failed[i] or self.agents[i].rejoin_pending}
             self._drain(k, answers)
             self.wait_s += time.perf_counter() - t0
             self._account(k, rec, answers)
@@ -276,6 +272,13 @@ class _World:
     async def realtime(self) -> str:
         sim, spec, loop = self.sim, self.spec, asyncio.get_running_loop()
         period = spec.params.T / self.cfg.speed
+        sim.radio.realtime = True
+
+        def route(j: int, b: Beacon, delay_s: float) -> None:
+            payload = encode(RadioMsg(j, b))
+            loop.call_later(delay_s / self.cfg.speed, self.radio_pubs[j].put, payload)
+
+        sim.on_route = route
         t_start = loop.time()
         jitter: list[float] = []
         latest: dict[int, Answer] = {}
@@ -285,9 +288,7 @@ class _World:
             due = t_start + k * period
             await asyncio.sleep(max(0.0, due - loop.time()))
             jitter.append((loop.time() - due) * 1000.0)
-            for i, beacons in sim.deliver(k).items():  # latency ≤ one tick: deliver with the tick
-                for b in beacons:
-                    self.radio_pubs[i].put(encode(RadioMsg(i, b)))
+            sim.deliver(k)  # applies scheduled radio changes; nothing is queued in realtime
             rec = self._send_ticks(k, {})
             fresh: dict[int, Answer] = {}
             while loop.time() < due + period:

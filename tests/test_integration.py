@@ -201,3 +201,26 @@ async def test_two_runs_on_one_router_do_not_hear_each_other(tmp_path, pg):
         s = run.summary()
         assert s["messages_rejected"] == 0 and s["late_commands"] == 0
         assert trajectory(run.out) == inproc_trajectory(spec, tmp_path / run.name)
+
+
+async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
+    spec = MissionSpec(seed=9, duration_s=20.0, stop_coverage=None,
+                       radio=RadioConfig(latency="constant", latency_ms=300.0))
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        async with Observer(ep, run.run_id) as obs:
+            # realtime at 4x: 20 s simulated in about 5 s of wall time
+            run.pg.start(f"{run.name}-world", [sys.executable, "-m", "deploy.cli", "world", "--scenario",
+                                               str(run.scenario), "--run-id", run.run_id, "--out", str(run.out),
+                                               "--clock", "realtime", "--speed", "4", "--connect", ep])
+            for i in range(spec.uavs):
+                run.start_agent(i)
+            await obs.until_tick(50)
+            assert await run.wait_world(120) == 0
+    s = run.summary()
+    assert s["clock"] == "realtime" and s["ticks"] == 101 and s["uavs_failed"] == 0
+    assert s["latency_ms_p50"] == pytest.approx(300.0) and s["latency_ms_p99"] == pytest.approx(300.0)
+    assert s["messages_delivered"] > 0 and "tick_jitter_ms_p99" in s
+    # agents heard one another although no tick message carried a beacon
+    assert sum(a["beacons_heard"] for a in s["agents"].values()) > 0

@@ -1,0 +1,58 @@
+"""Distributed lockstep against the single-process engine, on the same scenario.
+
+For N = 5, 10, 20, 50 agent processes (plus world and router) on this machine: ticks
+per second of the distributed lockstep run and of the in-process engine, their ratio,
+and where a tick's wall time goes: the world's own work, the agents' decision step
+(mean per agent), and the rest of the world's wait (transport, scheduling, wake-ups).
+Also: radio bytes per UAV per second with deltas against sending full maps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from bench._common import machine, table
+from deploy.launcher import run_distributed
+from sim_world.engine import InprocEngine
+from sim_world.mission import MissionSpec
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--sizes", default="5,10,20,50")
+    ap.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per run")
+    args = ap.parse_args()
+    rows, brk = [], []
+    for n in [int(v) for v in args.sizes.split(",")]:
+        spec = MissionSpec(uavs=n, seed=1, duration_s=args.seconds, stop_coverage=None)
+        with tempfile.TemporaryDirectory() as tmp:
+            t0 = time.perf_counter()
+            inproc = InprocEngine(spec, out=Path(tmp) / "inproc").run().summary
+            inproc_tps = inproc["ticks"] / (time.perf_counter() - t0)
+            s = run_distributed(spec, Path(tmp) / "zenoh")
+        ticks, wall = s["ticks"], s["wall_s"]
+        tps = ticks / wall
+        rows.append([n, ticks, f"{inproc_tps:.0f}", f"{tps:.0f}", f"{tps / inproc_tps:.2f}"])
+        step = sum(a["step_ms_mean"] for a in s["agents"].values()) / max(len(s["agents"]), 1)
+        world_ms = 1000 * (wall - s["world_wait_s"]) / ticks
+        wait_ms = 1000 * s["world_wait_s"] / ticks
+        full_map_bps = 4 * spec.params.nx * spec.params.ny / spec.params.T
+        brk.append([n, f"{1000 * wall / ticks:.2f}", f"{world_ms:.2f}", f"{wait_ms:.2f}", f"{step:.3f}",
+                    f"{s['bytes_per_uav_s']:.0f}", f"{full_map_bps:.0f}",
+                    f"{100 * s['bytes_per_uav_s'] / full_map_bps:.2f}%"])
+    print(f"# distributed lockstep vs in-process (both recording), {args.seconds:g} s simulated — {machine()}")
+    print(table(["N", "ticks", "inproc ticks/s", "zenoh ticks/s", "ratio"], rows))
+    print()
+    print("# where a distributed tick goes (ms per tick) and radio bytes")
+    print(table(["N", "tick", "world work", "world waits", "agent step (mean)", "radio B/UAV/s",
+                 "full maps B/UAV/s", "delta/full"], brk))
+
+
+if __name__ == "__main__":
+    main()
