@@ -26,6 +26,9 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_engine.py
 	$(BIN)/python bench/bench_decision.py
 	$(BIN)/python bench/bench_delta.py
+	$(BIN)/python bench/bench_convergence.py
+	$(BIN)/python bench/bench_distributed.py
+	$(BIN)/python bench/bench_realtime.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

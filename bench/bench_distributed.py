@@ -28,7 +28,9 @@ def main() -> None:
     ap.add_argument("--sizes", default="5,10,20,50")
     ap.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per run")
     args = ap.parse_args()
-    rows, brk = [], []
+    rows: list[list[object]] = []
+    brk: list[list[object]] = []
+    cpus: list[list[object]] = []
     for n in [int(v) for v in args.sizes.split(",")]:
         spec = MissionSpec(uavs=n, seed=1, duration_s=args.seconds, stop_coverage=None)
         with tempfile.TemporaryDirectory() as tmp:
@@ -43,6 +45,9 @@ def main() -> None:
         world_ms = 1000 * (wall - s["world_wait_s"]) / ticks
         wait_ms = 1000 * s["world_wait_s"] / ticks
         full_map_bps = 4 * spec.params.nx * spec.params.ny / spec.params.T
+        cpu = s["cpu_s"]
+        cpus.append([n, f"{inproc['wall_s']:.2f}", cpu["world"], cpu["router"], cpu["agents_total"],
+                     f"{cpu['world'] + cpu['router'] + cpu['agents_total']:.2f}", f"{wall:.2f}"])
         brk.append([n, f"{1000 * wall / ticks:.2f}", f"{world_ms:.2f}", f"{wait_ms:.2f}", f"{step:.3f}",
                     f"{s['bytes_per_uav_s']:.0f}", f"{full_map_bps:.0f}",
                     f"{100 * s['bytes_per_uav_s'] / full_map_bps:.2f}%"])
@@ -52,7 +57,12 @@ def main() -> None:
     print("# where a distributed tick goes (ms per tick) and radio bytes")
     print(table(["N", "tick", "world work", "world waits", "agent step (mean)", "radio B/UAV/s",
                  "full maps B/UAV/s", "delta/full"], brk))
+    print()
+    print("# CPU seconds per process role (start-up included) against the in-process run's wall time")
+    print(table(["N", "inproc wall s", "world cpu s", "router cpu s", "agents cpu s", "total cpu s",
+                 "zenoh wall s"], cpus))
 
 
 if __name__ == "__main__":
     main()
+

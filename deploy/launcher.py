@@ -90,6 +90,8 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
         while world.alive():
             with contextlib.suppress(subprocess.TimeoutExpired):  # still flying the mission
                 world.popen.wait(timeout=0.25)
+            for c in pg.children:
+                c.sample_cpu()
             if progress and time.monotonic() - last_shown > 0.25:
                 last_shown = time.monotonic()
                 lm = _last_metrics(out)
@@ -110,6 +112,11 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
         raise DistributedRunError(f"the world wrote no summary (see {out / 'logs'})")
     summary: dict[str, Any] = json.loads(summary_path.read_text())
     summary["agent_exit_codes"] = {a.name: a.popen.returncode for a in agents}
+    routers = [c for c in pg.children if c.name.startswith("router")]
+    summary["cpu_s"] = {  # sampled every 0.25 s while the world ran (start-up included)
+        "world": round(world.cpu_s, 3), "router": round(sum(c.cpu_s for c in routers), 3),
+        "agents_total": round(sum(a.cpu_s for a in agents), 3),
+    }
     write_json_atomic(summary_path, summary)
     print(f"antiflock: run {run_id}: world and {len(agents)} agents stopped", file=sys.stderr)
     return summary

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-__all__ = ["Child", "ProcessGroup", "free_port", "python_cmd"]
+__all__ = ["Child", "ProcessGroup", "cpu_seconds", "free_port", "python_cmd"]
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -29,6 +29,15 @@ def free_port(host: str = "127.0.0.1") -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind((host, 0))
         return int(s.getsockname()[1])
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a live process, from /proc (None once it is gone)."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except (OSError, IndexError):
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def python_cmd(*args: str) -> list[str]:
@@ -47,8 +56,15 @@ class Child:
     def pid(self) -> int:
         return self.popen.pid
 
+    cpu_s: float = 0.0  # last sampled CPU time (see sample_cpu)
+
     def alive(self) -> bool:
         return self.popen.poll() is None
+
+    def sample_cpu(self) -> None:
+        v = cpu_seconds(self.pid) if self.alive() else None
+        if v is not None:
+            self.cpu_s = v
 
     def wait_line(self, predicate: Callable[[str], bool], timeout: float) -> str:
         """Read stdout lines (piped) until one satisfies ``predicate``; event-driven via select."""
