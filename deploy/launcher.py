@@ -77,6 +77,7 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
                     pg.stop([router], grace=1)
             else:
                 raise DistributedRunError(f"could not start a router (see {out / 'logs'})")
+        print(f"antiflock: run id {run_id}, router {' '.join(endpoints)}", file=sys.stderr)
         conn: list[str] = []
         for ep in endpoints:
             conn += ["--connect", ep]
