@@ -60,7 +60,8 @@ def main() -> None:
         rows.append([f"{loss:.0%}", f"{np.mean([r[0] for r in res]):.1f}", max(r[1] for r in res),
                      ", ".join("never" if s is None else str(s) for s in settle)])
     print(f"# map convergence, 5 UAVs one hop apart, bound D + 3 = {BOUND} ticks — {machine()}")
-    print(table(["loss", "lag while lossy, mean (ticks)", "lag while lossy, max", "ticks to settle after loss stops (3 seeds)"], rows))
+    print(table(["loss", "lag while lossy, mean (ticks)", "lag while lossy, max",
+                 "ticks to settle after loss stops (3 seeds)"], rows))
 
 
 if __name__ == "__main__":

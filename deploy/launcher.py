@@ -88,16 +88,22 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
                            env=agent_env)
                   for i in range(spec.uavs)]
         last_shown = 0.0
-        while world.alive():
-            with contextlib.suppress(subprocess.TimeoutExpired):  # still flying the mission
-                world.popen.wait(timeout=0.25)
-            for c in pg.children:
-                c.sample_cpu()
-            if progress and time.monotonic() - last_shown > 0.25:
-                last_shown = time.monotonic()
-                lm = _last_metrics(out)
-                if lm:
-                    progress(*lm)
+        try:
+            while world.alive():
+                with contextlib.suppress(subprocess.TimeoutExpired):  # still flying the mission
+                    world.popen.wait(timeout=0.25)
+                for c in pg.children:
+                    c.sample_cpu()
+                if progress and time.monotonic() - last_shown > 0.25:
+                    last_shown = time.monotonic()
+                    lm = _last_metrics(out)
+                    if lm:
+                        progress(*lm)
+        except BaseException:
+            # Ctrl-C or an error here: stop the world first so that it closes its recording
+            # (it ends the run as "interrupted"), then everybody else (the with-block)
+            pg.stop([world], grace=10)
+            raise
         rc = world.popen.returncode
         # agents leave on the world's "ended"; give them a moment, then stop the rest
         deadline = time.monotonic() + 10

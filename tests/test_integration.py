@@ -224,3 +224,70 @@ async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
     assert s["messages_delivered"] > 0 and "tick_jitter_ms_p99" in s
     # agents heard one another although no tick message carried a beacon
     assert sum(a["beacons_heard"] for a in s["agents"].values()) > 0
+
+
+def _launcher_ready(proc: subprocess.Popen[str], timeout: float) -> tuple[str, str]:
+    """Read the launcher's stderr until it names the run id and router (event, not sleep)."""
+    import select
+    import time
+
+    deadline = time.monotonic() + timeout
+    assert proc.stderr is not None
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stderr], [], [], deadline - time.monotonic())
+        if ready:
+            line = proc.stderr.readline()
+            if not line:
+                break
+            if line.startswith("antiflock: run id "):
+                parts = line.split()
+                return parts[3].rstrip(","), parts[5]
+    raise TimeoutError("the launcher did not announce its run")
+
+
+async def test_ctrl_c_stops_every_child_and_keeps_the_recording(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
+                             "--target", "0", "--out", str(out), "--quiet", "--no-plots"],
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    try:
+        async with asyncio.timeout(120):
+            run_id, ep = _launcher_ready(proc, 60)
+            async with Observer(ep, run_id) as obs:
+                await obs.until_tick(50)
+            proc.send_signal(signal.SIGINT)
+            rc = await asyncio.to_thread(proc.wait)
+        assert rc == 130
+        s = __import__("json").loads((out / "summary.json").read_text())
+        assert s["complete"] and s["end_reason"] == "interrupted" and s["ticks"] >= 51
+        rows = (out / "metrics.csv").read_text().splitlines()
+        assert len(rows) - 1 == s["ticks"]
+        assert leftovers(str(out)) == []
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        if proc.stderr:
+            proc.stderr.close()
+
+
+async def test_world_killed_agents_exit_and_recording_is_complete_to_last_tick(tmp_path, pg):
+    spec = MissionSpec(seed=2, duration_s=600.0, stop_coverage=None)
+    async with asyncio.timeout(120):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        async with Observer(ep, run.run_id) as obs:
+            run.start_all()
+            await obs.until_tick(60)
+            os.kill(run.child("world").pid, signal.SIGKILL)
+        codes = [await asyncio.to_thread(run.child(f"agent-{i}").popen.wait) for i in range(5)]
+    assert codes == [3] * 5  # "the world is gone": clean exit with a clear status
+    assert "the world is gone" in run.child("agent-0").log_path.read_text()
+    rows = (run.out / "metrics.csv").read_text().split("\n")
+    assert rows[-1] == ""  # the file ends with a complete line
+    ticks = [int(r.split(",")[0]) for r in rows[1:-1]]
+    assert ticks == list(range(len(ticks))) and len(ticks) >= 61
+    traj = (run.out / "trajectory.csv").read_text().split("\n")
+    assert traj[-1] == "" and len(traj) - 2 == 5 * len(ticks)
+    s = run.summary()
+    assert s["complete"] is False and s["ticks"] <= len(ticks)
