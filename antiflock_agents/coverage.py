@@ -141,6 +141,9 @@ class CoverageMap:
         """A short content hash; equal maps have equal digests."""
         return hashlib.blake2b(self.stamps.tobytes(), digest_size=8).hexdigest()
 
+    def known_cells(self) -> int:
+        return int(np.count_nonzero(self.stamps))
+
     def known_fraction(self) -> float:
         return float(np.count_nonzero(self.stamps)) / self.stamps.size
 

@@ -55,6 +55,19 @@ class RunKeys:
     def radio(self, uav: int) -> str:
         return f"{self.base}/world/radio/{uav}"
 
+    # world → supervisor: act on an agent process (msgpack); supervisor → world: the outcome
+    @property
+    def supervisor_request(self) -> str:
+        return f"{self.base}/supervisor/request"
+
+    @property
+    def supervisor_reply(self) -> str:
+        return f"{self.base}/supervisor/reply"
+
+    @property
+    def supervisor_alive(self) -> str:
+        return f"{self.base}/alive/supervisor"
+
     # liveliness tokens
     def agent_alive(self, uav: int) -> str:
         return f"{self.base}/alive/agent/{uav}"

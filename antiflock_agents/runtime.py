@@ -75,7 +75,10 @@ def core_from_scenario(scenario: dict[str, Any], uav: int) -> AgentCore:
     grid = Grid.from_params(params)
     obstacles = [obstacle_from_dict(o) for o in scenario.get("obstacles", [])]
     policies = scenario.get("policies", ["antiflock"])
-    policy = policies[0] if len(policies) == 1 else policies[uav]
+    policy = policies[0] if len(policies) == 1 or uav >= len(policies) else policies[uav]
+    for ev in scenario.get("events", []):  # a spawned UAV may bring its own policy
+        if ev.get("kind") == "spawn" and ev.get("uav") == uav and ev.get("policy"):
+            policy = ev["policy"]
     return AgentCore(uav, params, grid, obstacles, policy, int(scenario["seed"]))
 
 
@@ -134,7 +137,8 @@ class _Agent:
             self.step_s += time.perf_counter() - t0
             self.steps += 1
             self.last_tick = newest.tick
-            self.cmd_pub.put(encode(CommandMsg(self.cfg.uav, newest.tick, cmd.w, cmd.target_x, cmd.target_y, beacon)))
+            self.cmd_pub.put(encode(CommandMsg(self.cfg.uav, newest.tick, cmd.w, cmd.target_x, cmd.target_y,
+                                                self.core.map.known_cells(), beacon)))
             if newest.tick % self.cfg.telemetry_every == 0:
                 self.publish_telemetry()
 

@@ -20,6 +20,10 @@ from .beacon import Beacon
 from .errors import ProtocolError
 
 __all__ = [
+    "SupervisorReply",
+    "SupervisorRequest",
+    "decode_supervisor_reply",
+    "decode_supervisor_request",
     "JSON",
     "MAX_PAYLOAD",
     "MSGPACK",
@@ -69,6 +73,7 @@ class CommandMsg:
     w: float
     target_x: float
     target_y: float
+    known: int  # cells the agent's map knows (for map-recovery measurement)
     beacon: Beacon
 
 
@@ -99,19 +104,43 @@ class RadioMsg:
     beacon: Beacon
 
 
+SUPERVISOR_ACTIONS = ("kill", "freeze", "thaw", "restart", "spawn")
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorRequest:
+    """World → supervisor: carry out ``action`` on agent ``uav``'s process."""
+
+    req: int
+    action: str
+    uav: int
+
+
+@dataclass(frozen=True, slots=True)
+class SupervisorReply:
+    req: int
+    ok: bool
+    detail: str
+
+
 def _beacon_list(b: Beacon) -> list[Any]:
     return [b.sender, b.tick, b.x, b.y, b.phi, b.seq, b.keyframe, list(b.resync), b.delta]
 
 
-def encode(msg: TickMsg | CommandMsg | StatusMsg | ReportMsg | RadioMsg) -> bytes:
+def encode(msg: TickMsg | CommandMsg | StatusMsg | ReportMsg | RadioMsg | SupervisorRequest
+           | SupervisorReply) -> bytes:
     if isinstance(msg, TickMsg):
         body: list[Any] = [SCHEMA_VERSION, T_TICK, msg.uav, msg.tick, msg.x, msg.y, msg.phi,
                            [_beacon_list(b) for b in msg.beacons]]
     elif isinstance(msg, CommandMsg):
-        body = [SCHEMA_VERSION, T_COMMAND, msg.uav, msg.tick, msg.w, msg.target_x, msg.target_y,
+        body = [SCHEMA_VERSION, T_COMMAND, msg.uav, msg.tick, msg.w, msg.target_x, msg.target_y, msg.known,
                 _beacon_list(msg.beacon)]
     elif isinstance(msg, StatusMsg):
         body = [SCHEMA_VERSION, T_STATUS, msg.state, msg.tick, msg.reason]
+    elif isinstance(msg, SupervisorRequest):
+        body = [SCHEMA_VERSION, "sup", msg.req, msg.action, msg.uav]
+    elif isinstance(msg, SupervisorReply):
+        body = [SCHEMA_VERSION, "supr", msg.req, msg.ok, msg.detail]
     elif isinstance(msg, ReportMsg):
         body = [SCHEMA_VERSION, T_REPORT, msg.uav, msg.tick, msg.digest, msg.map]
     elif isinstance(msg, RadioMsg):
@@ -184,15 +213,15 @@ def decode_tick(data: bytes, key_uav: int | None = None) -> TickMsg:
 
 
 def decode_command(data: bytes, key_uav: int | None = None) -> CommandMsg:
-    b = _unpack(data, T_COMMAND, 8)
+    b = _unpack(data, T_COMMAND, 9)
     uav = _int(b[2], "uav", 0, MAX_UAV)
     if key_uav is not None and uav != key_uav:
         raise ProtocolError(f"uav {uav} in a payload on the key of uav {key_uav} (spoofed sender)")
-    beacon = _beacon(b[7], "beacon")
+    beacon = _beacon(b[8], "beacon")
     if beacon.sender != uav:
         raise ProtocolError(f"beacon sender {beacon.sender} differs from uav {uav} (spoofed sender)")
     return CommandMsg(uav, _int(b[3], "tick"), _float(b[4], "w", 100.0), _float(b[5], "target_x"),
-                      _float(b[6], "target_y"), beacon)
+                      _float(b[6], "target_y"), _int(b[7], "known", 0, 2**40), beacon)
 
 
 def decode_status(data: bytes) -> StatusMsg:
@@ -218,3 +247,17 @@ def decode_radio(data: bytes, key_uav: int | None = None) -> RadioMsg:
     if key_uav is not None and uav != key_uav:
         raise ProtocolError(f"uav {uav} in a payload on the key of uav {key_uav}")
     return RadioMsg(uav, _beacon(b[3], "beacon"))
+
+
+def decode_supervisor_request(data: bytes) -> SupervisorRequest:
+    b = _unpack(data, "sup", 5)
+    if b[3] not in SUPERVISOR_ACTIONS:
+        raise ProtocolError(f"supervisor: unknown action {b[3]!r:.20}")
+    return SupervisorRequest(_int(b[2], "req"), b[3], _int(b[4], "uav", 0, MAX_UAV))
+
+
+def decode_supervisor_reply(data: bytes) -> SupervisorReply:
+    b = _unpack(data, "supr", 5)
+    if type(b[3]) is not bool or not isinstance(b[4], str):
+        raise ProtocolError("supervisor reply: expected ok (bool) and detail (str)")
+    return SupervisorReply(_int(b[2], "req"), b[3], b[4][:500])

@@ -21,6 +21,7 @@ import numpy as np
 from antiflock_agents.params import Params
 from bench._common import machine, table
 from sim_world.engine import InprocEngine
+from sim_world.events import Event
 from sim_world.mission import MissionSpec
 from sim_world.radio import RadioConfig
 
@@ -30,7 +31,7 @@ STOP_S, END_S, BOUND = 30.0, 45.0, 4
 def run(loss: float, seed: int) -> tuple[float, int, int | None]:
     p = Params(area_w=800, area_h=800, layer=100, Rc=3000)
     spec = MissionSpec(params=p, uavs=5, seed=seed, duration_s=END_S, stop_coverage=None,
-                       radio=RadioConfig(loss=loss), radio_changes=((STOP_S, {"loss": 0.0}),))
+                       radio=RadioConfig(loss=loss), events=(Event(STOP_S, "radio", radio={"loss": 0.0}),))
     history: list[np.ndarray] = []
     lags: list[int] = []
     eng = InprocEngine(spec)

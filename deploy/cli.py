@@ -7,7 +7,6 @@ import asyncio
 import datetime as _dt
 import json
 import logging
-import re
 import sys
 import time
 from collections.abc import Sequence
@@ -20,7 +19,8 @@ from antiflock_agents.params import Params
 from antiflock_agents.policy import POLICIES
 from sim_world.metrics import TickMetrics
 from sim_world.mission import PAPER_OBSTACLES, MissionSpec
-from sim_world.radio import RadioConfig
+
+from .scenario import Scenario, ScenarioError, load_scenario, parse_latency
 
 __all__ = ["main"]
 
@@ -68,38 +68,42 @@ class Progress:
             self.stream.write("\n")
 
 
-def parse_latency(text: str) -> dict[str, Any]:
-    """``3`` or ``3t`` (ticks), ``200ms`` (constant), ``uniform:100-300ms``, ``exp:150ms``."""
-    t = text.strip().lower()
-    if m := re.fullmatch(r"(\d+)t?", t):
-        return {"latency": "ticks", "latency_ticks": int(m[1])}
-    if m := re.fullmatch(r"(?:constant:)?(\d+(?:\.\d*)?)ms", t):
-        return {"latency": "constant", "latency_ms": float(m[1])}
-    if m := re.fullmatch(r"uniform:(\d+(?:\.\d*)?)-(\d+(?:\.\d*)?)ms", t):
-        return {"latency": "uniform", "latency_ms": float(m[1]), "latency_ms_max": float(m[2])}
-    if m := re.fullmatch(r"exp(?:onential)?:(\d+(?:\.\d*)?)ms", t):
-        return {"latency": "exponential", "latency_ms": float(m[1])}
-    raise ConfigError("radio.latency", f"cannot read {text!r}: use 3t, 200ms, uniform:100-300ms or exp:150ms")
-
-
-def _spec_from_args(a: argparse.Namespace) -> MissionSpec:
+def _scenario_from_args(a: argparse.Namespace) -> Scenario:
+    """The scenario file (or the paper's defaults), then the command line's overrides."""
+    sc = load_scenario(a.scenario) if a.scenario else Scenario(MissionSpec())
+    spec = sc.spec
     sets = dict(a.set or [])
     radio_sets = {k.split(".", 1)[1]: v for k, v in sets.items() if k.startswith("radio.")}
-    params = Params().with_overrides({k: v for k, v in sets.items() if not k.startswith("radio.")})
-    radio = RadioConfig()
-    if getattr(a, "radio_latency", None):
+    params = spec.params.with_overrides({k: v for k, v in sets.items() if not k.startswith("radio.")})
+    radio = spec.radio
+    if a.radio_latency:
         radio = replace(radio, **parse_latency(a.radio_latency))
-    if getattr(a, "radio_loss", None) is not None:
+    if a.radio_loss is not None:
         radio = replace(radio, loss=a.radio_loss)
-    if getattr(a, "radio_bandwidth", None) is not None:
+    if a.radio_bandwidth is not None:
         radio = replace(radio, bandwidth_bps=a.radio_bandwidth)
     radio = radio.with_overrides(radio_sets)
-    return MissionSpec(
-        params=params, uavs=a.uavs, seed=a.seed, duration_s=a.duration,
-        stop_coverage=None if a.target <= 0 else a.target,
-        obstacles=PAPER_OBSTACLES if a.obstacles == "paper" else (),
-        policies=(a.policy,), name="paper-obstacles" if a.obstacles == "paper" else "paper",
-        radio=radio, deadline_s=a.deadline)
+    changes: dict[str, Any] = {"params": params, "radio": radio}
+    if a.uavs is not None:
+        changes["uavs"] = a.uavs
+        if spec.initial is not None and len(spec.initial) != a.uavs:
+            changes["initial"] = None
+        if len(spec.policies) > 1:
+            changes["policies"] = (spec.policies[0],)
+    for flag, key in (("seed", "seed"), ("duration", "duration_s"), ("deadline", "deadline_s")):
+        if getattr(a, flag) is not None:
+            changes[key] = getattr(a, flag)
+    if a.target is not None:
+        changes["stop_coverage"] = None if a.target <= 0 else a.target
+    if a.policy is not None:
+        changes["policies"] = (a.policy,)
+    if a.obstacles is not None:
+        changes["obstacles"] = PAPER_OBSTACLES if a.obstacles == "paper" else ()
+        if not a.scenario:
+            changes["name"] = "paper-obstacles" if a.obstacles == "paper" else "paper"
+    spec = replace(spec, **changes)
+    return replace(sc, spec=spec, engine=a.engine or sc.engine, clock=a.clock or sc.clock,
+                   speed=a.speed if a.speed is not None else sc.speed)
 
 
 def cmd_run(a: argparse.Namespace) -> int:
@@ -109,22 +113,26 @@ def cmd_run(a: argparse.Namespace) -> int:
     from .plots import plot_run
 
     try:
-        spec = _spec_from_args(a)
-        if a.engine == "inproc" and (a.clock != "lockstep" or a.connect):
+        sc = _scenario_from_args(a)
+        if sc.engine == "inproc" and (sc.clock != "lockstep" or a.connect):
             raise ConfigError("engine", "--clock realtime and --connect need --engine zenoh")
+    except ScenarioError as exc:
+        print(f"antiflock: {exc}\nantiflock: nothing was started", file=sys.stderr)
+        return 2
     except ConfigError as exc:
         print(f"antiflock: error: {exc}", file=sys.stderr)
         return 2
+    spec = sc.spec
     out = Path(a.out) if a.out else Path("runs") / (
-        _dt.datetime.now().strftime("%Y%m%d-%H%M%S") + f"-{spec.name}-n{spec.uavs}-s{spec.seed}-{a.engine}")
-    print(f"antiflock: {spec.uavs} UAVs, seed {spec.seed}, engine {a.engine}"
-          f"{f' ({a.clock})' if a.engine == 'zenoh' else ''}, writing {out}/", file=sys.stderr)
+        _dt.datetime.now().strftime("%Y%m%d-%H%M%S") + f"-{spec.name}-n{spec.uavs}-s{spec.seed}-{sc.engine}")
+    print(f"antiflock: {spec.name}: {spec.uavs} UAVs, seed {spec.seed}, engine {sc.engine}"
+          f"{f' ({sc.clock})' if sc.engine == 'zenoh' else ''}, writing {out}/", file=sys.stderr)
     prog = Progress(target=spec.stop_coverage or 1.0)
     try:
-        if a.engine == "inproc":
+        if sc.engine == "inproc":
             s = InprocEngine(spec, out=out, progress=None if a.quiet else prog).run().summary
         else:
-            s = run_distributed(spec, out, clock=a.clock, speed=a.speed, connect=a.connect or (),
+            s = run_distributed(spec, out, clock=sc.clock, speed=sc.speed, connect=a.connect or (),
                                 progress=None if a.quiet else prog.simple)
     except KeyboardInterrupt:
         prog.done()
@@ -216,8 +224,9 @@ def cmd_agent(a: argparse.Namespace) -> int:
     _logging(a.verbose)
     try:
         scenario = _load_scenario_json(a.scenario)
-        if not 0 <= a.id < int(scenario["uavs"]):
-            raise ConfigError("--id", f"must be in [0, {scenario['uavs']}), got {a.id}")
+        n = int(scenario["uavs"]) + sum(1 for e in scenario.get("events", []) if e.get("kind") == "spawn")
+        if not 0 <= a.id < n:
+            raise ConfigError("--id", f"must be in [0, {n}), got {a.id}")
         conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms)
     except (ConfigError, KeyError, TypeError, ValueError) as exc:
         print(f"antiflock agent: error: {exc}", file=sys.stderr)
@@ -228,6 +237,21 @@ def cmd_agent(a: argparse.Namespace) -> int:
     except ConnectionError as exc:
         print(f"antiflock agent {a.id}: error: {exc}", file=sys.stderr)
         return 1
+
+
+def cmd_scenario_check(a: argparse.Namespace) -> int:
+    bad = 0
+    for path in a.files:
+        try:
+            sc = load_scenario(path)
+        except ScenarioError as exc:
+            print(str(exc), file=sys.stderr)
+            bad += 1
+            continue
+        sp = sc.spec
+        print(f"{path}: ok — {sp.name}: {sp.uavs} UAVs, {len(sp.obstacles)} obstacles, {len(sp.events)} events, "
+              f"{sp.duration_s:g} s, engine {sc.engine} ({sc.clock})")
+    return 1 if bad else 0
 
 
 def cmd_params(a: argparse.Namespace) -> int:
@@ -251,24 +275,25 @@ def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="antiflock", description="Distributed anti-flocking UAV coverage.")
     sub = ap.add_subparsers(dest="command", required=True)
 
-    r = sub.add_parser("run", help="run a mission and write a run directory")
-    r.add_argument("--engine", choices=["zenoh", "inproc"], default="zenoh",
+    r = sub.add_parser("run", help="run a mission (the paper's, or a scenario file) and write a run directory")
+    r.add_argument("scenario", nargs="?", help="scenario file (TOML, see docs/scenarios.md); flags override it")
+    r.add_argument("--engine", choices=["zenoh", "inproc"], default=None,
                    help="zenoh (default): router, world and one process per UAV; inproc: all in this process")
-    r.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep",
+    r.add_argument("--clock", choices=["lockstep", "realtime"], default=None,
                    help="lockstep (default, deterministic) or realtime (wall clock × --speed)")
-    r.add_argument("--speed", type=float, default=1.0, help="realtime speed factor (default 1)")
-    r.add_argument("--uavs", type=int, default=5, help="swarm size (default 5)")
-    r.add_argument("--seed", type=int, default=1, help="random seed (default 1)")
-    r.add_argument("--duration", type=float, default=1200.0, help="simulated seconds at most (default 1200)")
-    r.add_argument("--target", type=float, default=0.99,
+    r.add_argument("--speed", type=float, default=None, help="realtime speed factor (default 1)")
+    r.add_argument("--uavs", type=int, default=None, help="swarm size (default 5)")
+    r.add_argument("--seed", type=int, default=None, help="random seed (default 1)")
+    r.add_argument("--duration", type=float, default=None, help="simulated seconds at most (default 1200)")
+    r.add_argument("--target", type=float, default=None,
                    help="stop at this cumulative coverage (default 0.99; 0 runs the whole duration)")
-    r.add_argument("--policy", choices=POLICIES, default="antiflock", help="policy of every UAV")
-    r.add_argument("--obstacles", choices=["none", "paper"], default="none",
+    r.add_argument("--policy", choices=POLICIES, default=None, help="policy of every UAV")
+    r.add_argument("--obstacles", choices=["none", "paper"], default=None,
                    help="paper: the three obstacles of §4.3")
     r.add_argument("--radio-latency", metavar="L", help="3t (ticks), 200ms, uniform:100-300ms or exp:150ms")
     r.add_argument("--radio-loss", type=float, metavar="P", help="Bernoulli loss per reception, 0..1")
     r.add_argument("--radio-bandwidth", type=float, metavar="BPS", help="per-sender cap, bits per second")
-    r.add_argument("--deadline", type=float, default=5.0,
+    r.add_argument("--deadline", type=float, default=None,
                    help="lockstep: seconds the world waits for an agent's answer (default 5)")
     r.add_argument("--set", action="append", type=_kv, metavar="NAME=VALUE",
                    help="override a parameter (see `antiflock params`) or radio.<field>; repeatable")
@@ -306,6 +331,12 @@ def build_parser() -> argparse.ArgumentParser:
     ag.add_argument("-v", "--verbose", action="store_true")
     _zenoh_args(ag, connect_required=False)
     ag.set_defaults(func=cmd_agent)
+
+    sc = sub.add_parser("scenario", help="scenario files")
+    scs = sc.add_subparsers(dest="scenario_command", required=True)
+    chk = scs.add_parser("check", help="validate scenario files without running them")
+    chk.add_argument("files", nargs="+")
+    chk.set_defaults(func=cmd_scenario_check)
 
     p = sub.add_parser("params", help="list the parameters and their defaults")
     p.add_argument("--json", action="store_true")

@@ -20,10 +20,12 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from antiflock_agents.bus import zenoh_config
 from sim_world.mission import MissionSpec
 from sim_world.recording import write_json_atomic
 
 from .procs import ProcessGroup, free_port, python_cmd
+from .supervisor import Supervisor
 
 __all__ = ["DistributedRunError", "make_run_id", "run_distributed"]
 
@@ -83,15 +85,17 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
             conn += ["--connect", ep]
         world = pg.start("world", python_cmd("world", "--scenario", str(scenario_path), "--run-id", run_id,
                                              "--out", str(out), "--clock", clock, "--speed", str(speed), *conn))
-        agents = [pg.start(f"agent-{i}", python_cmd("agent", "--id", str(i), "--scenario", str(scenario_path),
-                                                    "--run-id", run_id, "--lease-ms", str(lease_ms), *conn),
-                           env=agent_env)
-                  for i in range(spec.uavs)]
-        last_shown = 0.0
+        def agent_argv(i: int) -> list[str]:
+            return python_cmd("agent", "--id", str(i), "--scenario", str(scenario_path), "--run-id", run_id,
+                              "--lease-ms", str(lease_ms), *conn)
+
+        sup = Supervisor(pg, run_id, zenoh_config(connect=endpoints), agent_argv, agent_env=agent_env)
         try:
+            for i in range(spec.uavs):
+                sup.start_agent(i)
+            last_shown = 0.0
             while world.alive():
-                with contextlib.suppress(subprocess.TimeoutExpired):  # still flying the mission
-                    world.popen.wait(timeout=0.25)
+                sup.serve(timeout=0.05)  # failure injection requests from the world
                 for c in pg.children:
                     c.sample_cpu()
                 if progress and time.monotonic() - last_shown > 0.25:
@@ -104,6 +108,9 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
             # (it ends the run as "interrupted"), then everybody else (the with-block)
             pg.stop([world], grace=10)
             raise
+        finally:
+            sup.close()
+        agents = [c for c in (pg.get(f"agent-{i}") for i in range(spec.max_uavs)) if c is not None]
         rc = world.popen.returncode
         # agents leave on the world's "ended"; give them a moment, then stop the rest
         deadline = time.monotonic() + 10
@@ -119,10 +126,11 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
         raise DistributedRunError(f"the world wrote no summary (see {out / 'logs'})")
     summary: dict[str, Any] = json.loads(summary_path.read_text())
     summary["agent_exit_codes"] = {a.name: a.popen.returncode for a in agents}
+    summary["supervisor_actions"] = [f"{a} {u}" for a, u in sup.actions]
     routers = [c for c in pg.children if c.name.startswith("router")]
     summary["cpu_s"] = {  # sampled every 0.25 s while the world ran (start-up included)
         "world": round(world.cpu_s, 3), "router": round(sum(c.cpu_s for c in routers), 3),
-        "agents_total": round(sum(a.cpu_s for a in agents), 3),
+        "agents_total": round(sum(c.cpu_s for c in pg.children if c.name.startswith("agent-")), 3),
     }
     write_json_atomic(summary_path, summary)
     print(f"antiflock: run {run_id}: world and {len(agents)} agents stopped", file=sys.stderr)

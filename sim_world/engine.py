@@ -19,6 +19,7 @@ import numpy as np
 from antiflock_agents.core import AgentCore
 
 from .metrics import GroundTruth, TickMetrics
+from .events import Event
 from .mission import MissionSpec
 from .world import Answer, WorldSim
 
@@ -64,6 +65,17 @@ def build_summary(spec: MissionSpec, truth: GroundTruth, *, engine: str, ticks: 
     return summary
 
 
+def _stack(rows: list[np.ndarray]) -> np.ndarray:
+    """Per-tick arrays as one, padded with NaN before UAVs were spawned."""
+    if not rows:
+        return np.empty(0)
+    n = max(r.shape[0] for r in rows)
+    out = np.full((len(rows), n, *rows[0].shape[1:]), np.nan)
+    for k, r in enumerate(rows):
+        out[k, : r.shape[0]] = r
+    return out
+
+
 class InprocEngine:
     """Run a mission in this process. ``progress(metrics)`` is called every tick."""
 
@@ -73,12 +85,34 @@ class InprocEngine:
         self.out = out
         self.progress = progress
         self.sim = WorldSim(spec, out, "inproc")
-        self.agents = {i: AgentCore(i, spec.params, self.sim.grid, spec.obstacles, spec.policy_of(i), spec.seed)
-                       for i in range(spec.uavs)}
+        self.agents = {i: self._new_agent(i) for i in range(spec.uavs)}
 
     @property
     def truth(self) -> GroundTruth:
         return self.sim.truth
+
+    def _new_agent(self, i: int) -> AgentCore:
+        spec = self.spec
+        return AgentCore(i, spec.params, self.sim.grid, spec.obstacles, spec.policy_of(i), spec.seed)
+
+    def _inject(self, k: int, ev: Event) -> None:
+        """Process events, carried out on the in-process agents exactly as the launcher's
+        supervisor carries them out on real processes."""
+        sim = self.sim
+        assert ev.uav is not None
+        if ev.kind == "kill":
+            self.agents.pop(ev.uav, None)
+            sim.fail(k, ev.uav, "killed")
+        elif ev.kind == "freeze":
+            sim.freeze(k, ev.uav)
+        elif ev.kind == "thaw":
+            sim.thaw(k, ev.uav)
+        elif ev.kind == "restart":
+            self.agents[ev.uav] = self._new_agent(ev.uav)
+            sim.restarted(k, ev.uav)
+        elif ev.kind == "spawn":
+            i = sim.add_uav(k, ev)
+            self.agents[i] = self._new_agent(i)
 
     def run(self) -> RunResult:
         sim = self.sim
@@ -86,11 +120,16 @@ class InprocEngine:
         summary: dict[str, Any] = {}
         try:
             for k in range(self.spec.max_ticks + 1):
+                for ev in sim.due_events(k):
+                    self._inject(k, ev)
                 inbox = sim.deliver(k)
                 answers = {}
                 for i in sim.live():
-                    cmd, b = self.agents[i].step(k, sim.pose(i), inbox.get(i, ()))
-                    answers[i] = Answer(cmd.w, cmd.target_x, cmd.target_y, b)
+                    if i in sim.frozen or i not in self.agents:
+                        continue  # a frozen agent computes nothing; its UAV holds its last command
+                    a = self.agents[i]
+                    cmd, b = a.step(k, sim.pose(i), inbox.get(i, ()))
+                    answers[i] = Answer(cmd.w, cmd.target_x, cmd.target_y, b, a.map.known_cells())
                 m, end = sim.end_tick(k, answers)
                 if self.progress:
                     self.progress(m)
@@ -100,5 +139,4 @@ class InprocEngine:
         finally:
             sim.extra = {"keyframes_sent": sum(a.stats.keyframes_sent for a in self.agents.values())}
             summary = sim.finish(reason, {i: a.map.stamps for i, a in self.agents.items()})
-        return RunResult(summary, np.array(sim.trajectory), np.array(sim.commands), self.agents, sim.truth,
-                         self.out)
+        return RunResult(summary, _stack(sim.trajectory), _stack(sim.commands), self.agents, sim.truth, self.out)

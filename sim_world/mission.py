@@ -11,6 +11,7 @@ from antiflock_agents.geometry import Circle, Obstacle, Rect
 from antiflock_agents.params import Params
 from antiflock_agents.policy import POLICIES
 
+from .events import EVENT_KINDS, PROCESS_KINDS, Event
 from .radio import RadioConfig
 
 __all__ = ["PAPER_OBSTACLES", "MissionSpec"]
@@ -38,8 +39,7 @@ class MissionSpec:
     radio: RadioConfig = field(default_factory=RadioConfig)
     on_failure: str = "remove"  # a killed agent's UAV: "remove" (stops) or "fly_on" (last command)
     deadline_s: float = 5.0  # lockstep: how long the world waits for an agent's answer (wall s)
-    # (t_s, {radio field: value}): the medium changes from that simulated time on
-    radio_changes: tuple[tuple[float, dict[str, Any]], ...] = ()
+    events: tuple[Event, ...] = ()  # the timeline (see sim_world/events.py), ordered by time
 
     def __post_init__(self) -> None:
         if not isinstance(self.uavs, int) or self.uavs < 1:
@@ -59,17 +59,36 @@ class MissionSpec:
             raise ConfigError("on_failure", f"must be remove or fly_on, got {self.on_failure!r}")
         if not self.deadline_s > 0:
             raise ConfigError("deadline", f"must be > 0 s, got {self.deadline_s!r}")
-        last = -1.0
-        for t, change in self.radio_changes:
-            if t < last:
-                raise ConfigError("radio_changes", f"times must not decrease ({t:g} after {last:g})")
-            last = t
-            replace(self.radio, **change)  # validates the fields and values
+        last, n = -1.0, self.uavs
+        for idx, ev in enumerate(self.events):
+            where = f"events[{idx}]"
+            if ev.kind not in EVENT_KINDS:
+                raise ConfigError(f"{where}.kind", f"unknown event {ev.kind!r} (known: {', '.join(EVENT_KINDS)})")
+            if ev.at < last:
+                raise ConfigError(f"{where}.at", f"events out of order: {ev.at:g} s after {last:g} s")
+            last = ev.at
+            if ev.kind == "spawn":
+                if ev.uav != n:
+                    raise ConfigError(f"{where}.uav", f"a spawned UAV gets the next id, {n}, not {ev.uav}")
+                n += 1
+            elif ev.kind in PROCESS_KINDS and (ev.uav is None or not 0 <= ev.uav < n):
+                raise ConfigError(f"{where}.uav", f"UAV {ev.uav} does not exist (ids 0…{n - 1} at {ev.at:g} s)")
+            if ev.kind == "radio":
+                replace(self.radio, **ev.radio)  # validates the fields and values
         if self.initial is not None and len(self.initial) != self.uavs:
             raise ConfigError("initial", f"needs one pose per UAV ({self.uavs}), got {len(self.initial)}")
 
     def policy_of(self, uav: int) -> str:
+        for ev in self.events:
+            if ev.kind == "spawn" and ev.uav == uav and ev.policy:
+                return ev.policy
+        if uav >= self.uavs:
+            return self.policies[0]
         return self.policies[0] if len(self.policies) == 1 else self.policies[uav]
+
+    @property
+    def max_uavs(self) -> int:
+        return self.uavs + sum(1 for ev in self.events if ev.kind == "spawn")
 
     @property
     def max_ticks(self) -> int:
@@ -89,7 +108,7 @@ class MissionSpec:
             "radio": self.radio.to_dict(),
             "on_failure": self.on_failure,
             "deadline_s": self.deadline_s,
-            "radio_changes": [[t, dict(c)] for t, c in self.radio_changes],
+            "events": [ev.to_dict() for ev in self.events],
         }
 
     @classmethod
@@ -105,7 +124,7 @@ class MissionSpec:
             initial=tuple(tuple(p) for p in d["initial"]) if d.get("initial") else None,
             name=d.get("name", "paper"), radio=RadioConfig(**d.get("radio", {})),
             on_failure=d.get("on_failure", "remove"), deadline_s=float(d.get("deadline_s", 5.0)),
-            radio_changes=tuple((float(t), dict(c)) for t, c in d.get("radio_changes", [])))
+            events=tuple(Event.from_dict(e) for e in d.get("events", [])))
 
     def with_obstacles(self, obstacles: Sequence[Obstacle]) -> MissionSpec:
         return replace(self, obstacles=tuple(obstacles))

@@ -24,6 +24,7 @@ from antiflock_agents.beacon import Beacon
 from antiflock_agents.core import Pose
 from antiflock_agents.geometry import Grid
 
+from .events import Event
 from .initial import initial_poses, world_rng
 from .kinematics import step_unicycle
 from .metrics import GroundTruth, TickMetrics
@@ -47,6 +48,7 @@ class Answer:
     target_x: float
     target_y: float
     beacon: Beacon | None
+    known: int = -1  # cells the agent's map knows; -1: not reported
 
 
 class WorldSim:
@@ -70,6 +72,14 @@ class WorldSim:
         self.trajectory: list[np.ndarray] = []
         self.commands: list[np.ndarray] = []
         self.finished = False
+        self.frozen: set[int] = set()
+        self._held: dict[int, list[Beacon]] = {}
+        self._next_event = 0
+        self.known = np.zeros(spec.uavs, dtype=np.int64)  # cells each agent's map knows (from answers)
+        self._recovering: dict[int, int] = {}  # restarted UAV → tick of restart
+        self.recoveries: list[int] = []
+        self.restarts = 0
+        self.event_counts: dict[str, int] = {}
         self.on_event: Callable[[dict[str, Any]], None] | None = None
         # realtime worlds deliver radio by timers: (receiver, beacon, delay s) per reception
         self.on_route: Callable[[int, Beacon, float], None] | None = None
@@ -82,17 +92,97 @@ class WorldSim:
     def live(self) -> list[int]:
         return np.flatnonzero(self.alive).tolist()
 
-    def deliver(self, k: int) -> dict[int, list[Beacon]]:
-        """Beacons arriving at tick k; radio changes scheduled for k take effect first."""
+    def due_events(self, k: int) -> list[Event]:
+        """The timeline's events for tick k, in order. Medium changes (radio, partition,
+        heal) are applied here; process events are returned for the engine to carry out."""
         T = self.spec.params.T
-        for t, change in self.spec.radio_changes:
-            if round(t / T) == k:
-                self.radio.config = replace(self.radio.config, **change)
-                self.event(k, "radio_changed", **change)
-        return self.radio.deliver(k)
+        out = []
+        while self._next_event < len(self.spec.events) and self.spec.events[self._next_event].tick(T) <= k:
+            ev = self.spec.events[self._next_event]
+            self._next_event += 1
+            if ev.kind == "radio":
+                self.radio.config = replace(self.radio.config, **ev.radio)
+                self.event(k, "radio_changed", **ev.radio)
+            elif ev.kind == "partition":
+                self.radio.partition = {u: g for g, members in enumerate(ev.groups, start=1) for u in members}
+                self.event(k, "partitioned", groups=[list(g) for g in ev.groups])
+            elif ev.kind == "heal":
+                self.radio.partition = {}
+                self.event(k, "healed")
+            else:
+                self.event(k, f"inject_{ev.kind}", uav=ev.uav)
+                out.append(ev)
+        return out
+
+    def deliver(self, k: int) -> dict[int, list[Beacon]]:
+        """Beacons arriving at tick k. A frozen UAV's are held and handed over on thaw."""
+        got = self.radio.deliver(k)
+        for i in list(got):
+            if i in self.frozen:
+                self._held.setdefault(i, []).extend(got.pop(i))
+        for i in [i for i in self._held if i not in self.frozen]:
+            got[i] = self._held.pop(i) + got.get(i, [])
+        return got
+
+    def freeze(self, k: int, i: int) -> None:
+        self.frozen.add(i)
+        self.event(k, "uav_frozen", uav=i)
+
+    def thaw(self, k: int, i: int) -> None:
+        self.frozen.discard(i)
+        self.event(k, "uav_thawed", uav=i)
+
+    def restarted(self, k: int, i: int) -> None:
+        """A fresh agent with an empty map now flies UAV i (back in the air if it had failed)."""
+        self.frozen.discard(i)
+        self._held.pop(i, None)
+        if self.failed[i]:
+            self.failed[i] = False
+            self.alive[i] = True
+        self._recovering[i] = k
+        self.restarts += 1
+        self.event(k, "uav_restarted", uav=i)
+
+    def add_uav(self, k: int, ev: Event) -> int:
+        """Spawn: a new UAV with the next id, at ``ev.pose`` or a seeded random pose."""
+        i = self.x.size
+        if ev.pose is not None:
+            x, y, phi = ev.pose
+        else:
+            rng = world_rng(self.spec.seed, 100 + i)
+            p = self.spec.params
+            x, y, phi = rng.uniform(0, p.area_w), rng.uniform(0, p.area_h), rng.uniform(-np.pi, np.pi)
+        self.x = np.append(self.x, x)
+        self.y = np.append(self.y, y)
+        self.phi = np.append(self.phi, phi)
+        self.alive = np.append(self.alive, True)
+        self.failed = np.append(self.failed, False)
+        self.w = np.append(self.w, 0.0)
+        self.targets = np.vstack([self.targets, [np.nan, np.nan]])
+        self.known = np.append(self.known, 0)
+        self.truth.resize(i + 1)
+        self.event(k, "uav_spawned", uav=i, x=float(x), y=float(y), phi=float(phi))
+        return i
+
+    def _check_recovery(self, k: int) -> None:
+        """A restarted UAV has recovered its map when it knows at least as many cells as
+        every live UAV within radio range, less one sensor disk (still in flight)."""
+        p = self.spec.params
+        disk = int(np.pi * (p.Rs / p.cell) ** 2) + 1
+        for i, k0 in list(self._recovering.items()):
+            if not self.alive[i]:
+                continue
+            d = np.hypot(self.x - self.x[i], self.y - self.y[i])
+            near = np.flatnonzero(self.alive & (d < p.Rc))
+            near = near[near != i]
+            if near.size and self.known[i] >= self.known[near].max() - disk:
+                del self._recovering[i]
+                self.recoveries.append(k - k0)
+                self.event(k, "map_recovered", uav=i, ticks=k - k0, known=int(self.known[i]))
 
     def event(self, k: int, kind: str, **fields: Any) -> None:
         t = k * self.spec.params.T
+        self.event_counts[kind] = self.event_counts.get(kind, 0) + 1
         if self.rec:
             self.rec.event(k, t, kind, **fields)
         if self.on_event:
@@ -121,6 +211,10 @@ class WorldSim:
         for i, a in answers.items():
             self.w[i] = a.w
             self.targets[i] = (a.target_x, a.target_y)
+            if a.known >= 0:
+                self.known[i] = a.known
+        if self._recovering:
+            self._check_recovery(k)
         m = self.truth.update(k, self.x, self.y, self.alive)
         self.trajectory.append(np.stack([self.x, self.y, self.phi], axis=1))
         self.commands.append(self.w.copy())
@@ -155,6 +249,10 @@ class WorldSim:
                           wall_s=time.perf_counter() - self.start, complete=complete,
                           **self.radio.stats(self.spec.uavs, sim), **self.extra)
         s["uavs_failed"] = int(self.failed.sum())
+        s["uavs_total"] = int(self.x.size)
+        s["restarts"] = self.restarts
+        s["map_recovery_ticks"] = list(self.recoveries)
+        s["event_counts"] = dict(self.event_counts)
         if reason is not None:
             s["end_reason"] = reason
         return s

@@ -23,6 +23,7 @@ import json
 import logging
 import signal
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,12 +41,15 @@ from antiflock_agents.wire import (
     MSGPACK,
     RadioMsg,
     StatusMsg,
+    SupervisorRequest,
     TickMsg,
     decode_command,
     decode_report,
+    decode_supervisor_reply,
     encode,
 )
 
+from .events import PROCESS_KINDS, Event
 from .metrics import TickMetrics
 from .mission import MissionSpec
 from .world import Answer, WorldSim
@@ -74,6 +78,7 @@ class _AgentState:
     late: int = 0
     last_answer_tick: int = -1
     rejoin_pending: bool = False
+    generation: int = 0  # liveliness tokens seen (a restarted process brings a new one)
 
 
 @dataclass(slots=True)
@@ -94,25 +99,41 @@ class _World:
         self.sim.on_event = self._publish_event
         self.inq: BoundedQueue[Received | LivelinessChange] = BoundedQueue(65536)
         self.reports: BoundedQueue[Received] = BoundedQueue(4096)
-        self.agents = {i: _AgentState() for i in range(spec.uavs)}
+        self.agents = {i: _AgentState() for i in range(spec.max_uavs)}
+        self.replies: BoundedQueue[Received] = BoundedQueue(1024)
+        self.supervisor_present = False
+        self.expect_gone: dict[int, str] = {}  # uav → reason, for injected kills and restarts
+        self._req = 0
+        self._pubs: dict[tuple[str, int], zenoh.Publisher] = {}
         self.agent_telemetry: dict[int, dict[str, Any]] = {}
         self.counters = _Counters()
         self.stop = asyncio.Event()
         self.wait_s = 0.0  # wall time spent waiting for agents (lockstep)
 
     def declare(self) -> None:
-        k, n = self.keys, self.spec.uavs
+        k = self.keys
         self.bus.subscribe(k.all_commands, self.inq)  # type: ignore[arg-type]
         self.bus.watch_liveliness(k.all_agents_alive, self.inq)  # type: ignore[arg-type]
+        self.bus.watch_liveliness(k.supervisor_alive, self.inq)  # type: ignore[arg-type]
         self.bus.subscribe(k.all_reports, self.reports)
+        self.bus.subscribe(k.supervisor_reply, self.replies)
         self.bus.subscribe(k.all_agent_telemetry, self.inq)  # type: ignore[arg-type]
-        self.tick_pubs = [self.bus.publisher(k.tick(i), MSGPACK) for i in range(n)]
-        self.radio_pubs = [self.bus.publisher(k.radio(i), MSGPACK) for i in range(n)]
         self.status_pub = self.bus.publisher(k.world_status, MSGPACK)
+        self.sup_pub = self.bus.publisher(k.supervisor_request, MSGPACK)
         self.swarm_pub = self.bus.publisher(k.telemetry_swarm, JSON, block=False)
-        self.uav_pubs = [self.bus.publisher(k.telemetry_uav(i), JSON, block=False) for i in range(n)]
         self.event_pub = self.bus.publisher(k.telemetry_events, JSON, block=False)
+        for i in range(self.spec.uavs):
+            self._pub("tick", i)
         self.bus.token(k.world_alive)
+
+    def _pub(self, kind: str, i: int) -> zenoh.Publisher:
+        """Per-UAV publishers, declared on first use (spawned UAVs get theirs late)."""
+        pub = self._pubs.get((kind, i))
+        if pub is None:
+            key = {"tick": self.keys.tick, "radio": self.keys.radio, "uav": self.keys.telemetry_uav}[kind](i)
+            pub = self._pubs[(kind, i)] = self.bus.publisher(key, JSON if kind == "uav" else MSGPACK,
+                                                               block=kind != "uav")
+        return pub
 
     # -- inbound -----------------------------------------------------------------------
 
@@ -120,17 +141,31 @@ class _World:
         self.event_pub.put(json.dumps(rec).encode())
 
     def _on_liveliness(self, k: int, ch: LivelinessChange) -> None:
+        if ch.key == self.keys.supervisor_alive:
+            self.supervisor_present = ch.alive
+            return
         uav = RunKeys.uav_of(ch.key, "alive")
         if uav is None or uav not in self.agents:
             self.counters.reject(f"liveliness: unknown key {ch.key[:80]}")
             return
         st = self.agents[uav]
         st.token = ch.alive
-        if not ch.alive:
+        if ch.alive:
+            st.generation += 1
+            if uav < self.sim.x.size and self.sim.failed[uav] and uav not in self.expect_gone:
+                st.rejoin_pending = True
+                self.sim.event(k, "agent_returned", uav=uav)
+            return
+        if uav in self.expect_gone:
+            if self.expect_gone[uav] == "killed":
+                del self.expect_gone[uav]
+                self.sim.fail(k, uav, "killed", last_answer_tick=st.last_answer_tick)
+            return  # a restart: the new process is on its way
+        if uav in self.sim.frozen:
+            self.sim.event(k, "lost_contact_while_frozen", uav=uav)
+            return
+        if uav < self.sim.x.size:
             self.sim.fail(k, uav, "liveliness lost", last_answer_tick=st.last_answer_tick)
-        elif self.sim.failed[uav]:
-            st.rejoin_pending = True
-            self.sim.event(k, "agent_returned", uav=uav)
 
     def _on_command(self, k: int, r: Received, answers: dict[int, Answer]) -> int | None:
         """Handle one command; returns the UAV id if it answered tick ``k``."""
@@ -143,6 +178,9 @@ class _World:
         except ProtocolError as exc:
             self.counters.reject(f"command: {exc}")
             return None
+        if uav >= self.sim.x.size:
+            self.counters.reject(f"command from UAV {uav}, which does not fly (yet)")
+            return None
         st = self.agents[uav]
         if self.cfg.clock == "lockstep" and msg.tick != k:
             st.late += 1
@@ -150,7 +188,7 @@ class _World:
         if self.sim.failed[uav] and not st.rejoin_pending:
             return None
         st.last_answer_tick = msg.tick
-        answers[uav] = Answer(msg.w, msg.target_x, msg.target_y, msg.beacon)
+        answers[uav] = Answer(msg.w, msg.target_x, msg.target_y, msg.beacon, msg.known)
         return uav
 
     def _on_agent_telemetry(self, r: Received) -> None:
@@ -180,23 +218,92 @@ class _World:
     # -- outbound ----------------------------------------------------------------------
 
     def _recipients(self) -> list[int]:
-        return [i for i in range(self.spec.uavs)
-                if (self.sim.alive[i] and not self.sim.failed[i]) or self.agents[i].rejoin_pending]
+        sim = self.sim
+        return [i for i in range(sim.x.size)
+                if (sim.alive[i] and not sim.failed[i] and i not in sim.frozen) or self.agents[i].rejoin_pending]
 
     def _send_ticks(self, k: int, deliveries: dict[int, list[Beacon]]) -> list[int]:
         rec = self._recipients()
         for i in rec:
             pose = self.sim.pose(i)
-            self.tick_pubs[i].put(encode(TickMsg(i, k, pose.x, pose.y, pose.phi, tuple(deliveries.get(i, ())))))
+            self._pub("tick", i).put(encode(TickMsg(i, k, pose.x, pose.y, pose.phi, tuple(deliveries.get(i, ())))))
         return rec
+
+    # -- failure injection -------------------------------------------------------------
+
+    async def _until(self, k: int, done: Callable[[], bool], timeout: float) -> bool:
+        """Handle incoming traffic until ``done()`` holds; False on timeout."""
+        scratch: dict[int, Answer] = {}
+        self._drain(k, scratch)
+        if done():
+            return True
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(timeout):
+                while not done():
+                    self._dispatch(k, await self.inq.get(), scratch)
+        return done()
+
+    async def _ask(self, action: str, uav: int, timeout: float = 30.0) -> None:
+        self._req += 1
+        req = self._req
+        self.sup_pub.put(encode(SupervisorRequest(req, action, uav)))
+        try:
+            async with asyncio.timeout(timeout):
+                while True:
+                    r = await self.replies.get()
+                    try:
+                        rep = decode_supervisor_reply(r.payload)
+                    except ProtocolError as exc:
+                        self.counters.reject(f"supervisor reply: {exc}")
+                        continue
+                    if rep.req == req:
+                        break
+        except TimeoutError:
+            raise RuntimeError(f"no supervisor answered '{action} {uav}' within {timeout:g} s") from None
+        if not rep.ok:
+            log.warning("supervisor: %s", rep.detail)
+
+    async def _inject(self, k: int, ev: Event) -> None:
+        """Carry out a process event at tick k, before tick k is sent (so it is exact)."""
+        sim, i = self.sim, ev.uav
+        assert i is not None
+        st = self.agents[i]
+        if ev.kind == "kill":
+            self.expect_gone[i] = "killed"
+            await self._ask("kill", i)
+            if not await self._until(k, lambda: bool(sim.failed[i]), 15.0):
+                self.expect_gone.pop(i, None)
+                sim.fail(k, i, "killed (liveliness token still present)")
+        elif ev.kind == "freeze":
+            await self._ask("freeze", i)
+            sim.freeze(k, i)
+        elif ev.kind == "thaw":
+            await self._ask("thaw", i)
+            sim.thaw(k, i)
+            if not st.token:  # the lease expired while it was frozen: wait for it to reconnect
+                await self._until(k, lambda: st.token, 15.0)
+        elif ev.kind in ("restart", "spawn"):
+            gen = st.generation
+            self.expect_gone[i] = "restart"
+            await self._ask(ev.kind, i)
+            ok = await self._until(k, lambda: st.generation > gen and st.token, 60.0)
+            self.expect_gone.pop(i, None)
+            if not ok:
+                raise RuntimeError(f"agent {i} did not come up within 60 s after {ev.kind}")
+            st.responsive, st.rejoin_pending = True, False
+            if ev.kind == "spawn":
+                sim.add_uav(k, ev)
+            else:
+                sim.restarted(k, i)
 
     def _telemetry(self, k: int, m: TickMetrics) -> None:
         sim = self.sim
+        n = sim.x.size
         status = ["failed" if sim.failed[i] else ("active" if self.agents[i].responsive else "unresponsive")
-                  for i in range(self.spec.uavs)]
+                  for i in range(n)]
         uavs = [{"id": i, "x": round(float(sim.x[i]), 3), "y": round(float(sim.y[i]), 3),
                  "phi": round(float(sim.phi[i]), 5), "w": round(float(sim.w[i]), 5), "status": status[i]}
-                for i in range(self.spec.uavs)]
+                for i in range(n)]
         r = sim.radio
         self.swarm_pub.put(json.dumps({
             "tick": k, "t": round(m.t, 6), "coverage": m.coverage, "instantaneous": m.instantaneous,
@@ -206,7 +313,7 @@ class _World:
         if k % self.cfg.telemetry_every == 0:
             for i, u in enumerate(uavs):
                 tel = self.agent_telemetry.get(i, {})
-                self.uav_pubs[i].put(json.dumps(u | {"tick": k, "misses": self.agents[i].misses,
+                self._pub("uav", i).put(json.dumps(u | {"tick": k, "misses": self.agents[i].misses,
                                                      "neighbours": tel.get("neighbours"),
                                                      "known": tel.get("known")}).encode())
 
@@ -214,13 +321,16 @@ class _World:
 
     async def wait_for_agents(self) -> None:
         answers: dict[int, Answer] = {}
+        need_sup = any(ev.kind in PROCESS_KINDS for ev in self.spec.events)
         try:
             async with asyncio.timeout(self.cfg.wait_agents_s):
-                while not all(s.token for s in self.agents.values()):
+                while not (all(self.agents[i].token for i in range(self.spec.uavs))
+                           and (self.supervisor_present or not need_sup)):
                     self._dispatch(0, await self.inq.get(), answers)
         except TimeoutError:
-            missing = [i for i, s in self.agents.items() if not s.token]
-            raise RuntimeError(f"agents {missing} did not appear within {self.cfg.wait_agents_s:g} s") from None
+            missing = [i for i in range(self.spec.uavs) if not self.agents[i].token]
+            what = f"agents {missing}" if missing else "a supervisor (the scenario injects process events)"
+            raise RuntimeError(f"{what} did not appear within {self.cfg.wait_agents_s:g} s") from None
         self.status_pub.put(encode(StatusMsg("ready", 0, "all agents present")))
         self.sim.start = time.perf_counter()  # wall_s counts the mission, not the start-up
         log.info("all %d agents present; starting %s run %s", self.spec.uavs, self.cfg.clock, self.cfg.run_id)
@@ -230,6 +340,8 @@ class _World:
         for k in range(spec.max_ticks + 1):
             if self.stop.is_set():
                 return "interrupted"
+            for ev in sim.due_events(k):
+                await self._inject(k, ev)
             answers: dict[int, Answer] = {}
             self._drain(k, answers)
             answers.clear()  # nothing can answer k before k is sent
@@ -254,6 +366,12 @@ class _World:
         return "duration"
 
     def _account(self, k: int, recipients: list[int], answers: dict[int, Answer]) -> None:
+        for i in self.sim.frozen:  # frozen on purpose: not waited for, but its misses count
+            st = self.agents[i]
+            st.misses += 1
+            if st.responsive:
+                st.responsive = False
+                self.sim.event(k, "deadline_missed", uav=i)
         for i in recipients:
             st = self.agents[i]
             if i in answers:
@@ -276,7 +394,7 @@ class _World:
 
         def route(j: int, b: Beacon, delay_s: float) -> None:
             payload = encode(RadioMsg(j, b))
-            loop.call_later(delay_s / self.cfg.speed, self.radio_pubs[j].put, payload)
+            loop.call_later(delay_s / self.cfg.speed, self._pub("radio", j).put, payload)
 
         sim.on_route = route
         t_start = loop.time()
@@ -288,7 +406,9 @@ class _World:
             due = t_start + k * period
             await asyncio.sleep(max(0.0, due - loop.time()))
             jitter.append((loop.time() - due) * 1000.0)
-            sim.deliver(k)  # applies scheduled radio changes; nothing is queued in realtime
+            for ev in sim.due_events(k):
+                await self._inject(k, ev)
+            sim.deliver(k)  # nothing is queued in realtime: beacons go out by timers
             rec = self._send_ticks(k, {})
             fresh: dict[int, Answer] = {}
             while loop.time() < due + period:
@@ -315,7 +435,7 @@ class _World:
     async def collect_reports(self, reason: str) -> dict[int, np.ndarray]:
         self.status_pub.put(encode(StatusMsg("ended", max(self.sim.ticks - 1, 0), reason)))
         maps: dict[int, np.ndarray] = {}
-        expect = {i for i, s in self.agents.items() if s.token}
+        expect = {i for i, s in self.agents.items() if s.token and i not in self.sim.frozen}
         g = self.sim.grid
         try:
             async with asyncio.timeout(self.cfg.report_grace_s):

@@ -23,6 +23,7 @@ from antiflock_agents.params import Params
 from antiflock_agents.wire import SCHEMA_VERSION, CommandMsg, encode
 from deploy.procs import ProcessGroup
 from sim_world.engine import InprocEngine
+from sim_world.events import Event
 from sim_world.mission import MissionSpec
 from sim_world.radio import RadioConfig
 
@@ -133,13 +134,13 @@ async def test_malformed_payloads_are_counted_and_ignored(tmp_path, pg):
         run = Run(tmp_path, spec, pg, ep)
         keys = __import__("antiflock_agents.keys", fromlist=["RunKeys"]).RunKeys(run.run_id)
         b = Beacon(1, 0, 1.0, 2.0, 0.0, 1, True, (), b"\x01\x90")
-        good = encode(CommandMsg(0, 10**6, 0.0, 0.0, 0.0, Beacon(0, 0, 1.0, 2.0, 0.0, 1, True, (), b"\x01\x90")))
+        good = encode(CommandMsg(0, 10**6, 0.0, 0.0, 0.0, 0, Beacon(0, 0, 1.0, 2.0, 0.0, 1, True, (), b"\x01\x90")))
         bad_commands = [
             b"\xc1garbage",  # not msgpack
             good[: len(good) // 2],  # truncated
             msgpack.packb([SCHEMA_VERSION + 1, *msgpack.unpackb(good)[1:]]),  # wrong version
-            encode(CommandMsg(1, 5, 0.0, 0.0, 0.0, b)),  # spoofed: uav 1's command on uav 0's key
-            msgpack.packb([SCHEMA_VERSION, "cmd", 0, 5, float("nan"), 0.0, 0.0, []]),  # NaN, bad beacon
+            encode(CommandMsg(1, 5, 0.0, 0.0, 0.0, 0, b)),  # spoofed: uav 1's command on uav 0's key
+            msgpack.packb([SCHEMA_VERSION, "cmd", 0, 5, float("nan"), 0.0, 0.0, 0, []]),  # NaN, bad beacon
         ]
         async with Observer(ep, run.run_id) as obs:
             run.start_all()
@@ -164,7 +165,7 @@ async def test_maps_converge_after_loss_stops(tmp_path, pg):
     here, everyone in range) every agent's map equals the group's element-wise max."""
     params = Params(area_w=800, area_h=800, layer=100, Rc=3000)
     spec = MissionSpec(params=params, uavs=5, seed=6, duration_s=40.0, stop_coverage=None,
-                       radio=RadioConfig(loss=0.3), radio_changes=((30.0, {"loss": 0.0}),))
+                       radio=RadioConfig(loss=0.3), events=(Event(30.0, "radio", radio={"loss": 0.0}),))
     bound = 1 + 3
     async with asyncio.timeout(150):
         ep = start_router(pg)

@@ -1,0 +1,376 @@
+"""Scenario files (TOML): load, validate, report every mistake at once.
+
+``load_scenario(path)`` returns a :class:`Scenario` (a :class:`MissionSpec` plus how to
+run it) or raises :class:`ScenarioError`, whose message lists every problem as
+``FILE: key.path: reason``. Nothing is started when a file has a mistake. The format is
+documented in docs/scenarios.md.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+from antiflock_agents.errors import AntiflockError, ConfigError
+from antiflock_agents.geometry import Circle, Obstacle, Polygon, Rect
+from antiflock_agents.params import Params
+from antiflock_agents.policy import POLICIES
+from sim_world.events import EVENT_KINDS, Event
+from sim_world.mission import MissionSpec
+from sim_world.radio import RadioConfig
+
+__all__ = ["Scenario", "ScenarioError", "load_scenario", "parse_latency"]
+
+
+class ScenarioError(AntiflockError, ValueError):
+    def __init__(self, path: str, problems: list[tuple[str, str]]) -> None:
+        self.path = path
+        self.problems = problems
+        super().__init__("\n".join(f"{path}: {key}: {why}" for key, why in problems))
+
+
+@dataclass(frozen=True, slots=True)
+class Scenario:
+    spec: MissionSpec
+    engine: str = "zenoh"
+    clock: str = "lockstep"
+    speed: float = 1.0
+    description: str = ""
+    path: str = ""
+
+
+def parse_latency(text: str) -> dict[str, Any]:
+    """``3`` or ``3t`` (ticks), ``200ms`` (constant), ``uniform:100-300ms``, ``exp:150ms``."""
+    t = str(text).strip().lower()
+    if m := re.fullmatch(r"(\d+)t?", t):
+        return {"latency": "ticks", "latency_ticks": int(m[1])}
+    if m := re.fullmatch(r"(?:constant:)?(\d+(?:\.\d*)?)ms", t):
+        return {"latency": "constant", "latency_ms": float(m[1])}
+    if m := re.fullmatch(r"uniform:(\d+(?:\.\d*)?)-(\d+(?:\.\d*)?)ms", t):
+        return {"latency": "uniform", "latency_ms": float(m[1]), "latency_ms_max": float(m[2])}
+    if m := re.fullmatch(r"exp(?:onential)?:(\d+(?:\.\d*)?)ms", t):
+        return {"latency": "exponential", "latency_ms": float(m[1])}
+    raise ConfigError("radio.latency", f"cannot read {text!r}: use 3t, 200ms, uniform:100-300ms or exp:150ms")
+
+
+_TOP = {"name", "description", "seed", "mission", "run", "uavs", "params", "obstacles", "radio", "events"}
+_MISSION = {"area", "cell", "duration", "stop_coverage", "on_failure"}
+_RUN = {"engine", "clock", "speed", "deadline"}
+_UAVS = {"count", "policy", "policies", "initial"}
+_RADIO = {"range", "latency", "loss", "loss_edge", "bandwidth", "queue"}
+_PARAMS = {f.name for f in fields(Params)} - {"area_w", "area_h", "cell"}
+_EVENT_KEYS = {"kill": {"uav"}, "freeze": {"uav"}, "thaw": {"uav"}, "restart": {"uav"},
+               "spawn": {"pose", "policy"}, "radio": _RADIO - {"queue"}, "partition": {"groups"}, "heal": set()}
+
+
+class _Checker:
+    def __init__(self) -> None:
+        self.problems: list[tuple[str, str]] = []
+
+    def bad(self, key: str, why: str) -> None:
+        self.problems.append((key, why))
+
+    def keys(self, table: Any, allowed: set[str], where: str) -> dict[str, Any]:
+        if not isinstance(table, dict):
+            self.bad(where, f"must be a table, got {type(table).__name__}")
+            return {}
+        for k in table:
+            if k not in allowed:
+                self.bad(f"{where}.{k}" if where else k, f"unknown key (allowed: {', '.join(sorted(allowed))})")
+        return table
+
+    def number(self, table: dict[str, Any], key: str, where: str, default: float | None, *,
+               lo: float | None = None, hi: float | None = None, lo_open: bool = False,
+               integer: bool = False) -> Any:
+        if key not in table:
+            return default
+        v = table[key]
+        path = f"{where}.{key}" if where else key
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
+            self.bad(path, f"must be {'an integer' if integer else 'a number'}, got {v!r}")
+            return default
+        if not math.isfinite(v):
+            self.bad(path, f"must be finite, got {v!r}")
+            return default
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            self.bad(path, f"must be {'>' if lo_open else '>='} {lo:g}, got {v!r}")
+            return default
+        if hi is not None and v > hi:
+            self.bad(path, f"must be <= {hi:g}, got {v!r}")
+            return default
+        return v
+
+    def choice(self, table: dict[str, Any], key: str, where: str, default: str, options: tuple[str, ...]) -> str:
+        if key not in table:
+            return default
+        v = table[key]
+        if v not in options:
+            self.bad(f"{where}.{key}" if where else key, f"must be one of {', '.join(options)}, got {v!r}")
+            return default
+        return str(v)
+
+    def point(self, v: Any, path: str, n: int = 2) -> tuple[float, ...] | None:
+        if (not isinstance(v, list) or len(v) != n
+                or not all(isinstance(c, (int, float)) and not isinstance(c, bool) and math.isfinite(c) for c in v)):
+            self.bad(path, f"must be a list of {n} numbers, got {v!r}")
+            return None
+        return tuple(float(c) for c in v)
+
+
+def _obstacle(c: _Checker, ob: Any, where: str) -> Obstacle | None:
+    if not isinstance(ob, dict):
+        c.bad(where, "must be a table")
+        return None
+    kind = ob.get("type")
+    allowed = {"circle": {"type", "center", "radius"}, "rect": {"type", "center", "size", "min", "max"},
+               "polygon": {"type", "vertices"}}
+    if kind not in allowed:
+        c.bad(f"{where}.type", f"must be circle, rect or polygon, got {kind!r}")
+        return None
+    c.keys(ob, allowed[kind], where)
+    try:
+        if kind == "circle":
+            centre = c.point(ob.get("center"), f"{where}.center")
+            r = c.number(ob, "radius", where, None, lo=0.0, lo_open=True)
+            if "radius" not in ob:
+                c.bad(f"{where}.radius", "missing")
+            return Circle(centre[0], centre[1], float(r)) if centre and r else None
+        if kind == "rect":
+            if "min" in ob or "max" in ob:
+                lo, hi = c.point(ob.get("min"), f"{where}.min"), c.point(ob.get("max"), f"{where}.max")
+                return Rect(lo[0], lo[1], hi[0], hi[1]) if lo and hi else None
+            centre, size = c.point(ob.get("center"), f"{where}.center"), c.point(ob.get("size"), f"{where}.size")
+            return Rect.centred(centre[0], centre[1], size[0], size[1]) if centre and size else None
+        verts = ob.get("vertices")
+        if not isinstance(verts, list) or len(verts) < 3:
+            c.bad(f"{where}.vertices", "must be a list of at least 3 [x, y] points")
+            return None
+        pts = [c.point(v, f"{where}.vertices[{i}]") for i, v in enumerate(verts)]
+        return Polygon(tuple(p for p in pts if p)) if all(pts) else None  # type: ignore[misc]
+    except ConfigError as exc:
+        c.bad(where, exc.reason)
+        return None
+
+
+def _radio(c: _Checker, t: dict[str, Any], where: str, base: RadioConfig,
+           params: Params | None = None) -> tuple[RadioConfig, float | None]:
+    changes: dict[str, Any] = {}
+    if "latency" in t:
+        try:
+            changes.update(parse_latency(t["latency"]))
+        except ConfigError as exc:
+            c.bad(f"{where}.latency", exc.reason)
+    for key, field_name in (("loss", "loss"), ("loss_edge", "loss_edge")):
+        v = c.number(t, key, where, None, lo=0.0, hi=1.0)
+        if v is not None:
+            changes[field_name] = float(v)
+    bw = c.number(t, "bandwidth", where, None, lo=0.0, lo_open=True)
+    if bw is not None:
+        changes["bandwidth_bps"] = float(bw)
+    q = c.number(t, "queue", where, None, lo=0.0)
+    if q is not None:
+        changes["queue_s"] = float(q)
+    rng = c.number(t, "range", where, None, lo=0.0, lo_open=True)
+    try:
+        return replace(base, **changes), rng
+    except ConfigError as exc:
+        c.bad(f"{where}.{exc.field.split('.')[-1]}", exc.reason)
+        return base, rng
+
+
+def _events(c: _Checker, raw: Any, n0: int, duration: float) -> tuple[Event, ...]:
+    if not isinstance(raw, list):
+        c.bad("events", "must be an array of tables ([[events]])")
+        return ()
+    out: list[Event] = []
+    n, last = n0, -math.inf
+    frozen: set[int] = set()
+    for idx, e in enumerate(raw):
+        where = f"events[{idx}]"
+        if not isinstance(e, dict):
+            c.bad(where, "must be a table")
+            continue
+        kind = e.get("kind")
+        if kind not in EVENT_KINDS:
+            c.bad(f"{where}.kind", f"must be one of {', '.join(EVENT_KINDS)}, got {kind!r}")
+            continue
+        c.keys(e, {"at", "kind"} | _EVENT_KEYS[kind], where)
+        if "at" not in e:
+            c.bad(f"{where}.at", "missing: the simulated time, in seconds")
+            continue
+        at = c.number(e, "at", where, None, lo=0.0)
+        if at is None:
+            continue
+        if at < last:
+            c.bad(f"{where}.at", f"events out of order: {at:g} s comes after {last:g} s")
+        elif at > duration:
+            c.bad(f"{where}.at", f"{at:g} s is after the mission ends ({duration:g} s)")
+        last = max(last, at)
+        uav: int | None = None
+        if kind in ("kill", "freeze", "thaw", "restart"):
+            if "uav" not in e:
+                c.bad(f"{where}.uav", "missing")
+                continue
+            uav = c.number(e, "uav", where, None, lo=0, integer=True)
+            if uav is None:
+                continue
+            if uav >= n:
+                c.bad(f"{where}.uav", f"UAV {uav} does not exist (ids 0…{n - 1} at {at:g} s)")
+                continue
+            if kind == "freeze":
+                frozen.add(uav)
+            elif kind == "thaw":
+                if uav not in frozen:
+                    c.bad(f"{where}.uav", f"UAV {uav} is not frozen at {at:g} s")
+                frozen.discard(uav)
+            out.append(Event(float(at), kind, uav))
+        elif kind == "spawn":
+            pose = None
+            if "pose" in e:
+                p = c.point(e["pose"], f"{where}.pose", 3)
+                pose = (p[0], p[1], math.radians(p[2])) if p else None
+            policy = e.get("policy")
+            if policy is not None and policy not in POLICIES:
+                c.bad(f"{where}.policy", f"must be one of {', '.join(POLICIES)}, got {policy!r}")
+                policy = None
+            out.append(Event(float(at), kind, n, pose, policy))
+            n += 1
+        elif kind == "radio":
+            rc, rng = _radio(c, e, where, RadioConfig())
+            changes = {f.name: getattr(rc, f.name) for f in fields(RadioConfig)
+                       if getattr(rc, f.name) != getattr(RadioConfig(), f.name)}
+            if rng is not None:
+                changes["range_m"] = float(rng)
+            if not changes:
+                c.bad(where, "a radio event must change something (latency, loss, loss_edge, bandwidth, range)")
+            out.append(Event(float(at), kind, radio=changes))
+        elif kind == "partition":
+            groups = e.get("groups")
+            ok = (isinstance(groups, list) and len(groups) >= 2
+                  and all(isinstance(g, list) and g and all(type(u) is int for u in g) for g in groups))
+            if not ok:
+                c.bad(f"{where}.groups", "must be at least two non-empty lists of UAV ids")
+                continue
+            seen: set[int] = set()
+            for g in groups:  # type: ignore[union-attr]
+                for u in g:
+                    if not 0 <= u < n:
+                        c.bad(f"{where}.groups", f"UAV {u} does not exist (ids 0…{n - 1} at {at:g} s)")
+                    if u in seen:
+                        c.bad(f"{where}.groups", f"UAV {u} is in two groups")
+                    seen.add(u)
+            out.append(Event(float(at), kind, groups=tuple(tuple(g) for g in groups)))  # type: ignore[union-attr]
+        else:
+            out.append(Event(float(at), kind))
+    return tuple(out)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    path = Path(path)
+    name = str(path)
+    try:
+        raw = tomllib.loads(path.read_text())
+    except OSError as exc:
+        raise ScenarioError(name, [("(file)", f"cannot read: {exc.strerror}")]) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(name, [("(syntax)", str(exc))]) from None
+    c = _Checker()
+    c.keys(raw, _TOP, "")
+    mission = c.keys(raw.get("mission", {}), _MISSION, "mission")
+    run = c.keys(raw.get("run", {}), _RUN, "run")
+    uavs = c.keys(raw.get("uavs", {}), _UAVS, "uavs")
+    ptable = c.keys(raw.get("params", {}), _PARAMS, "params")
+    radio_t = c.keys(raw.get("radio", {}), _RADIO, "radio")
+
+    seed = c.number(raw, "seed", "", 1, lo=0, integer=True)
+    pchanges: dict[str, Any] = {}
+    if "area" in mission:
+        a = c.point(mission["area"], "mission.area")
+        if a:
+            pchanges["area_w"], pchanges["area_h"] = a
+    cell = c.number(mission, "cell", "mission", None, lo=0.0, lo_open=True)
+    if cell is not None:
+        pchanges["cell"] = float(cell)
+    for k, v in ptable.items():
+        if k in _PARAMS:
+            pchanges[k] = v
+    radio, rng = _radio(c, radio_t, "radio", RadioConfig())
+    if rng is not None:
+        pchanges["Rc"] = float(rng)
+    params = Params()
+    for k, v in pchanges.items():  # one at a time, so that each bad value is named
+        try:
+            Params(**{**params.to_dict(), k: v})
+        except ConfigError as exc:
+            section = "params" if k in _PARAMS else "mission"
+            key = {"area_w": "area", "area_h": "area", "Rc": "range"}.get(k, k)
+            c.bad(f"{'radio' if k == 'Rc' else section}.{key}", exc.reason)
+    try:
+        params = Params(**{**params.to_dict(), **pchanges})
+    except ConfigError as exc:
+        if not c.problems:
+            c.bad(f"params.{exc.field}", exc.reason)
+
+    duration = c.number(mission, "duration", "mission", 1200.0, lo=0.0, lo_open=True)
+    stop: Any = 0.99
+    if "stop_coverage" in mission:
+        stop = (None if mission["stop_coverage"] is False
+                else c.number(mission, "stop_coverage", "mission", 0.99, lo=0.0, hi=1.0, lo_open=True))
+    on_failure = c.choice(mission, "on_failure", "mission", "remove", ("remove", "fly_on"))
+    engine = c.choice(run, "engine", "run", "zenoh", ("zenoh", "inproc"))
+    clock = c.choice(run, "clock", "run", "lockstep", ("lockstep", "realtime"))
+    speed = c.number(run, "speed", "run", 1.0, lo=0.0, lo_open=True)
+    deadline = c.number(run, "deadline", "run", 5.0, lo=0.0, lo_open=True)
+
+    count = c.number(uavs, "count", "uavs", 5, lo=1, hi=1000, integer=True)
+    default_policy = c.choice(uavs, "policy", "uavs", "antiflock", POLICIES)
+    policies = [default_policy] * count
+    per = uavs.get("policies", {})
+    if not isinstance(per, dict):
+        c.bad("uavs.policies", 'must be a table of "id" = "policy"')
+        per = {}
+    for k, v in per.items():
+        if not (k.isdigit() and int(k) < count):
+            c.bad(f"uavs.policies.{k}", f"UAV {k} does not exist (ids 0…{count - 1})")
+        elif v not in POLICIES:
+            c.bad(f"uavs.policies.{k}", f"must be one of {', '.join(POLICIES)}, got {v!r}")
+        else:
+            policies[int(k)] = v
+    initial = None
+    if "initial" in uavs:
+        init = uavs["initial"]
+        if not isinstance(init, list) or len(init) != count:
+            c.bad("uavs.initial", f"must list one [x, y, heading_deg] per UAV ({count})")
+        else:
+            pts = [c.point(p, f"uavs.initial[{i}]", 3) for i, p in enumerate(init)]
+            if all(pts):
+                initial = tuple((p[0], p[1], math.radians(p[2])) for p in pts if p)
+
+    obstacles: list[Obstacle] = []
+    obs_raw = raw.get("obstacles", [])
+    if not isinstance(obs_raw, list):
+        c.bad("obstacles", "must be an array of tables ([[obstacles]])")
+        obs_raw = []
+    for i, ob in enumerate(obs_raw):
+        o = _obstacle(c, ob, f"obstacles[{i}]")
+        if o is not None:
+            obstacles.append(o)
+    events = _events(c, raw.get("events", []), count, float(duration))
+    for key, v in (("name", raw.get("name", path.stem)), ("description", raw.get("description", ""))):
+        if not isinstance(v, str):
+            c.bad(key, f"must be a string, got {v!r}")
+    if c.problems:
+        raise ScenarioError(name, c.problems)
+    try:
+        spec = MissionSpec(params=params, uavs=int(count), seed=int(seed), duration_s=float(duration),
+                           stop_coverage=stop, obstacles=tuple(obstacles),
+                           policies=tuple(policies) if len(set(policies)) > 1 else (default_policy,),
+                           initial=initial, name=str(raw.get("name", path.stem)), radio=radio,
+                           on_failure=on_failure, deadline_s=float(deadline), events=events)
+    except ConfigError as exc:
+        raise ScenarioError(name, [(exc.field, exc.reason)]) from None
+    return Scenario(spec, engine, clock, float(speed), str(raw.get("description", "")), name)
