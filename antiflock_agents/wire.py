@@ -20,10 +20,6 @@ from .beacon import Beacon
 from .errors import ProtocolError
 
 __all__ = [
-    "SupervisorReply",
-    "SupervisorRequest",
-    "decode_supervisor_reply",
-    "decode_supervisor_request",
     "JSON",
     "MAX_PAYLOAD",
     "MSGPACK",
@@ -32,11 +28,15 @@ __all__ = [
     "RadioMsg",
     "ReportMsg",
     "StatusMsg",
+    "SupervisorReply",
+    "SupervisorRequest",
     "TickMsg",
     "decode_command",
     "decode_radio",
     "decode_report",
     "decode_status",
+    "decode_supervisor_reply",
+    "decode_supervisor_request",
     "decode_tick",
     "encode",
 ]

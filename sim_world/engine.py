@@ -18,8 +18,8 @@ import numpy as np
 
 from antiflock_agents.core import AgentCore
 
-from .metrics import GroundTruth, TickMetrics
 from .events import Event
+from .metrics import GroundTruth, TickMetrics
 from .mission import MissionSpec
 from .world import Answer, WorldSim
 

@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any
 
-__all__ = ["Event", "EVENT_KINDS", "PROCESS_KINDS"]
+__all__ = ["EVENT_KINDS", "PROCESS_KINDS", "Event"]
 
 EVENT_KINDS = ("kill", "freeze", "thaw", "restart", "spawn", "radio", "partition", "heal")
 PROCESS_KINDS = ("kill", "freeze", "thaw", "restart", "spawn")  # act on agent processes
@@ -33,7 +33,7 @@ class Event:
     groups: tuple[tuple[int, ...], ...] = ()  # partition
 
     def tick(self, T: float) -> int:
-        return int(round(self.at / T))
+        return round(self.at / T)
 
     def to_dict(self) -> dict[str, Any]:
         d: dict[str, Any] = {"at": self.at, "kind": self.kind}

@@ -292,3 +292,27 @@ async def test_world_killed_agents_exit_and_recording_is_complete_to_last_tick(t
     assert traj[-1] == "" and len(traj) - 2 == 5 * len(ticks)
     s = run.summary()
     assert s["complete"] is False and s["ticks"] <= len(ticks)
+
+
+def test_injected_events_on_real_processes_replay_the_inproc_run(tmp_path):
+    """Kill, freeze/thaw, restart (after a kill, and of a live agent), spawn, partition, heal
+    and a radio change, carried out on real processes by the launcher's supervisor at
+    their exact ticks: the distributed run equals the single-process one, byte for byte."""
+    from deploy.launcher import run_distributed
+    from sim_world.events import Event
+
+    evs = (Event(10.0, "kill", uav=1), Event(15.0, "freeze", uav=2), Event(20.0, "thaw", uav=2),
+           Event(25.0, "restart", uav=3), Event(28.0, "restart", uav=1), Event(30.0, "spawn", uav=5),
+           Event(32.0, "partition", groups=((0, 1, 2), (3, 4, 5))), Event(36.0, "heal"),
+           Event(38.0, "radio", radio={"loss": 0.2}))
+    spec = MissionSpec(seed=3, duration_s=45.0, stop_coverage=None, events=evs)
+    s = run_distributed(spec, tmp_path / "zenoh")
+    assert s["supervisor_actions"] == ["kill 1", "freeze 2", "thaw 2", "restart 3", "restart 1", "spawn 5"]
+    assert s["uavs_total"] == 6 and s["restarts"] == 2 and s["uavs_failed"] == 0
+    assert s["deadline_misses"]["2"] == 25  # frozen from tick 75 to 100
+    ev = [__import__("json").loads(x) for x in (tmp_path / "zenoh" / "events.jsonl").read_text().splitlines()]
+    ticks = {(e["event"], e.get("uav")): e["tick"] for e in ev}
+    assert ticks[("uav_failed", 1)] == 50 and ticks[("uav_frozen", 2)] == 75 and ticks[("uav_thawed", 2)] == 100
+    assert ticks[("uav_restarted", 3)] == 125 and ticks[("uav_spawned", 5)] == 150
+    assert trajectory(tmp_path / "zenoh") == inproc_trajectory(spec, tmp_path)
+    assert leftovers(str(tmp_path)) == []
