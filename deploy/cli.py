@@ -254,6 +254,56 @@ def cmd_scenario_check(a: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 
+def cmd_experiment(a: argparse.Namespace) -> int:
+    from .experiment import load_experiment, mean_curves, run_jobs, write_rows
+    from .paper import comms_report, paper_report
+
+    if a.spec in ("paper", "comms"):
+        out = Path(a.out or f"runs/experiment-{a.spec}")
+        if a.spec == "paper":
+            report = paper_report(out, seeds=a.seeds or 10, workers=a.workers or 2,
+                                  table1_runs=a.table1_runs, distributed=not a.no_distributed)
+        else:
+            report = comms_report(out, seeds=a.seeds or 3)
+        print(str(report))
+        return 0
+    try:
+        exp = load_experiment(a.spec)
+    except ScenarioError as exc:
+        print(f"antiflock: {exc}\nantiflock: nothing was started", file=sys.stderr)
+        return 2
+    out = Path(a.out or f"runs/experiment-{exp.name}")
+    rows = run_jobs(exp.jobs, out, a.workers or exp.workers, label=exp.name)
+    write_rows(rows, out / "results.csv")
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    t_max = max(r["sim_time_s"] for r in rows)
+    curves = mean_curves(out, exp.jobs, t_max)
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for g, c in curves.items():
+        if g != "_t":
+            ax.plot(curves["_t"], 100 * c, label=g)
+    ax.set(xlabel="t (s)", ylabel="mean AC(t) (%)", ylim=(0, 101), title=f"{exp.name}: mean cumulative coverage")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "coverage.png", dpi=110)
+    plt.close(fig)
+    engines = sorted({j.engine for j in exp.jobs})
+    print(f"antiflock: {len(rows)} runs (engine {', '.join(engines)}) → {out}/results.csv, {out}/coverage.png",
+          file=sys.stderr)
+    groups = list(dict.fromkeys(r["group"] for r in rows))
+    for g in groups:
+        sel = [r for r in rows if r["group"] == g]
+        t99 = [r["t99_s"] for r in sel if r["t99_s"] is not None]
+        mean = f"{sum(t99) / len(t99):.1f} s" if t99 else "—"
+        print(f"  {g}: {len(sel)} runs, {len(t99)} reached 99 %, mean t99 {mean}", file=sys.stderr)
+    print(str(out / "results.csv"))
+    return 0
+
+
 def cmd_params(a: argparse.Namespace) -> int:
     if a.json:
         print(json.dumps(Params().to_dict(), indent=2))
@@ -337,6 +387,15 @@ def build_parser() -> argparse.ArgumentParser:
     chk = scs.add_parser("check", help="validate scenario files without running them")
     chk.add_argument("files", nargs="+")
     chk.set_defaults(func=cmd_scenario_check)
+
+    ex = sub.add_parser("experiment", help="run a grid of scenarios × values × seeds (or: paper, comms)")
+    ex.add_argument("spec", help="experiment file (TOML), or 'paper' or 'comms' for the built-in studies")
+    ex.add_argument("--out", help="output directory (default runs/experiment-<name>); rerun to resume")
+    ex.add_argument("--workers", type=int, help="parallel single-process runs (default 2)")
+    ex.add_argument("--seeds", type=int, help="paper/comms: seeds per point (default 10 / 3)")
+    ex.add_argument("--table1-runs", type=int, default=50, help="paper: runs per Table 1 column (default 50)")
+    ex.add_argument("--no-distributed", action="store_true", help="paper: skip the distributed subset")
+    ex.set_defaults(func=cmd_experiment)
 
     p = sub.add_parser("params", help="list the parameters and their defaults")
     p.add_argument("--json", action="store_true")

@@ -86,6 +86,7 @@ class InprocEngine:
         self.progress = progress
         self.sim = WorldSim(spec, out, "inproc")
         self.agents = {i: self._new_agent(i) for i in range(spec.uavs)}
+        self.dead_maps: dict[int, np.ndarray] = {}
 
     @property
     def truth(self) -> GroundTruth:
@@ -101,7 +102,9 @@ class InprocEngine:
         sim = self.sim
         assert ev.uav is not None
         if ev.kind == "kill":
-            self.agents.pop(ev.uav, None)
+            dead = self.agents.pop(ev.uav, None)
+            if dead is not None:  # kept for the record (a killed process could not report it)
+                self.dead_maps[ev.uav] = dead.map.stamps.copy()
             sim.fail(k, ev.uav, "killed")
         elif ev.kind == "freeze":
             sim.freeze(k, ev.uav)
@@ -138,5 +141,6 @@ class InprocEngine:
                     break
         finally:
             sim.extra = {"keyframes_sent": sum(a.stats.keyframes_sent for a in self.agents.values())}
-            summary = sim.finish(reason, {i: a.map.stamps for i, a in self.agents.items()})
+            maps = self.dead_maps | {i: a.map.stamps for i, a in self.agents.items()}
+            summary = sim.finish(reason, dict(sorted(maps.items())))
         return RunResult(summary, _stack(sim.trajectory), _stack(sim.commands), self.agents, sim.truth, self.out)

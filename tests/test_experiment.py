@@ -1,0 +1,90 @@
+"""Experiments: the grid expands, bad files are rejected, an interrupted run resumes."""
+
+from __future__ import annotations
+
+import json
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from deploy.cli import main
+from deploy.experiment import load_experiment, run_jobs
+from deploy.scenario import ScenarioError
+
+SCEN = Path(__file__).parent.parent / "deploy" / "scenarios" / "paper-baseline.toml"
+
+
+def exp_file(tmp_path: Path, body: str) -> Path:
+    p = tmp_path / "exp.toml"
+    p.write_text(textwrap.dedent(body).replace("SCEN", str(SCEN)))
+    return p
+
+
+def test_grid_expands_scenarios_values_and_seeds(tmp_path):
+    e = load_experiment(exp_file(tmp_path, """
+        name = "sweep"
+        seeds = [1, 2]
+        scenarios = ["SCEN"]
+        [grid]
+        "params.k_s" = [0.3, 0.7]
+        uavs = [3, 4, 5]
+    """))
+    assert len(e.jobs) == 2 * 3 * 2 and e.workers == 2
+    assert len({j.run_id for j in e.jobs}) == len(e.jobs)
+    assert {j.group for j in e.jobs} == {f"paper-baseline__params.k_s={k}__uavs={n}" for k in (0.3, 0.7)
+                                          for n in (3, 4, 5)}
+
+
+@pytest.mark.parametrize(("body", "key"), [
+    ('scenarios = ["SCEN"]\nseeds = 0\n', "seeds"),
+    ('scenarios = []\n', "scenarios"),
+    ('scenarios = ["SCEN"]\nengine = "warp"\n', "engine"),
+    ('scenarios = ["SCEN"]\n[grid]\ncolour = [1]\n', "grid.colour"),
+    ('scenarios = ["SCEN"]\nfoo = 1\n', "foo"),
+    ('scenarios = ["SCEN"]\n[grid]\n"params.k_s" = [-1.0]\n', "grid (paper-baseline__params.k_s=-1.0)"),
+])
+def test_bad_experiment_files_name_the_key(tmp_path, body, key):
+    with pytest.raises(ScenarioError) as ei:
+        load_experiment(exp_file(tmp_path, body))
+    assert key in [k for k, _ in ei.value.problems], ei.value.problems
+
+
+def test_interrupted_experiment_resumes_keeping_finished_runs(tmp_path):
+    e = load_experiment(exp_file(tmp_path, """
+        seeds = 2
+        scenarios = ["SCEN"]
+        workers = 1
+        [grid]
+        duration = [10.0, 12.0]
+    """))
+    root = tmp_path / "out"
+    run_jobs(e.jobs[:2], root, 1)  # "interrupted" after two runs
+    first = {j.run_id: (root / "runs" / j.run_id / "summary.json").stat().st_mtime_ns for j in e.jobs[:2]}
+    # a third run died midway: its summary says it is not complete
+    broken = root / "runs" / e.jobs[2].run_id
+    broken.mkdir(parents=True)
+    (broken / "summary.json").write_text(json.dumps({"complete": False}))
+    rows = run_jobs(e.jobs, root, 1)
+    assert len(rows) == 4
+    for rid, mtime in first.items():  # kept, not run again
+        assert (root / "runs" / rid / "summary.json").stat().st_mtime_ns == mtime
+    assert json.loads((broken / "summary.json").read_text())["complete"] is True  # re-run
+    assert sorted(r["ticks"] for r in rows) == [51, 51, 61, 61]
+
+
+def test_experiment_cli_writes_csv_and_plot(tmp_path, capsys):
+    p = exp_file(tmp_path, """
+        seeds = 2
+        scenarios = ["SCEN"]
+        coverage_at = [5.0]
+        [grid]
+        duration = [8.0]
+        "params.k_s" = [0.4, 0.6]
+    """)
+    out = tmp_path / "exp"
+    assert main(["experiment", str(p), "--out", str(out), "--workers", "2"]) == 0
+    lines = (out / "results.csv").read_text().splitlines()
+    assert len(lines) == 5 and "ac_5s" in lines[0] and "engine" in lines[0]
+    assert (out / "coverage.png").stat().st_size > 0
+    assert "reached 99 %" in capsys.readouterr().err
