@@ -55,6 +55,20 @@ def _last_metrics(out: Path) -> tuple[float, float] | None:
     return None
 
 
+def start_router(pg: ProcessGroup, attempts: int = 5) -> str:
+    """An embedded router on a free loopback port; returns its endpoint once it is listening."""
+    for attempt in range(attempts):  # a free port can be taken between probe and bind
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        router = pg.start("router" if attempt == 0 else f"router-{attempt}",
+                          python_cmd("router", "--listen", ep), pipe_stdout=True)
+        try:
+            router.wait_line(lambda s: s.startswith("READY"), timeout=20)
+            return ep
+        except (TimeoutError, RuntimeError):
+            pg.stop([router], grace=1)
+    raise DistributedRunError(f"could not start a router (see {pg.log_dir})")
+
+
 def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", speed: float = 1.0,
                     connect: Sequence[str] = (), run_id: str | None = None, lease_ms: int = 3000,
                     progress: Callable[[float, float], None] | None = None,
@@ -65,20 +79,7 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
     scenario_path = out / "scenario.json"
     write_json_atomic(scenario_path, spec.to_dict() | {"engine": "zenoh"})
     with ProcessGroup(out / "logs") as pg:
-        endpoints = list(connect)
-        if not endpoints:
-            for attempt in range(5):  # a free port can be taken between probe and bind
-                ep = f"tcp/127.0.0.1:{free_port()}"
-                router = pg.start("router" if attempt == 0 else f"router-{attempt}",
-                                  python_cmd("router", "--listen", ep), pipe_stdout=True)
-                try:
-                    router.wait_line(lambda s: s.startswith("READY"), timeout=20)
-                    endpoints = [ep]
-                    break
-                except (TimeoutError, RuntimeError):
-                    pg.stop([router], grace=1)
-            else:
-                raise DistributedRunError(f"could not start a router (see {out / 'logs'})")
+        endpoints = list(connect) or [start_router(pg)]
         print(f"antiflock: run id {run_id}, router {' '.join(endpoints)}", file=sys.stderr)
         conn: list[str] = []
         for ep in endpoints:

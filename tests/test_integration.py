@@ -316,3 +316,21 @@ def test_injected_events_on_real_processes_replay_the_inproc_run(tmp_path):
     assert ticks[("uav_restarted", 3)] == 125 and ticks[("uav_spawned", 5)] == 150
     assert trajectory(tmp_path / "zenoh") == inproc_trajectory(spec, tmp_path)
     assert leftovers(str(tmp_path)) == []
+
+
+async def test_sigterm_stops_an_agent_cleanly_and_the_world_goes_on(tmp_path, pg):
+    spec = MissionSpec(seed=1, duration_s=30.0, stop_coverage=None)
+    async with asyncio.timeout(120):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        async with Observer(ep, run.run_id) as obs:
+            run.start_all()
+            await obs.until_tick(30)
+            agent = run.child("agent-3")
+            agent.popen.send_signal(signal.SIGTERM)
+            assert await asyncio.to_thread(agent.popen.wait) == 0
+            failed = await obs.until_event(lambda e: e["event"] == "uav_failed")
+            assert failed["uav"] == 3
+            assert await run.wait_world(120) == 0
+    assert "stopped by signal" in agent.log_path.read_text()
+    assert run.summary()["uavs_failed"] == 1

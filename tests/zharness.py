@@ -17,7 +17,7 @@ from typing import Any
 
 from antiflock_agents.bus import BoundedQueue, Received, ZenohBus, zenoh_config
 from antiflock_agents.keys import RunKeys
-from deploy.procs import ProcessGroup, free_port, python_cmd
+from deploy.procs import ProcessGroup, python_cmd
 from sim_world.mission import MissionSpec
 from sim_world.recording import write_json_atomic
 
@@ -119,15 +119,3 @@ class Run:
 
     def events(self) -> list[dict[str, Any]]:
         return [json.loads(line) for line in (self.out / "events.jsonl").read_text().splitlines()]
-
-
-def start_router(pg: ProcessGroup) -> str:
-    for _ in range(5):
-        ep = f"tcp/127.0.0.1:{free_port()}"
-        r = pg.start(f"router-{ep.rsplit(':', 1)[1]}", python_cmd("router", "--listen", ep), pipe_stdout=True)
-        try:
-            r.wait_line(lambda s: s.startswith("READY"), timeout=20)
-            return ep
-        except (TimeoutError, RuntimeError):
-            pg.stop([r], grace=1)
-    raise RuntimeError("no router")
