@@ -143,10 +143,11 @@ def paper_report(out: Path, *, seeds: int = 10, table1_runs: int = 50, workers: 
 
     L: list[str] = []
     L += ["# The paper, reproduced", "",
-          f"`antiflock experiment paper` — {len(jobs)} runs ({len(dist_rows)} on the distributed engine), "
-          f"{wall / 60:.1f} min on this machine (runs already on disk are reused). Engine: the single-process "
-          "engine (`inproc`) unless stated; it runs the very agent code of the distributed engine, which gives "
-          "identical trajectories in lockstep with the ideal radio (last section). Seeds "
+          f"`antiflock experiment paper` — {len(jobs)} runs ({len(dist_rows)} on the distributed engine); the runs "
+          f"took {sum(r['wall_s'] or 0 for r in rows) / 60:.1f} min of wall time between them ({workers} in "
+          f"parallel), this invocation {wall / 60:.1f} min (runs already on disk are reused). Engine: the "
+          "single-process engine (`inproc`) unless stated; it runs the very agent code of the distributed "
+          "engine, which gives identical trajectories in lockstep with the ideal radio (last section). Seeds "
           f"1…{seeds} unless stated; 2 km × 2 km, the paper's parameters (docs/algorithm.md).", ""]
     L += ["## Summary against the paper", "",
           "| experiment | paper | ours |", "|---|---|---|",
