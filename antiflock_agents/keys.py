@@ -64,9 +64,12 @@ class RunKeys:
     def supervisor_reply(self) -> str:
         return f"{self.base}/supervisor/reply"
 
+    def supervisor_alive(self, host: str) -> str:
+        return f"{self.base}/alive/supervisor/{host}"
+
     @property
-    def supervisor_alive(self) -> str:
-        return f"{self.base}/alive/supervisor"
+    def all_supervisors_alive(self) -> str:
+        return f"{self.base}/alive/supervisor/*"
 
     # liveliness tokens
     def agent_alive(self, uav: int) -> str:

@@ -304,6 +304,71 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_scenario_resolve(a: argparse.Namespace) -> int:
+    """Write the resolved scenario JSON that world, agents and hosts read (for manual deployments)."""
+    try:
+        sc = load_scenario(a.file)
+    except ScenarioError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    text = json.dumps(sc.spec.to_dict() | {"engine": "zenoh"}, indent=2) + "\n"
+    if a.out:
+        Path(a.out).write_text(text)
+    else:
+        sys.stdout.write(text)
+    return 0
+
+
+def cmd_host(a: argparse.Namespace) -> int:
+    """A per-machine supervisor: starts this machine's agents and acts on them for the world."""
+    import signal as _signal
+
+    from antiflock_agents.bus import BusError
+
+    from .procs import ProcessGroup, python_cmd
+    from .supervisor import Supervisor
+
+    _logging(a.verbose)
+    try:
+        scenario = _load_scenario_json(a.scenario)
+        uavs = [int(u) for u in a.uavs.split(",")] if a.uavs else []
+        n = int(scenario["uavs"])
+        for u in uavs:
+            if not 0 <= u < n:
+                raise ConfigError("--uavs", f"UAV {u} does not exist in the scenario (ids 0…{n - 1})")
+        conf = _zenoh_conf(a, "client")
+    except (ConfigError, KeyError, ValueError) as exc:
+        print(f"antiflock host: error: {exc}", file=sys.stderr)
+        return 2
+    conn = [x for ep in a.connect or [] for x in ("--connect", ep)]
+
+    def agent_argv(i: int) -> list[str]:
+        return python_cmd("agent", "--id", str(i), "--scenario", a.scenario, "--run-id", a.run_id,
+                          "--lease-ms", str(a.lease_ms), *conn)
+
+    stop = {"now": False}
+    for sig in (_signal.SIGTERM, _signal.SIGINT):
+        _signal.signal(sig, lambda *_: stop.update(now=True))
+    log_dir = Path(a.log_dir or f"host-{a.name}-logs")
+    with ProcessGroup(log_dir) as pg:
+        try:
+            sup = Supervisor(pg, a.run_id, conf, agent_argv, uavs=uavs, host=a.name, spawns=a.spawn)
+        except BusError as exc:
+            print(f"antiflock host: error: {exc}", file=sys.stderr)
+            return 1
+        try:
+            for i in uavs:
+                sup.start_agent(i)
+            print(f"antiflock host {a.name}: agents {uavs} of run {a.run_id} (logs in {log_dir}/)", file=sys.stderr)
+            while not stop["now"]:
+                sup.serve(timeout=0.2)
+                if uavs and a.exit_with_agents and all(not c.alive() for c in pg.children):
+                    break
+        finally:
+            sup.close()
+    return 0
+
+
 def cmd_params(a: argparse.Namespace) -> int:
     if a.json:
         print(json.dumps(Params().to_dict(), indent=2))
@@ -387,6 +452,10 @@ def build_parser() -> argparse.ArgumentParser:
     chk = scs.add_parser("check", help="validate scenario files without running them")
     chk.add_argument("files", nargs="+")
     chk.set_defaults(func=cmd_scenario_check)
+    res = scs.add_parser("resolve", help="write the resolved scenario JSON for world, agents and hosts")
+    res.add_argument("file")
+    res.add_argument("--out", help="file to write (default: standard output)")
+    res.set_defaults(func=cmd_scenario_resolve)
 
     ex = sub.add_parser("experiment", help="run a grid of scenarios × values × seeds (or: paper, comms)")
     ex.add_argument("spec", help="experiment file (TOML), or 'paper' or 'comms' for the built-in studies")
@@ -396,6 +465,19 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--table1-runs", type=int, default=50, help="paper: runs per Table 1 column (default 50)")
     ex.add_argument("--no-distributed", action="store_true", help="paper: skip the distributed subset")
     ex.set_defaults(func=cmd_experiment)
+
+    h = sub.add_parser("host", help="per-machine supervisor: run this machine's agents, inject their failures")
+    h.add_argument("--scenario", required=True, help="resolved scenario JSON (the run's scenario.json)")
+    h.add_argument("--run-id", required=True)
+    h.add_argument("--uavs", default="", help="comma-separated ids of the agents this machine runs")
+    h.add_argument("--name", default="local", help="this host's name (default local)")
+    h.add_argument("--spawn", action="store_true", help="this host starts UAVs of 'spawn' events")
+    h.add_argument("--lease-ms", type=int, default=3000)
+    h.add_argument("--log-dir", help="agent logs (default host-<name>-logs/)")
+    h.add_argument("--exit-with-agents", action="store_true", help="exit once all its agents have exited")
+    h.add_argument("-v", "--verbose", action="store_true")
+    _zenoh_args(h)
+    h.set_defaults(func=cmd_host)
 
     p = sub.add_parser("params", help="list the parameters and their defaults")
     p.add_argument("--json", action="store_true")

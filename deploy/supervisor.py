@@ -35,17 +35,19 @@ log = logging.getLogger("antiflock.supervisor")
 class Supervisor:
     def __init__(self, pg: ProcessGroup, run_id: str, conf: zenoh.Config,
                  agent_argv: Callable[[int], Sequence[str]], uavs: Sequence[int] | None = None,
-                 agent_env: dict[str, str] | None = None) -> None:
+                 agent_env: dict[str, str] | None = None, host: str = "local", spawns: bool = True) -> None:
         self.pg = pg
         self.keys = RunKeys(run_id)
         self.agent_argv = agent_argv
         self.agent_env = agent_env
         self.local = set(uavs) if uavs is not None else None  # None: every UAV is ours
+        self.spawns = spawns  # this host starts the UAVs of "spawn" events
+        self.host = host
         self.requests: queue.SimpleQueue[bytes] = queue.SimpleQueue()
         self.session = open_session(conf)
         self._sub = self.session.declare_subscriber(
             self.keys.supervisor_request, lambda s: self.requests.put(s.payload.to_bytes()))
-        self._token = self.session.liveliness().declare_token(self.keys.supervisor_alive)
+        self._token = self.session.liveliness().declare_token(self.keys.supervisor_alive(host))
         self.actions: list[tuple[str, int]] = []
 
     def close(self) -> None:
@@ -79,7 +81,12 @@ class Supervisor:
         except ProtocolError as exc:
             log.warning("dropped a malformed supervisor request: %s", exc)
             return
-        if self.local is not None and req.uav not in self.local and req.action != "spawn":
+        if req.action == "spawn":
+            if not self.spawns:
+                return  # another host starts new UAVs
+            if self.local is not None:
+                self.local.add(req.uav)
+        elif self.local is not None and req.uav not in self.local:
             return  # another host's agent
         ok, detail = True, ""
         child = self.agent(req.uav)

@@ -101,7 +101,7 @@ class _World:
         self.reports: BoundedQueue[Received] = BoundedQueue(4096)
         self.agents = {i: _AgentState() for i in range(spec.max_uavs)}
         self.replies: BoundedQueue[Received] = BoundedQueue(1024)
-        self.supervisor_present = False
+        self.supervisors: set[str] = set()  # hosts whose supervisor is present
         self.expect_gone: dict[int, str] = {}  # uav → reason, for injected kills and restarts
         self._req = 0
         self._pubs: dict[tuple[str, int], zenoh.Publisher] = {}
@@ -114,7 +114,7 @@ class _World:
         k = self.keys
         self.bus.subscribe(k.all_commands, self.inq)  # type: ignore[arg-type]
         self.bus.watch_liveliness(k.all_agents_alive, self.inq)  # type: ignore[arg-type]
-        self.bus.watch_liveliness(k.supervisor_alive, self.inq)  # type: ignore[arg-type]
+        self.bus.watch_liveliness(k.all_supervisors_alive, self.inq)  # type: ignore[arg-type]
         self.bus.subscribe(k.all_reports, self.reports)
         self.bus.subscribe(k.supervisor_reply, self.replies)
         self.bus.subscribe(k.all_agent_telemetry, self.inq)  # type: ignore[arg-type]
@@ -141,8 +141,9 @@ class _World:
         self.event_pub.put(json.dumps(rec).encode())
 
     def _on_liveliness(self, k: int, ch: LivelinessChange) -> None:
-        if ch.key == self.keys.supervisor_alive:
-            self.supervisor_present = ch.alive
+        if ch.key.startswith(self.keys.base + "/alive/supervisor/"):
+            host = ch.key.rsplit("/", 1)[1]
+            (self.supervisors.add if ch.alive else self.supervisors.discard)(host)
             return
         uav = RunKeys.uav_of(ch.key, "alive")
         if uav is None or uav not in self.agents:
@@ -325,7 +326,7 @@ class _World:
         try:
             async with asyncio.timeout(self.cfg.wait_agents_s):
                 while not (all(self.agents[i].token for i in range(self.spec.uavs))
-                           and (self.supervisor_present or not need_sup)):
+                           and (self.supervisors or not need_sup)):
                     self._dispatch(0, await self.inq.get(), answers)
         except TimeoutError:
             missing = [i for i in range(self.spec.uavs) if not self.agents[i].token]

@@ -21,13 +21,14 @@ import pytest
 from antiflock_agents.beacon import Beacon
 from antiflock_agents.params import Params
 from antiflock_agents.wire import SCHEMA_VERSION, CommandMsg, encode
+from deploy.launcher import start_router
 from deploy.procs import ProcessGroup
 from sim_world.engine import InprocEngine
 from sim_world.events import Event
 from sim_world.mission import MissionSpec
 from sim_world.radio import RadioConfig
 
-from .zharness import Observer, Run, leftovers, start_router
+from .zharness import Observer, Run, leftovers
 
 pytestmark = pytest.mark.integration
 
@@ -334,3 +335,31 @@ async def test_sigterm_stops_an_agent_cleanly_and_the_world_goes_on(tmp_path, pg
             assert await run.wait_world(120) == 0
     assert "stopped by signal" in agent.log_path.read_text()
     assert run.summary()["uavs_failed"] == 1
+
+
+async def test_pieces_started_by_hand_with_two_host_supervisors(tmp_path, pg):
+    """The multi-machine layout on one machine: a router, the world, and two `antiflock host`
+    supervisors each running part of the swarm; a kill event reaches an agent of the second
+    host through its supervisor, and the run equals the single-process one."""
+    scen = tmp_path / "s.toml"
+    scen.write_text('seed = 4\n[mission]\nduration = 40.0\nstop_coverage = false\n'
+                    '[[events]]\nat = 20.0\nkind = "kill"\nuav = 4\n')
+    resolved = tmp_path / "scenario.json"
+    assert subprocess.run([sys.executable, "-m", "deploy.cli", "scenario", "resolve", str(scen), "--out",
+                           str(resolved)], timeout=60).returncode == 0
+    spec = MissionSpec.from_dict(__import__("json").loads(resolved.read_text()))
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run_id = "hosts-" + os.urandom(3).hex()
+        out = tmp_path / "run"
+        world = pg.start("world", [sys.executable, "-m", "deploy.cli", "world", "--scenario", str(resolved),
+                                   "--run-id", run_id, "--out", str(out), "--connect", ep])
+        for name, uavs in (("a", "0,1,2"), ("b", "3,4")):
+            pg.start(f"host-{name}", [sys.executable, "-m", "deploy.cli", "host", "--scenario", str(resolved),
+                                      "--run-id", run_id, "--uavs", uavs, "--name", name, "--connect", ep,
+                                      "--log-dir", str(tmp_path / f"logs-{name}")])
+        assert await asyncio.to_thread(world.popen.wait) == 0
+    s = __import__("json").loads((out / "summary.json").read_text())
+    assert s["uavs_failed"] == 1 and s["event_counts"]["uav_failed"] == 1
+    assert "kill agent 4: done" in (tmp_path / "logs" / "host-b.log").read_text()
+    assert trajectory(out) == inproc_trajectory(spec, tmp_path)
