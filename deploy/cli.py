@@ -304,6 +304,22 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_monitor(a: argparse.Namespace) -> int:
+    from antiflock_agents.bus import BusError
+
+    from .monitor import monitor_live, show_finished
+
+    if a.run and Path(a.run).is_dir():
+        return show_finished(Path(a.run))
+    try:
+        conf = _zenoh_conf(a, "client")
+        return monitor_live(conf, a.run, frames=a.frames, plain=a.plain or not sys.stdout.isatty(),
+                            wait_s=a.wait)
+    except (ConfigError, BusError) as exc:
+        print(f"antiflock monitor: error: {exc}", file=sys.stderr)
+        return 1
+
+
 def cmd_scenario_resolve(a: argparse.Namespace) -> int:
     """Write the resolved scenario JSON that world, agents and hosts read (for manual deployments)."""
     try:
@@ -340,7 +356,10 @@ def cmd_host(a: argparse.Namespace) -> int:
     except (ConfigError, KeyError, ValueError) as exc:
         print(f"antiflock host: error: {exc}", file=sys.stderr)
         return 2
+    # the agents get this host's Zenoh settings: file, endpoints, overrides
     conn = [x for ep in a.connect or [] for x in ("--connect", ep)]
+    conn += ["--zenoh-config", a.zenoh_config] if a.zenoh_config else []
+    conn += [x for kv in a.cfg or [] for x in ("--cfg", kv)]
 
     def agent_argv(i: int) -> list[str]:
         return python_cmd("agent", "--id", str(i), "--scenario", a.scenario, "--run-id", a.run_id,
@@ -465,6 +484,14 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--table1-runs", type=int, default=50, help="paper: runs per Table 1 column (default 50)")
     ex.add_argument("--no-distributed", action="store_true", help="paper: skip the distributed subset")
     ex.set_defaults(func=cmd_experiment)
+
+    mo = sub.add_parser("monitor", help="live terminal view of a run (or of a finished run directory)")
+    mo.add_argument("run", nargs="?", help="run id (default: the first run seen) or a run directory")
+    mo.add_argument("--frames", type=int, help="exit after this many redraws")
+    mo.add_argument("--plain", action="store_true", help="print frames one after another (no screen control)")
+    mo.add_argument("--wait", type=float, default=30.0, help="give up if no run is seen within this (default 30 s)")
+    _zenoh_args(mo)
+    mo.set_defaults(func=cmd_monitor)
 
     h = sub.add_parser("host", help="per-machine supervisor: run this machine's agents, inject their failures")
     h.add_argument("--scenario", required=True, help="resolved scenario JSON (the run's scenario.json)")

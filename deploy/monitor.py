@@ -1,0 +1,157 @@
+"""``antiflock monitor``: a live terminal view of a running swarm, from its Zenoh telemetry.
+
+It is a plain Zenoh client: it subscribes to ``antiflock/<run>/telemetry/**`` and watches
+the run's liveliness tokens, exactly as any third-party monitor could (docs/protocol.md).
+Without a run id it follows the first run whose world it sees. It redraws in place a few
+times a second and exits on Ctrl-C, when the world's token vanishes (the run ended), or
+after ``frames`` redraws. Given a run directory instead, it shows the finished run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import queue
+import signal
+import sys
+import time
+from collections import deque
+from pathlib import Path
+from typing import Any, TextIO
+
+import zenoh
+
+from antiflock_agents.bus import open_session
+
+__all__ = ["monitor_live", "render", "show_finished"]
+
+
+def _bar(frac: float, width: int = 30) -> str:
+    n = round(width * max(0.0, min(1.0, frac)))
+    return "█" * n + "·" * (width - n)
+
+
+def render(run: str, swarm: dict[str, Any] | None, agents: dict[int, dict[str, Any]], events: deque[dict[str, Any]],
+           alive: set[str], ended: bool = False) -> str:
+    """One frame as text (pure: the tests call it)."""
+    lines = [f"antiflock monitor — run {run}{'  (ended)' if ended else ''}"]
+    if swarm is None:
+        lines.append("waiting for telemetry…")
+        return "\n".join(lines)
+    cov, inst = swarm["coverage"], swarm["instantaneous"]
+    lines.append(f"tick {swarm['tick']}  t = {swarm['t']:.1f} s  live UAVs {swarm['alive']}  "
+                 f"processes alive {len(alive)}")
+    lines.append(f"coverage {_bar(cov)} {100 * cov:6.2f} %   instantaneous {100 * inst:5.2f} %")
+    r = swarm.get("radio", {})
+    lines.append(f"radio: {r.get('sent', 0)} sent, {r.get('delivered', 0)} delivered, {r.get('dropped', 0)} dropped")
+    lines.append("")
+    lines.append(f"{'UAV':>4} {'x (m)':>8} {'y (m)':>8} {'head°':>6} {'w':>7} {'status':<12} {'neighbours':<14} "
+                 f"{'map':>6}")
+    for u in swarm["uavs"]:
+        a = agents.get(u["id"], {})
+        nb = ",".join(map(str, a.get("neighbours", []))) or "-"
+        known = f"{100 * a['known']:.0f}%" if "known" in a else "?"
+        lines.append(f"{u['id']:>4} {u['x']:8.1f} {u['y']:8.1f} {math.degrees(u['phi']):6.0f} {u['w']:7.3f} "
+                     f"{u['status']:<12} {nb:<14} {known:>6}")
+    lines.append("")
+    lines.append("recent events:")
+    for e in list(events)[-8:]:
+        extra = {k: v for k, v in e.items() if k not in ("tick", "t", "event")}
+        lines.append(f"  t={e['t']:7.1f} s  {e['event']:<22} {json.dumps(extra) if extra else ''}")
+    return "\n".join(lines)
+
+
+def monitor_live(conf: zenoh.Config, run: str | None, *, frames: int | None = None, plain: bool = False,
+                 out: TextIO = sys.stdout, refresh_s: float = 0.25, wait_s: float = 30.0) -> int:
+    """Follow a run until it ends (0), Ctrl-C (0) or no run is seen within ``wait_s`` (1)."""
+    inbox: queue.SimpleQueue[tuple[str, str, bytes | bool]] = queue.SimpleQueue()
+    session = open_session(conf)
+    decl: list[Any] = []
+    stop = {"now": False}
+    old = signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
+
+    def on_tel(s: zenoh.Sample) -> None:
+        inbox.put(("tel", str(s.key_expr), s.payload.to_bytes()))
+
+    def on_alive(s: zenoh.Sample) -> None:
+        inbox.put(("alive", str(s.key_expr), s.kind != zenoh.SampleKind.DELETE))
+
+    try:
+        decl.append(session.liveliness().declare_subscriber("antiflock/*/alive/**", on_alive, history=True))
+        decl.append(session.declare_subscriber("antiflock/*/telemetry/**", on_tel))
+        swarm: dict[str, Any] | None = None
+        agents: dict[int, dict[str, Any]] = {}
+        events: deque[dict[str, Any]] = deque(maxlen=50)
+        alive: set[str] = set()
+        ended, seen_world, drawn = False, False, 0
+        deadline = time.monotonic() + wait_s
+        while not stop["now"]:
+            next_draw = time.monotonic() + refresh_s
+            while (left := next_draw - time.monotonic()) > 0:
+                try:
+                    kind, key, val = inbox.get(timeout=left)
+                except queue.Empty:
+                    break
+                parts = key.split("/")
+                if run is None and kind == "alive" and parts[2:4] == ["alive", "world"] and val:
+                    run = parts[1]  # follow the first run whose world appears
+                if run is None or parts[1] != run:
+                    continue
+                if kind == "alive":
+                    if val:
+                        alive.add(key)
+                    else:
+                        alive.discard(key)
+                    if parts[3] == "world":
+                        seen_world = seen_world or bool(val)
+                        ended = ended or (seen_world and not val)
+                    continue
+                try:
+                    data = json.loads(val)  # type: ignore[arg-type]
+                except ValueError:
+                    continue
+                if parts[3] == "swarm":
+                    swarm = data
+                elif parts[3] == "agent" and isinstance(data, dict):
+                    agents[int(parts[4])] = data
+                elif parts[3] == "events":
+                    events.append(data)
+            if run is None:
+                if time.monotonic() > deadline:
+                    print("antiflock monitor: no run seen", file=sys.stderr)
+                    return 1
+                continue
+            frame = render(run, swarm, agents, events, alive, ended)
+            out.write(frame + "\n\n" if plain else "\x1b[H\x1b[2J" + frame + "\n")
+            out.flush()
+            drawn += 1
+            if ended or (frames is not None and drawn >= frames):
+                break
+        return 0
+    finally:
+        signal.signal(signal.SIGINT, old)
+        for d in decl:
+            d.undeclare()
+        session.close()
+
+
+def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
+    """The last state of a finished (or dead) run, from its directory."""
+    from .plots import read_csv
+
+    s = json.loads((run_dir / "summary.json").read_text())
+    tr = read_csv(run_dir / "trajectory.csv")
+    m = read_csv(run_dir / "metrics.csv")
+    last = tr["tick"] == tr["tick"].max()
+    uavs = [{"id": int(i), "x": float(x), "y": float(y), "phi": float(p), "w": float(w),
+             "status": "active" if al else "failed"}
+            for i, x, y, p, w, al in zip(tr["uav"][last], tr["x"][last], tr["y"][last], tr["phi"][last],
+                                         tr["w"][last], tr["alive"][last], strict=True)]
+    swarm = {"tick": int(m["tick"][-1]), "t": float(m["t"][-1]), "coverage": float(m["coverage"][-1]),
+             "instantaneous": float(m["instantaneous"][-1]), "alive": int(m["alive"][-1]), "uavs": uavs,
+             "radio": {"sent": s.get("messages_sent", 0), "delivered": s.get("messages_delivered", 0),
+                       "dropped": s.get("messages_dropped", 0)}}
+    agents = {int(k): v for k, v in s.get("agents", {}).items()}
+    events = deque(json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines())
+    out.write(render(str(run_dir), swarm, agents, events, set(), ended=True) + "\n")
+    return 0

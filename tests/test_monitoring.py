@@ -1,0 +1,110 @@
+"""Watching a live run: `antiflock monitor` and the stock zenoh-cli commands of docs/monitoring.md."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import re
+import select
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from deploy.launcher import start_router
+from deploy.monitor import show_finished
+from deploy.procs import ProcessGroup
+from sim_world.mission import MissionSpec
+
+from .zharness import Observer, Run, leftovers
+
+pytestmark = pytest.mark.integration
+ZENOH = shutil.which("zenoh") or str(Path(sys.executable).parent / "zenoh")
+
+
+@pytest.fixture
+def pg(tmp_path):
+    group = ProcessGroup(tmp_path / "logs")
+    try:
+        yield group
+    finally:
+        group.stop_all(grace=3)
+        assert leftovers(str(tmp_path)) == []
+
+
+def _lines_until(proc: subprocess.Popen[bytes], pred, timeout: float) -> list[str]:
+    """Read a child's stdout until a line satisfies ``pred`` (event-driven, select)."""
+    assert proc.stdout is not None
+    fd, buf, lines = proc.stdout.fileno(), b"", []
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([fd], [], [], deadline - time.monotonic())
+        if not ready:
+            continue
+        chunk = os.read(fd, 65536)
+        if not chunk:
+            break
+        buf += chunk
+        *done, buf = buf.split(b"\n")
+        for raw in done:
+            lines.append(raw.decode(errors="replace"))
+            if pred(lines[-1]):
+                return lines
+    raise AssertionError(f"no matching line within {timeout} s; got {lines[-5:]}")
+
+
+async def test_monitor_and_zenoh_cli_show_a_live_run(tmp_path, pg):
+    spec = MissionSpec(seed=1, duration_s=600.0, stop_coverage=None)
+    async with asyncio.timeout(120):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        async with Observer(ep, run.run_id) as obs:
+            run.start_all()
+            await obs.until_tick(20)
+        # antiflock monitor, following the run by its id
+        mon = await asyncio.to_thread(subprocess.run, [
+            sys.executable, "-m", "deploy.cli", "monitor", run.run_id, "--connect", ep, "--frames", "6",
+            "--plain"], capture_output=True, text=True, timeout=60)
+        assert mon.returncode == 0, mon.stderr
+        frame = mon.stdout.strip().split("\n\n\n")[-1] if "\n\n\n" in mon.stdout else mon.stdout
+        assert f"run {run.run_id}" in frame and "coverage" in frame
+        rows = re.findall(r"^\s+(\d) +[\d.-]+ +[\d.-]+ +-?\d+ +-?[\d.]+ active", mon.stdout, re.M)
+        assert {"0", "1", "2", "3", "4"} <= set(rows)
+
+        # the documented zenoh-cli commands (docs/monitoring.md)
+        common = [ZENOH, "--mode", "client", "--connect", ep, "--cfg", "scouting/multicast/enabled:false"]
+        sub = subprocess.Popen([*common, "subscribe", "--decoder", "text", "-k",
+                                f"antiflock/{run.run_id}/telemetry/swarm"], stdout=subprocess.PIPE,
+                               stderr=subprocess.DEVNULL)
+        try:
+            lines = await asyncio.to_thread(_lines_until, sub, lambda s: '"tick"' in s, 30)
+            tel = json.loads(lines[-1][lines[-1].index("{"):])
+            assert tel["alive"] == 5 and len(tel["uavs"]) == 5 and 0 < tel["coverage"] < 1
+        finally:
+            sub.kill()
+            sub.wait()
+            assert sub.stdout is not None
+            sub.stdout.close()
+        live = await asyncio.to_thread(subprocess.run, [*common, "liveliness", "get", "-k",
+                                                        f"antiflock/{run.run_id}/alive/**", "-t", "3"],
+                                       capture_output=True, text=True, timeout=30)
+        keys = {json.loads(x)["key"] for x in live.stdout.splitlines() if x.startswith("{")}
+        assert keys == {f"antiflock/{run.run_id}/alive/world"} | {
+            f"antiflock/{run.run_id}/alive/agent/{i}" for i in range(5)}
+
+
+def test_monitor_shows_a_finished_run(tmp_path):
+    from sim_world.engine import InprocEngine
+    from sim_world.events import Event
+    InprocEngine(MissionSpec(seed=2, duration_s=30.0, stop_coverage=None, events=(Event(10.0, "kill", uav=3),)),
+                 out=tmp_path / "r").run()
+    import io
+    buf = io.StringIO()
+    assert show_finished(tmp_path / "r", buf) == 0
+    text = buf.getvalue()
+    assert "(ended)" in text and "tick 150" in text and "live UAVs 4" in text
+    assert re.search(r"^\s+3 .* failed", text, re.M) and "uav_failed" in text
