@@ -79,6 +79,7 @@ class _AgentState:
     last_answer_tick: int = -1
     rejoin_pending: bool = False
     generation: int = 0  # liveliness tokens seen (a restarted process brings a new one)
+    answer_ms: list[float] = field(default_factory=list)  # lockstep: tick sent → command received
 
 
 @dataclass(slots=True)
@@ -105,6 +106,7 @@ class _World:
         self.expect_gone: dict[int, str] = {}  # uav → reason, for injected kills and restarts
         self._req = 0
         self._pubs: dict[tuple[str, int], zenoh.Publisher] = {}
+        self._tick_sent_at: float | None = None
         self.agent_telemetry: dict[int, dict[str, Any]] = {}
         self.counters = _Counters()
         self.stop = asyncio.Event()
@@ -189,6 +191,8 @@ class _World:
         if self.sim.failed[uav] and not st.rejoin_pending:
             return None
         st.last_answer_tick = msg.tick
+        if self._tick_sent_at is not None and len(st.answer_ms) < 100_000:
+            st.answer_ms.append(1000.0 * (time.perf_counter() - self._tick_sent_at))
         answers[uav] = Answer(msg.w, msg.target_x, msg.target_y, msg.beacon, msg.known)
         return uav
 
@@ -347,7 +351,7 @@ class _World:
             self._drain(k, answers)
             answers.clear()  # nothing can answer k before k is sent
             rec = self._send_ticks(k, sim.deliver(k))
-            t0 = time.perf_counter()
+            t0 = self._tick_sent_at = time.perf_counter()
             waiting = {i for i in rec if self.agents[i].responsive}
             # one timer per tick, not per message: the wait is the hot path of lockstep
             with contextlib.suppress(TimeoutError):
@@ -464,6 +468,8 @@ class _World:
             "messages_rejected": sum(self.counters.rejected.values()),
             "rejected_reasons": self.counters.rejected,
             "world_wait_s": round(self.wait_s, 3),
+            "answer_ms_p50": {str(i): round(float(np.percentile(s.answer_ms, 50)), 3)
+                              for i, s in self.agents.items() if s.answer_ms},
             "agents": {str(i): t for i, t in sorted(self.agent_telemetry.items())},
         }
 

@@ -1,0 +1,124 @@
+"""Multi-host on one machine: Linux network namespaces joined by veth pairs.
+
+The router lives in one namespace, the world in another, the agents in two more ("hosts"
+a and b), each host with its own `antiflock host` supervisor. `tc netem` adds 20 ms of
+delay each way (and 0.5 % loss) on host b's link; on a kernel without the netem qdisc (as
+on this project's CI machines) a delaying TCP relay inside host b's namespace adds the same
+20 ms each way instead. The run completes; a kill event reaches an agent of host
+b through its supervisor; and b's agents answer the world's ticks measurably later.
+Only addresses inside these namespaces are used. Needs root and `ip netns`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import secrets
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from deploy.procs import ProcessGroup, python_cmd
+
+from .zharness import leftovers
+
+pytestmark = pytest.mark.integration
+
+
+def _sh(*args: str) -> None:
+    subprocess.run(list(args), check=True, capture_output=True, timeout=30)
+
+
+def _netns_available() -> str | None:
+    if os.geteuid() != 0:
+        return "needs root for ip netns"
+    if not shutil.which("ip") or not shutil.which("tc"):
+        return "iproute2 (ip, tc) is not installed"
+    probe = f"afprobe{secrets.token_hex(2)}"
+    try:
+        _sh("ip", "netns", "add", probe)
+    except (subprocess.CalledProcessError, OSError) as exc:
+        return f"ip netns add failed: {exc}"
+    _sh("ip", "netns", "del", probe)
+    return None
+
+
+@pytest.fixture
+def netns():
+    why = _netns_available()
+    if why:
+        pytest.skip(why)
+    tag = secrets.token_hex(2)
+    names = {role: f"af{tag}{role}" for role in ("r", "w", "a", "b")}
+    made: list[str] = []
+    try:
+        for ns in names.values():
+            _sh("ip", "netns", "add", ns)
+            made.append(ns)
+            _sh("ip", "-n", ns, "link", "set", "lo", "up")
+        for idx, role in enumerate(("w", "a", "b"), start=1):
+            rv, hv = f"r{role}{tag}", f"h{role}{tag}"
+            _sh("ip", "link", "add", rv, "type", "veth", "peer", "name", hv)
+            _sh("ip", "link", "set", rv, "netns", names["r"])
+            _sh("ip", "link", "set", hv, "netns", names[role])
+            _sh("ip", "-n", names["r"], "addr", "add", f"10.213.{idx}.1/24", "dev", rv)
+            _sh("ip", "-n", names[role], "addr", "add", f"10.213.{idx}.2/24", "dev", hv)
+            _sh("ip", "-n", names["r"], "link", "set", rv, "up")
+            _sh("ip", "-n", names[role], "link", "set", hv, "up")
+            if role == "b":  # a slow link to host b: 20 ms each way
+                try:
+                    _sh("ip", "netns", "exec", names["b"], "tc", "qdisc", "add", "dev", hv, "root", "netem",
+                        "delay", "20ms", "loss", "0.5%")
+                    names["netem"] = "yes"
+                except subprocess.CalledProcessError:
+                    # this kernel has no netem qdisc: delay host b's link with a TCP relay in its
+                    # namespace instead (tests/delay_relay.py), the same 20 ms each way
+                    names["netem"] = ""
+        yield names
+    finally:
+        for ns in made:
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
+
+
+def test_router_world_and_two_hosts_in_separate_namespaces(tmp_path, netns):
+    scen = tmp_path / "s.toml"
+    scen.write_text('seed = 5\n[mission]\nduration = 16.0\nstop_coverage = false\n'
+                    '[[events]]\nat = 8.0\nkind = "kill"\nuav = 4\n')
+    resolved = tmp_path / "scenario.json"
+    subprocess.run(python_cmd("scenario", "resolve", str(scen), "--out", str(resolved)), check=True, timeout=60)
+    out = tmp_path / "run"
+    run_id = "netns-" + secrets.token_hex(3)
+    pg = ProcessGroup(tmp_path / "logs")
+
+    def in_ns(role: str, *args: str) -> list[str]:
+        return ["ip", "netns", "exec", netns[role], sys.executable, "-m", "deploy.cli", *args]
+
+    try:
+        router = pg.start("router", in_ns("r", "router", "--listen", "tcp/0.0.0.0:7447"), pipe_stdout=True)
+        router.wait_line(lambda s: s.startswith("READY"), timeout=30)
+        world = pg.start("world", in_ns("w", "world", "--scenario", str(resolved), "--run-id", run_id,
+                                        "--out", str(out), "--connect", "tcp/10.213.1.1:7447"))
+        b_router = "tcp/10.213.3.1:7447"
+        if not netns["netem"]:
+            relay = pg.start("relay", ["ip", "netns", "exec", netns["b"], sys.executable,
+                                       str(Path(__file__).with_name("delay_relay.py")),
+                                       "127.0.0.1", "7447", "10.213.3.1", "7447", "20"], pipe_stdout=True)
+            relay.wait_line(lambda s: s == "READY", timeout=30)
+            b_router = "tcp/127.0.0.1:7447"
+        for role, ep, uavs in (("a", "tcp/10.213.2.1:7447", "0,1,2"), ("b", b_router, "3,4")):
+            pg.start(f"host-{role}", in_ns(role, "host", "--scenario", str(resolved), "--run-id", run_id,
+                                           "--uavs", uavs, "--name", role, "--connect", ep,
+                                           "--log-dir", str(tmp_path / f"logs-{role}")))
+        assert world.popen.wait(timeout=240) == 0, world.tail()
+    finally:
+        pg.stop_all(grace=3)
+    assert leftovers(str(tmp_path)) == []
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] and s["ticks"] == 81 and s["uavs_failed"] == 1
+    assert "kill agent 4: done" in (tmp_path / "logs" / "host-b.log").read_text()
+    p50 = {int(k): v for k, v in s["answer_ms_p50"].items()}
+    # host b's agents sit behind 20 ms each way: their answers come ≥ 40 ms after the tick
+    assert min(p50[3], p50[4]) >= 40.0 > max(p50[0], p50[1], p50[2])
