@@ -96,6 +96,14 @@ class RunKeys:
     def telemetry_uav(self, uav: int) -> str:
         return f"{self.base}/telemetry/uav/{uav}"
 
+    @property
+    def telemetry_coverage(self) -> str:
+        return f"{self.base}/telemetry/coverage"
+
+    @property
+    def telemetry_scenario(self) -> str:
+        return f"{self.base}/telemetry/scenario"
+
     def telemetry_agent(self, uav: int) -> str:
         return f"{self.base}/telemetry/agent/{uav}"
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
 import datetime as _dt
 import json
 import logging
@@ -304,11 +305,36 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     return 0
 
 
+def _web(a: argparse.Namespace) -> int:
+    import signal as _signal
+
+    from antiflock_agents.bus import BusError
+
+    from .web import WebMonitor
+
+    replay = Path(a.run) if a.run and Path(a.run).is_dir() else None
+    try:
+        conf = None if replay else _zenoh_conf(a, "client")
+        web = WebMonitor(a.port, conf=conf, run=None if replay else a.run, replay=replay)
+    except (ConfigError, BusError, OSError) as exc:
+        print(f"antiflock monitor: error: {exc}", file=sys.stderr)
+        return 1
+    _signal.signal(_signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
+    print(f"antiflock monitor: http://127.0.0.1:{web.port}/ ({'replay of ' + str(replay) if replay else 'live'})",
+          file=sys.stderr, flush=True)
+    print(f"READY http://127.0.0.1:{web.port}/", flush=True)
+    with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C (or SIGTERM) ends serving cleanly
+        web.serve_forever()
+    return 0
+
+
 def cmd_monitor(a: argparse.Namespace) -> int:
     from antiflock_agents.bus import BusError
 
     from .monitor import monitor_live, show_finished
 
+    if a.web:
+        return _web(a)
     if a.run and Path(a.run).is_dir():
         return show_finished(Path(a.run))
     try:
@@ -490,6 +516,8 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--frames", type=int, help="exit after this many redraws")
     mo.add_argument("--plain", action="store_true", help="print frames one after another (no screen control)")
     mo.add_argument("--wait", type=float, default=30.0, help="give up if no run is seen within this (default 30 s)")
+    mo.add_argument("--web", action="store_true", help="serve a live web view on localhost instead")
+    mo.add_argument("--port", type=int, default=8765, help="web view port (default 8765; 0: any free port)")
     _zenoh_args(mo)
     mo.set_defaults(func=cmd_monitor)
 

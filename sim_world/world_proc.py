@@ -18,6 +18,7 @@ agents' radio keys by real timers (``loop.call_later``) after their sampled late
 from __future__ import annotations
 
 import asyncio
+import base64
 import contextlib
 import json
 import logging
@@ -124,6 +125,9 @@ class _World:
         self.sup_pub = self.bus.publisher(k.supervisor_request, MSGPACK)
         self.swarm_pub = self.bus.publisher(k.telemetry_swarm, JSON, block=False)
         self.event_pub = self.bus.publisher(k.telemetry_events, JSON, block=False)
+        self.coverage_pub = self.bus.publisher(k.telemetry_coverage, JSON, block=False)
+        self.scenario_pub = self.bus.publisher(k.telemetry_scenario, JSON, block=False)
+        self._scenario_json = json.dumps(self.spec.to_dict() | {"run_id": self.cfg.run_id}).encode()
         for i in range(self.spec.uavs):
             self._pub("tick", i)
         self.bus.token(k.world_alive)
@@ -316,6 +320,12 @@ class _World:
             "radio": {"sent": r.sent, "delivered": r.delivered, "dropped": r.dropped},
         }).encode())
         if k % self.cfg.telemetry_every == 0:
+            g = sim.grid
+            self.coverage_pub.put(json.dumps({
+                "tick": k, "nx": g.nx, "ny": g.ny,
+                "covered": base64.b64encode(np.packbits(sim.truth.covered).tobytes()).decode()}).encode())
+            if k % (5 * self.cfg.telemetry_every) == 0:  # late joiners learn the scenario within 5 s simulated
+                self.scenario_pub.put(self._scenario_json)
             for i, u in enumerate(uavs):
                 tel = self.agent_telemetry.get(i, {})
                 self._pub("uav", i).put(json.dumps(u | {"tick": k, "misses": self.agents[i].misses,
