@@ -80,6 +80,7 @@ class _AgentState:
     last_answer_tick: int = -1
     rejoin_pending: bool = False
     generation: int = 0  # liveliness tokens seen (a restarted process brings a new one)
+    thawed: bool = False  # just thawed on purpose: wait for its answer (lockstep stays exact)
     answer_ms: list[float] = field(default_factory=list)  # lockstep: tick sent → command received
 
 
@@ -289,6 +290,7 @@ class _World:
         elif ev.kind == "thaw":
             await self._ask("thaw", i)
             sim.thaw(k, i)
+            st.thawed = True
             if not st.token:  # the lease expired while it was frozen: wait for it to reconnect
                 await self._until(k, lambda: st.token, 15.0)
         elif ev.kind in ("restart", "spawn"):
@@ -362,7 +364,7 @@ class _World:
             answers.clear()  # nothing can answer k before k is sent
             rec = self._send_ticks(k, sim.deliver(k))
             t0 = self._tick_sent_at = time.perf_counter()
-            waiting = {i for i in rec if self.agents[i].responsive}
+            waiting = {i for i in rec if self.agents[i].responsive or self.agents[i].thawed}
             # one timer per tick, not per message: the wait is the hot path of lockstep
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(spec.deadline_s):
@@ -389,6 +391,7 @@ class _World:
                 self.sim.event(k, "deadline_missed", uav=i)
         for i in recipients:
             st = self.agents[i]
+            st.thawed = False
             if i in answers:
                 if st.rejoin_pending:
                     st.rejoin_pending = False
