@@ -22,7 +22,6 @@ from antiflock_agents.beacon import Beacon
 from antiflock_agents.params import Params
 from antiflock_agents.wire import SCHEMA_VERSION, CommandMsg, encode
 from deploy.launcher import start_router
-from deploy.procs import ProcessGroup
 from sim_world.engine import InprocEngine
 from sim_world.events import Event
 from sim_world.mission import MissionSpec
@@ -33,14 +32,6 @@ from .zharness import Observer, Run, leftovers
 pytestmark = pytest.mark.integration
 
 
-@pytest.fixture
-def pg(tmp_path):
-    group = ProcessGroup(tmp_path / "logs")
-    try:
-        yield group
-    finally:
-        group.stop_all(grace=3)
-        assert leftovers(str(tmp_path)) == [], "a child process was left behind"
 
 
 def trajectory(path: Path) -> str:

@@ -17,23 +17,14 @@ import pytest
 
 from deploy.launcher import start_router
 from deploy.monitor import show_finished
-from deploy.procs import ProcessGroup
 from sim_world.mission import MissionSpec
 
-from .zharness import Observer, Run, leftovers
+from .zharness import Observer, Run
 
 pytestmark = pytest.mark.integration
 ZENOH = shutil.which("zenoh") or str(Path(sys.executable).parent / "zenoh")
 
 
-@pytest.fixture
-def pg(tmp_path):
-    group = ProcessGroup(tmp_path / "logs")
-    try:
-        yield group
-    finally:
-        group.stop_all(grace=3)
-        assert leftovers(str(tmp_path)) == []
 
 
 def _lines_until(proc: subprocess.Popen[bytes], pred, timeout: float) -> list[str]:

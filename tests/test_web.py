@@ -15,7 +15,7 @@ from deploy.launcher import start_router
 from deploy.procs import ProcessGroup, free_port
 from sim_world.mission import PAPER_OBSTACLES, MissionSpec
 
-from .zharness import Observer, Run, leftovers
+from .zharness import Observer, Run
 
 pytestmark = pytest.mark.integration
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
@@ -37,14 +37,6 @@ def _chromium(url: str, tmp: Path, screenshot: Path | None = None) -> str:
     return proc.stdout
 
 
-@pytest.fixture
-def pg(tmp_path):
-    group = ProcessGroup(tmp_path / "logs")
-    try:
-        yield group
-    finally:
-        group.stop_all(grace=3)
-        assert leftovers(str(tmp_path)) == []
 
 
 def _start_web(pg: ProcessGroup, *args: str) -> str:
