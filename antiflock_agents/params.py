@@ -54,6 +54,10 @@ class Params:
     k_w: float = _f(1.0, 0.0, lo_open=True, doc="turn-rate gain, 1/s (eq. 6)")
     d_o: float = _f(50.0, 0.0, lo_open=True, doc="safety distance to UAVs and obstacles, m (eq. 7)")
     d_c: float = _f(400.0, 0.0, lo_open=True, doc="decentering threshold, m (eq. 9)")
+    # safety (the "safe" option of the anti-flocking policy; docs/safety.md)
+    safe: bool = field(default=False, metadata={"doc": "keep an escape turning circle clear (policy antiflock)"})
+    clearance: float = _f(10.0, 0.0, doc="safe: minimum distance kept from obstacles, m")
+    separation: float = _f(30.0, 0.0, doc="minimum pair distance; closer is a separation violation, m")
     # agent runtime
     neighbour_hold: float = _f(1.0, 0.0, doc="how long a heard beacon keeps a neighbour in N_i, s")
     peer_forget: float = _f(30.0, 0.0, lo_open=True, doc="silence after which a peer's sync state is dropped, s")

@@ -17,6 +17,7 @@ I/O or reads a clock.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import ClassVar, Protocol
@@ -37,6 +38,7 @@ from .control import (
 from .errors import ConfigError
 from .geometry import Grid, Obstacle
 from .params import Params
+from .safety import SafetyFilter
 from .targets import select_target
 
 __all__ = [
@@ -93,20 +95,36 @@ class AntiFlockPolicy:
         self.grid = grid
         self.obstacles = tuple(obstacles)
         self.target: tuple[float, float] | None = None
+        self.safety: SafetyFilter | None = None
+        self.excluded: npt.NDArray[np.bool_] | None = None
+        if params.safe:
+            self.safety = SafetyFilter(params, self.obstacles)
+            # never choose a target inside an obstacle (inflated by the clearance)
+            ex = np.zeros(grid.size, dtype=bool)
+            for ob in self.obstacles:
+                ex |= ob.contains_many(grid.cx, grid.cy)
+                for i in np.flatnonzero(~ex):
+                    sx, sy = ob.nearest_surface_point(float(grid.cx[i]), float(grid.cy[i]))
+                    if math.hypot(grid.cx[i] - sx, grid.cy[i] - sy) < params.clearance:
+                        ex[i] = True
+            self.excluded = ex
 
     def decide(self, obs: Observation) -> Command:
         p = self.params
         pos = (obs.x, obs.y)
         nbrs = [(n.x, n.y) for n in obs.neighbours]
         prev = self.target if self.target is not None else pos
-        cell = select_target(p, self.grid, obs.stamps, obs.tick, obs.x, obs.y, obs.phi, prev, nbrs)
+        cell = select_target(p, self.grid, obs.stamps, obs.tick, obs.x, obs.y, obs.phi, prev, nbrs, self.excluded)
         self.target = (float(self.grid.cx[cell]), float(self.grid.cy[cell]))
         eta_o = collision_term(pos, nbrs, self.obstacles, p.d_o)
         eta_c = decentering_term(pos, nbrs, p.d_c)
         eta_s = selfish_term(pos, self.target)
         eta_b = boundary_term(p, pos) if p.boundary else ZERO
         d = desired_direction(p, eta_o, eta_c, eta_s, eta_b)
-        return Command(turn_rate(p, signed_angle(obs.phi, d)), *self.target)
+        w = turn_rate(p, signed_angle(obs.phi, d))
+        if self.safety is not None:
+            w = self.safety.filter(obs.x, obs.y, obs.phi, w, [(n.x, n.y, n.age_ticks) for n in obs.neighbours])
+        return Command(w, *self.target)
 
 
 class RandomSearchPolicy:

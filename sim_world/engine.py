@@ -60,6 +60,8 @@ def build_summary(spec: MissionSpec, truth: GroundTruth, *, engine: str, ticks: 
         "obstacle_intrusions": int(truth.intrusions.sum()),
         "obstacle_intrusions_per_uav": [int(v) for v in truth.intrusions],
         "time_in_obstacles_s": round(float(truth.obstacle_ticks.sum()) * spec.params.T, 6),
+        "separation_violations": truth.separation_violations,
+        "separation_m": spec.params.separation,
     }
     summary.update(extra)
     return summary

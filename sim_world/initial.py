@@ -1,10 +1,16 @@
-"""Seeded initial poses: uniform in the area, at least d_o apart, uniform heading."""
+"""Seeded initial poses: uniform in the area, outside obstacles, at least d_o apart, uniform
+heading. With the safe policy a pose must also have a clear escape circle (the safety
+invariant must hold once for it to be kept; docs/safety.md)."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
+from antiflock_agents.geometry import Obstacle
 from antiflock_agents.params import Params
+from antiflock_agents.safety import circle_margin, escape_circles, escape_radius
 
 __all__ = ["initial_poses", "world_rng"]
 
@@ -14,7 +20,8 @@ def world_rng(seed: int, stream: int = 0) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence(entropy=seed, spawn_key=(0, stream)))
 
 
-def initial_poses(params: Params, n: int, seed: int, *, max_tries: int = 100_000) -> np.ndarray:
+def initial_poses(params: Params, n: int, seed: int, obstacles: Sequence[Obstacle] = (), *,
+                  max_tries: int = 100_000) -> np.ndarray:
     """An ``(n, 3)`` array of ``(x, y, φ)``, drawn by rejection sampling."""
     rng = world_rng(seed, 0)
     out = np.empty((n, 3))
@@ -26,6 +33,13 @@ def initial_poses(params: Params, n: int, seed: int, *, max_tries: int = 100_000
         x, y = rng.uniform(0.0, params.area_w), rng.uniform(0.0, params.area_h)
         if k and np.min(np.hypot(out[:k, 0] - x, out[:k, 1] - y)) < params.d_o:
             continue
-        out[k] = (x, y, rng.uniform(-np.pi, np.pi))
+        if any(ob.contains(x, y) for ob in obstacles):
+            continue
+        phi = rng.uniform(-np.pi, np.pi)  # drawn here, as always: the same seeds give the same starts
+        if params.safe:
+            rho = escape_radius(params)
+            if max(circle_margin(params, obstacles, cx, cy, rho) for cx, cy in escape_circles(params, x, y, phi)) < 0:
+                continue
+        out[k] = (x, y, phi)
         k += 1
     return out

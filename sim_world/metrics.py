@@ -35,6 +35,7 @@ class TickMetrics:
     entered_obstacle: tuple[int, ...]  # UAVs that entered an obstacle at this tick
     left_area: tuple[int, ...]  # UAVs that crossed out of the area at this tick
     reached: tuple[float, ...] = ()  # coverage thresholds first reached at this tick
+    too_close: tuple[tuple[int, int, float], ...] = ()  # pairs that came closer than the separation now
 
 
 @dataclass(slots=True)
@@ -53,6 +54,8 @@ class GroundTruth:
     _inside: npt.NDArray[np.bool_] = field(init=False)
     _outside: npt.NDArray[np.bool_] = field(init=False)
     _count: int = 0
+    separation_violations: int = 0
+    _close: set[tuple[int, int]] = field(default_factory=set)
 
     def __post_init__(self) -> None:
         g = self.grid
@@ -104,12 +107,22 @@ class GroundTruth:
         self.obstacle_ticks += inside
         self._inside = inside
         sep = math.inf
+        close_now: set[tuple[int, int]] = set()
+        new_close: list[tuple[int, int, float]] = []
         if live.size >= 2:
             dx = x[live][:, None] - x[live][None, :]
             dy = y[live][:, None] - y[live][None, :]
             d = np.hypot(dx, dy)
             d[np.diag_indices_from(d)] = np.inf
             sep = float(d.min())
+            if sep < p.separation:
+                for a, b in zip(*np.nonzero(np.triu(d < p.separation, 1)), strict=True):
+                    pair = (int(live[a]), int(live[b]))
+                    close_now.add(pair)
+                    if pair not in self._close:
+                        new_close.append((*pair, float(d[a, b])))
+        self.separation_violations += len(new_close)
+        self._close = close_now
         self.min_separation = min(self.min_separation, sep)
         t = tick * p.T
         now_reached = []
@@ -119,7 +132,7 @@ class GroundTruth:
                 now_reached.append(th)
         self._count += 1
         return TickMetrics(tick, t, cov, inst, int(live.size), sep, int(outside.sum()), entered, left,
-                           tuple(now_reached))
+                           tuple(now_reached), tuple(new_close))
 
     @property
     def coverage(self) -> float:

@@ -73,6 +73,8 @@ class RunRecorder:
             self.event(m.tick, m.t, "obstacle_entry", uav=i, x=float(x[i]), y=float(y[i]))
         for i in m.left_area:
             self.event(m.tick, m.t, "boundary_exit", uav=i, x=float(x[i]), y=float(y[i]))
+        for a, b, dist in m.too_close:
+            self.event(m.tick, m.t, "separation_violation", uavs=[a, b], distance=round(dist, 3))
         for th in m.reached:
             self.event(m.tick, m.t, "coverage_reached", threshold=th, coverage=m.coverage)
         # one flush per file per tick: a run that dies keeps every complete tick

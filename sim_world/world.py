@@ -57,7 +57,8 @@ class WorldSim:
         self.engine = engine
         p = spec.params
         self.grid = Grid.from_params(p)
-        init = np.array(spec.initial, dtype=float) if spec.initial else initial_poses(p, spec.uavs, spec.seed)
+        init = (np.array(spec.initial, dtype=float) if spec.initial
+                else initial_poses(p, spec.uavs, spec.seed, spec.obstacles))
         self.x, self.y, self.phi = init[:, 0].copy(), init[:, 1].copy(), init[:, 2].copy()
         self.alive = np.ones(spec.uavs, dtype=bool)  # flying and sensing
         self.failed = np.zeros(spec.uavs, dtype=bool)
