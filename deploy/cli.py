@@ -259,9 +259,13 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     from .experiment import load_experiment, mean_curves, run_jobs, write_rows
     from .paper import comms_report, paper_report
 
-    if a.spec in ("paper", "comms"):
+    if a.spec in ("paper", "comms", "safety"):
         out = Path(a.out or f"runs/experiment-{a.spec}")
-        if a.spec == "paper":
+        if a.spec == "safety":
+            from .paper import safety_report
+
+            report = safety_report(out, seeds=a.seeds or 10, workers=a.workers or 2)
+        elif a.spec == "paper":
             report = paper_report(out, seeds=a.seeds or 10, workers=a.workers or 2,
                                   table1_runs=a.table1_runs, distributed=not a.no_distributed)
         else:
@@ -503,7 +507,7 @@ def build_parser() -> argparse.ArgumentParser:
     res.set_defaults(func=cmd_scenario_resolve)
 
     ex = sub.add_parser("experiment", help="run a grid of scenarios × values × seeds (or: paper, comms)")
-    ex.add_argument("spec", help="experiment file (TOML), or 'paper' or 'comms' for the built-in studies")
+    ex.add_argument("spec", help="experiment file (TOML), or 'paper', 'comms' or 'safety' for the built-in studies")
     ex.add_argument("--out", help="output directory (default runs/experiment-<name>); rerun to resume")
     ex.add_argument("--workers", type=int, help="parallel single-process runs (default 2)")
     ex.add_argument("--seeds", type=int, help="paper/comms: seeds per point (default 10 / 3)")

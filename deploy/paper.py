@@ -40,13 +40,13 @@ def _jobs(group: str, spec: MissionSpec, seeds: Sequence[int], engine: str = "in
 
 
 def _mean(rows: list[dict[str, Any]], group: str, key: str) -> float | None:
-    vals = [r[key] for r in rows if r["group"] == group and r[key] is not None]
+    vals = [r[key] for r in rows if r["group"] == group and r.get(key) is not None]
     return float(np.mean(vals)) if vals else None
 
 
 def _count(rows: list[dict[str, Any]], group: str, key: str) -> tuple[int, int]:
     sel = [r for r in rows if r["group"] == group]
-    return sum(1 for r in sel if r[key] is not None), len(sel)
+    return sum(1 for r in sel if r.get(key) is not None), len(sel)
 
 
 def _fmt(v: float | None, unit: str = "", nd: int = 1) -> str:
@@ -273,6 +273,66 @@ def comms_report(out: Path, *, seeds: int = 3, engine: str = "zenoh") -> Path:
                  f"{100 * lost:.0f} % |")
     L += ["", "Runs that do not reach 99 % within 1800 s count in the t99 mean only where they reached it "
           "(see the second column)."]
+    report = out / "report.md"
+    report.write_text("\n".join(L) + "\n")
+    return report
+
+
+def safety_report(out: Path, *, seeds: int = 10, workers: int = 2) -> Path:
+    """``antiflock experiment safety``: faithful against safe, and the safe policy against
+    radio loss and latency (single-process engine: the same agent code and radio medium as
+    the distributed runs)."""
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    S = list(range(1, seeds + 1))
+    cases = [("n5-obstacles", 5, True), ("n5", 5, False), ("n10", 10, False), ("n20", 20, False)]
+    jobs: list[Job] = []
+    for name, n, obst in cases:
+        for safe in (False, True):
+            spec = replace(BASE, uavs=n, params=Params(safe=safe),
+                           obstacles=PAPER_OBSTACLES if obst else (),
+                           duration_s=320.0 if obst else 2400.0, stop_coverage=None if obst else 0.99)
+            jobs += _jobs(f"{name}-{'safe' if safe else 'faithful'}", spec, S, coverage_at=(320.0,))
+    radio_groups = []
+    for loss in (0.0, 0.3, 0.5, 0.7):
+        g = f"radio-loss={loss:g}"
+        radio_groups.append(g)
+        jobs += _jobs(g, replace(BASE, params=Params(safe=True), radio=replace(BASE.radio, loss=loss)), S)
+    for ms in (500.0, 1000.0, 2000.0):
+        g = f"radio-latency={ms:g}ms"
+        radio_groups.append(g)
+        jobs += _jobs(g, replace(BASE, params=Params(safe=True),
+                                 radio=replace(BASE.radio, latency="constant", latency_ms=ms)), S)
+    rows = run_jobs(jobs, out, workers, label="safety")
+    write_rows(rows, out / "results.csv")
+
+    def line(g: str) -> str:
+        sel = [r for r in rows if r["group"] == g]
+        ac = _mean(rows, g, "ac_320s")
+        return (f"| {g} | {_count(rows, g, 't99_s')[0]}/{len(sel)} | {_fmt(_mean(rows, g, 't95_s'))} | "
+                f"{_fmt(_mean(rows, g, 't99_s'))} | {_fmt(100 * ac if ac else None, ' %', 2)} | "
+                f"{sum(r['obstacle_intrusions'] for r in sel)} | {_fmt(_mean(rows, g, 'out_of_area_s'))} | "
+                f"{min(r['min_separation_m'] for r in sel):.1f} | {sum(r['separation_violations'] for r in sel)} |")
+
+    head = ["| runs | reach 99 % | mean t95 (s) | mean t99 (s) | mean AC(320 s) | obstacle entries | "
+            "mean out-of-area (s) | min separation (m) | separation violations |",
+            "|---|---|---|---|---|---|---|---|---|"]
+    L = ["# Safety: what the escape-circle filter costs", "",
+         f"`antiflock experiment safety` — {len(jobs)} runs, seeds 1…{seeds}, single-process engine, "
+         f"{(time.perf_counter() - t0) / 60:.1f} min (runs on disk are reused). Separation threshold 30 m, "
+         "clearance 10 m. See docs/safety.md for the guarantee and its limits.", "",
+         "## Faithful against safe", "", *head]
+    for name, _, _ in cases:
+        L += [line(f"{name}-faithful"), line(f"{name}-safe")]
+    def cost(name: str) -> str:
+        safe, faithful = _mean(rows, name + "-safe", "t99_s"), _mean(rows, name + "-faithful", "t99_s")
+        return f"{name}: {100 * (safe / faithful - 1):+.1f} %" if safe and faithful else f"{name}: —"
+
+    L += ["", "Cost of safety in t99 (safe / faithful − 1): "
+          + ", ".join(cost(name) for name, _, obst in cases if not obst)
+          + "; with the obstacles t99 is unreachable (2.6 % of the cells lie inside obstacles): compare AC(320 s) "
+          "and t95.", "", "## The safe policy under a bad radio (5 UAVs)", "", *head]
+    L += [line(g) for g in radio_groups]
     report = out / "report.md"
     report.write_text("\n".join(L) + "\n")
     return report
