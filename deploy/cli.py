@@ -204,8 +204,14 @@ def cmd_world(a: argparse.Namespace) -> int:
 
     _logging(a.verbose)
     try:
-        spec = MissionSpec.from_dict(_load_scenario_json(a.scenario))
+        if a.scenario.endswith(".toml"):  # a scenario file; agents and hosts read its resolved JSON
+            spec = load_scenario(a.scenario).spec
+        else:
+            spec = MissionSpec.from_dict(_load_scenario_json(a.scenario))
         conf = _zenoh_conf(a, "client")
+    except ScenarioError as exc:
+        print(f"antiflock world: {exc}", file=sys.stderr)
+        return 2
     except (ConfigError, KeyError, TypeError) as exc:
         print(f"antiflock world: error: {exc}", file=sys.stderr)
         return 2
@@ -475,7 +481,8 @@ def build_parser() -> argparse.ArgumentParser:
     ro.set_defaults(func=cmd_router)
 
     w = sub.add_parser("world", help="run the world process (physics, radio, recording)")
-    w.add_argument("--scenario", required=True, help="resolved scenario JSON (as written in a run directory)")
+    w.add_argument("--scenario", required=True,
+                   help="scenario file (.toml) or resolved scenario JSON (a run directory's scenario.json)")
     w.add_argument("--run-id", required=True, help="the run's namespace: antiflock/<run-id>/…")
     w.add_argument("--out", required=True, help="run directory to write")
     w.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
