@@ -164,7 +164,7 @@ class _Bar:
         self.tty = sys.stderr.isatty()
         self.show()
 
-    def step(self, skipped: bool = False) -> None:
+    def step(self) -> None:
         self.n += 1
         self.show()
 

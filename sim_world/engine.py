@@ -23,7 +23,7 @@ from .metrics import GroundTruth, TickMetrics
 from .mission import MissionSpec
 from .world import Answer, WorldSim
 
-__all__ = ["InprocEngine", "RunResult", "build_summary"]
+__all__ = ["InprocEngine", "RunResult"]
 
 
 @dataclass(slots=True)
@@ -34,37 +34,6 @@ class RunResult:
     agents: dict[int, AgentCore] = field(default_factory=dict)
     truth: GroundTruth | None = None
     out: Path | None = None
-
-
-def build_summary(spec: MissionSpec, truth: GroundTruth, *, engine: str, ticks: int, wall_s: float,
-                  complete: bool, **extra: Any) -> dict[str, Any]:
-    oor = truth.out_of_area_s()
-    sim_time = max(0, ticks - 1) * spec.params.T
-    summary: dict[str, Any] = {
-        "uavs": spec.uavs,
-        "seed": spec.seed,
-        "engine": engine,
-        "scenario": spec.name,
-        "complete": complete,
-        "ticks": ticks,
-        "sim_time_s": round(sim_time, 6),
-        "wall_s": round(wall_s, 3),
-        "coverage_final": truth.coverage,
-        "coverage_max_possible": truth.max_coverage,
-        "t90_s": truth.reached[0.90],
-        "t95_s": truth.reached[0.95],
-        "t99_s": truth.reached[0.99],
-        "out_of_area_s": round(sum(oor), 6),
-        "out_of_area_per_uav_s": [round(v, 6) for v in oor],
-        "min_separation_m": truth.min_separation if truth.min_separation != float("inf") else None,
-        "obstacle_intrusions": int(truth.intrusions.sum()),
-        "obstacle_intrusions_per_uav": [int(v) for v in truth.intrusions],
-        "time_in_obstacles_s": round(float(truth.obstacle_ticks.sum()) * spec.params.T, 6),
-        "separation_violations": truth.separation_violations,
-        "separation_m": spec.params.separation,
-    }
-    summary.update(extra)
-    return summary
 
 
 def _stack(rows: list[np.ndarray]) -> np.ndarray:

@@ -53,7 +53,6 @@ class GroundTruth:
     reached: dict[float, float | None] = field(init=False)
     _inside: npt.NDArray[np.bool_] = field(init=False)
     _outside: npt.NDArray[np.bool_] = field(init=False)
-    _count: int = 0
     separation_violations: int = 0
     _close: set[tuple[int, int]] = field(default_factory=set)
 
@@ -130,7 +129,6 @@ class GroundTruth:
             if self.reached[th] is None and cov >= th:
                 self.reached[th] = t
                 now_reached.append(th)
-        self._count += 1
         return TickMetrics(tick, t, cov, inst, int(live.size), sep, int(outside.sum()), entered, left,
                            tuple(now_reached), tuple(new_close))
 

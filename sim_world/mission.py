@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from typing import Any
 
@@ -126,5 +125,3 @@ class MissionSpec:
             on_failure=d.get("on_failure", "remove"), deadline_s=float(d.get("deadline_s", 5.0)),
             events=tuple(Event.from_dict(e) for e in d.get("events", [])))
 
-    def with_obstacles(self, obstacles: Sequence[Obstacle]) -> MissionSpec:
-        return replace(self, obstacles=tuple(obstacles))

@@ -188,9 +188,6 @@ class RadioMedium(Generic[M]):
             out[j].append(m)
         return out
 
-    def pending(self) -> int:
-        return sum(len(v) for v in self._queue.values())
-
     def forget(self, receivers: Iterable[int]) -> None:
         """Drop queued deliveries to UAVs that are gone."""
         gone = set(receivers)

@@ -51,13 +51,11 @@ class RunRecorder:
         self._metrics.write(METRICS_HEADER)
         self._traj.write(TRAJ_HEADER)
         self.summary_every = summary_every
-        self.event_counts: dict[str, int] = {}
         self._closed = False
 
     def event(self, tick: int, t: float, kind: str, **fields: Any) -> None:
         rec = {"tick": tick, "t": round(t, 6), "event": kind, **fields}
         self._events.write(json.dumps(rec, sort_keys=False) + "\n")
-        self.event_counts[kind] = self.event_counts.get(kind, 0) + 1
 
     def tick(self, m: TickMetrics, x: np.ndarray, y: np.ndarray, phi: np.ndarray, w: np.ndarray,
              alive: np.ndarray, targets: np.ndarray) -> None:
@@ -69,14 +67,6 @@ class RunRecorder:
             rows.append(f"{m.tick},{m.t!r},{i},{xs[i]!r},{ys[i]!r},{ps[i]!r},{ws[i]!r},{int(al[i])},"
                         f"{_num(tg[i][0])},{_num(tg[i][1])}\n")
         self._traj.write("".join(rows))
-        for i in m.entered_obstacle:
-            self.event(m.tick, m.t, "obstacle_entry", uav=i, x=float(x[i]), y=float(y[i]))
-        for i in m.left_area:
-            self.event(m.tick, m.t, "boundary_exit", uav=i, x=float(x[i]), y=float(y[i]))
-        for a, b, dist in m.too_close:
-            self.event(m.tick, m.t, "separation_violation", uavs=[a, b], distance=round(dist, 3))
-        for th in m.reached:
-            self.event(m.tick, m.t, "coverage_reached", threshold=th, coverage=m.coverage)
         # one flush per file per tick: a run that dies keeps every complete tick
         self._metrics.flush()
         self._traj.flush()

@@ -32,7 +32,7 @@ from .mission import MissionSpec
 from .radio import RadioMedium
 from .recording import RunRecorder
 
-__all__ = ["BEACON_OVERHEAD_BYTES", "Answer", "WorldSim", "beacon_size"]
+__all__ = ["BEACON_OVERHEAD_BYTES", "Answer", "WorldSim", "beacon_size", "build_summary"]
 
 # sender, tick, pose, seq, flags on the wire (msgpack), beside the delta bytes
 BEACON_OVERHEAD_BYTES = 48
@@ -49,6 +49,37 @@ class Answer:
     target_y: float
     beacon: Beacon | None
     known: int = -1  # cells the agent's map knows; -1: not reported
+
+
+def build_summary(spec: MissionSpec, truth: GroundTruth, *, engine: str, ticks: int, wall_s: float,
+                  complete: bool, **extra: Any) -> dict[str, Any]:
+    oor = truth.out_of_area_s()
+    sim_time = max(0, ticks - 1) * spec.params.T
+    summary: dict[str, Any] = {
+        "uavs": spec.uavs,
+        "seed": spec.seed,
+        "engine": engine,
+        "scenario": spec.name,
+        "complete": complete,
+        "ticks": ticks,
+        "sim_time_s": round(sim_time, 6),
+        "wall_s": round(wall_s, 3),
+        "coverage_final": truth.coverage,
+        "coverage_max_possible": truth.max_coverage,
+        "t90_s": truth.reached[0.90],
+        "t95_s": truth.reached[0.95],
+        "t99_s": truth.reached[0.99],
+        "out_of_area_s": round(sum(oor), 6),
+        "out_of_area_per_uav_s": [round(v, 6) for v in oor],
+        "min_separation_m": truth.min_separation if truth.min_separation != float("inf") else None,
+        "obstacle_intrusions": int(truth.intrusions.sum()),
+        "obstacle_intrusions_per_uav": [int(v) for v in truth.intrusions],
+        "time_in_obstacles_s": round(float(truth.obstacle_ticks.sum()) * spec.params.T, 6),
+        "separation_violations": truth.separation_violations,
+        "separation_m": spec.params.separation,
+    }
+    summary.update(extra)
+    return summary
 
 
 class WorldSim:
@@ -84,8 +115,7 @@ class WorldSim:
         self.on_event: Callable[[dict[str, Any]], None] | None = None
         # realtime worlds deliver radio by timers: (receiver, beacon, delay s) per reception
         self.on_route: Callable[[int, Beacon, float], None] | None = None
-        if self.rec:
-            self.rec.event(0, 0.0, "run_started", uavs=spec.uavs, seed=spec.seed, engine=engine)
+        self.event(0, "run_started", uavs=spec.uavs, seed=spec.seed, engine=engine)
 
     def pose(self, i: int) -> Pose:
         return Pose(float(self.x[i]), float(self.y[i]), float(self.phi[i]))
@@ -217,6 +247,14 @@ class WorldSim:
         if self._recovering:
             self._check_recovery(k)
         m = self.truth.update(k, self.x, self.y, self.alive)
+        for i in m.entered_obstacle:
+            self.event(k, "obstacle_entry", uav=i, x=float(self.x[i]), y=float(self.y[i]))
+        for i in m.left_area:
+            self.event(k, "boundary_exit", uav=i, x=float(self.x[i]), y=float(self.y[i]))
+        for u, v, dist in m.too_close:
+            self.event(k, "separation_violation", uavs=[u, v], distance=round(dist, 3))
+        for th in m.reached:
+            self.event(k, "coverage_reached", threshold=th, coverage=m.coverage)
         self.trajectory.append(np.stack([self.x, self.y, self.phi], axis=1))
         self.commands.append(self.w.copy())
         if self.rec:
@@ -243,8 +281,6 @@ class WorldSim:
         return m, reason
 
     def summary(self, complete: bool, reason: str | None = None) -> dict[str, Any]:
-        from .engine import build_summary
-
         sim = max(self.ticks - 1, 1) * self.spec.params.T
         s = build_summary(self.spec, self.truth, engine=self.engine, ticks=self.ticks,
                           wall_s=time.perf_counter() - self.start, complete=complete,

@@ -98,6 +98,8 @@ def test_cli_run_writes_the_run_directory(tmp_path, capsys):
     assert len(traj) == 5 * s["ticks"]
     assert json.loads((out / "scenario.json").read_text())["params"]["k_s"] == 0.6
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    from collections import Counter
+    assert Counter(e["event"] for e in events) == s["event_counts"] | {"run_ended": 1}  # every event is counted
     assert events[0]["event"] == "run_started" and events[-1] == {
         "tick": 150, "t": 30.0, "event": "run_ended", "reason": "duration"}
 

@@ -204,9 +204,7 @@ async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
         run = Run(tmp_path, spec, pg, ep)
         async with Observer(ep, run.run_id) as obs:
             # realtime at 4x: 20 s simulated in about 5 s of wall time
-            run.pg.start(f"{run.name}-world", [sys.executable, "-m", "deploy.cli", "world", "--scenario",
-                                               str(run.scenario), "--run-id", run.run_id, "--out", str(run.out),
-                                               "--clock", "realtime", "--speed", "4", "--connect", ep])
+            run.start_world(clock="realtime", speed=4.0)
             for i in range(spec.uavs):
                 run.start_agent(i)
             await obs.until_tick(50)

@@ -90,10 +90,10 @@ class Run:
         write_json_atomic(self.scenario, spec.to_dict())
         self.name = name
 
-    def start_world(self, clock: str = "lockstep") -> None:
+    def start_world(self, clock: str = "lockstep", speed: float = 1.0) -> None:
         self.pg.start(f"{self.name}-world", python_cmd(
             "world", "--scenario", str(self.scenario), "--run-id", self.run_id, "--out", str(self.out),
-            "--clock", clock, "--connect", self.endpoint, "--wait-agents", "60"))
+            "--clock", clock, "--speed", str(speed), "--connect", self.endpoint, "--wait-agents", "60"))
 
     def start_agent(self, i: int, lease_ms: int = 3000) -> None:
         self.pg.start(f"{self.name}-agent-{i}", python_cmd(
