@@ -1,4 +1,5 @@
-"""The radio beacon: what a UAV broadcasts each tick (pose + map delta + sync state).
+"""The radio beacon: what a UAV broadcasts each tick (pose, command and committed escape
+circle, map delta, sync state).
 
 This is the in-memory form shared by the agent core, the single-process engine and
 the wire schema (which adds the msgpack codec and validation on top).
@@ -22,3 +23,5 @@ class Beacon:
     keyframe: bool  # ``delta`` is the sender's full map at ``seq``
     resync: tuple[int, ...]  # peers from which the sender wants a keyframe
     delta: bytes  # encoded coverage-map delta (``coverage.encode_delta``)
+    w: float = 0.0  # the turn rate the sender answered with at ``tick``
+    side: int = 0  # the sender's committed escape circle (+1 left, −1 right, 0 none)

@@ -59,6 +59,8 @@ class _Peer:
     phi: float
     sent_tick: int
     heard_tick: int
+    w: float = 0.0
+    side: int = 0
     synced_seq: int | None = None  # last seq whose content we hold, None = not in sync
     asked_tick: int | None = None  # when we last asked for a keyframe
 
@@ -88,6 +90,7 @@ class AgentCore:
         self._sent_version = 0
         self._keyframe_due = False
         self._hold = max(1, round(params.neighbour_hold / params.T))
+        self._safe_hold = max(self._hold, round(params.safe_hold / params.T)) if params.safe else self._hold
         self._forget = max(1, round(params.peer_forget / params.T))
         self.stats = AgentStats()
 
@@ -110,12 +113,14 @@ class AgentCore:
         self.map.merge(delta)
         peer = self.peers.get(beacon.sender)
         if peer is None:
-            peer = self.peers[beacon.sender] = _Peer(beacon.x, beacon.y, beacon.phi, beacon.tick, tick)
+            peer = self.peers[beacon.sender] = _Peer(beacon.x, beacon.y, beacon.phi, beacon.tick, tick,
+                                                     beacon.w, beacon.side)
             newer = True
         else:
             newer = beacon.tick > peer.sent_tick
             if beacon.tick >= peer.sent_tick:  # a late, reordered beacon must not move it back
                 peer.x, peer.y, peer.phi, peer.sent_tick = beacon.x, beacon.y, beacon.phi, beacon.tick
+                peer.w, peer.side = beacon.w, beacon.side
         peer.heard_tick = tick
         if beacon.keyframe:
             self.stats.keyframes_heard += 1
@@ -132,8 +137,14 @@ class AgentCore:
 
     def neighbours(self, tick: int) -> tuple[NeighbourView, ...]:
         """N_i as heard: peers whose beacon arrived within the hold time, in id order."""
-        return tuple(NeighbourView(j, p.x, p.y, p.phi, tick - p.sent_tick)
+        return tuple(NeighbourView(j, p.x, p.y, p.phi, tick - p.sent_tick, p.w, p.side)
                      for j, p in sorted(self.peers.items()) if tick - p.heard_tick < self._hold)
+
+    def silent_neighbours(self, tick: int) -> tuple[NeighbourView, ...]:
+        """Safe policy: peers silent for at least the hold time but less than ``safe_hold``
+        (the safety filter keeps them, their margin growing with the age of their pose)."""
+        return tuple(NeighbourView(j, p.x, p.y, p.phi, tick - p.sent_tick, p.w, p.side)
+                     for j, p in sorted(self.peers.items()) if self._hold <= tick - p.heard_tick < self._safe_hold)
 
     def step(self, tick: int, pose: Pose, inbox: Iterable[Beacon] = ()) -> tuple[Command, Beacon]:
         for b in sorted(inbox, key=lambda b: (b.sender, b.seq)):
@@ -141,11 +152,12 @@ class AgentCore:
         for j in [j for j, p in self.peers.items() if tick - p.heard_tick > self._forget]:
             del self.peers[j]
         self.map.mark(self.grid.disk_indices(pose.x, pose.y, self.params.Rs), tick + 1)
-        obs = Observation(tick, pose.x, pose.y, pose.phi, self.neighbours(tick), self.map.stamps)
+        silent = self.silent_neighbours(tick) if self._safe_hold > self._hold else ()
+        obs = Observation(tick, pose.x, pose.y, pose.phi, self.neighbours(tick), self.map.stamps, silent)
         cmd = self.policy.decide(obs)
-        return cmd, self._compose(tick, pose)
+        return cmd, self._compose(tick, pose, cmd)
 
-    def _compose(self, tick: int, pose: Pose) -> Beacon:
+    def _compose(self, tick: int, pose: Pose, cmd: Command) -> Beacon:
         self.seq += 1
         keyframe = self._keyframe_due or self.seq == 1
         delta = self.map.full() if keyframe else self.map.delta_since(self._sent_version)
@@ -164,4 +176,5 @@ class AgentCore:
         self.stats.bytes_sent += len(data)
         if keyframe:
             self.stats.keyframes_sent += 1
-        return Beacon(self.uav, tick, pose.x, pose.y, pose.phi, self.seq, keyframe, tuple(resync), data)
+        return Beacon(self.uav, tick, pose.x, pose.y, pose.phi, self.seq, keyframe, tuple(resync), data,
+                      cmd.w, cmd.side)

@@ -58,6 +58,7 @@ class Params:
     safe: bool = field(default=False, metadata={"doc": "keep an escape turning circle clear (policy antiflock)"})
     clearance: float = _f(10.0, 0.0, doc="safe: minimum distance kept from obstacles, m")
     separation: float = _f(30.0, 0.0, doc="minimum pair distance; closer is a separation violation, m")
+    safe_hold: float = _f(3.0, 0.0, doc="safe: how long a silent neighbour still counts, its margin growing, s")
     # agent runtime
     neighbour_hold: float = _f(1.0, 0.0, doc="how long a heard beacon keeps a neighbour in N_i, s")
     peer_forget: float = _f(30.0, 0.0, lo_open=True, doc="silence after which a peer's sync state is dropped, s")

@@ -62,6 +62,8 @@ class NeighbourView:
     y: float
     phi: float
     age_ticks: int
+    w: float = 0.0  # the command it answered with (its next pose follows from eq. 1)
+    side: int = 0  # its committed escape circle: +1 left, −1 right, 0 none (docs/safety.md)
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,6 +74,8 @@ class Observation:
     phi: float
     neighbours: tuple[NeighbourView, ...]
     stamps: npt.NDArray[np.uint32]  # the UAV's own coverage map (read it, do not write)
+    # safe policy: neighbours silent for longer than the hold but within ``safe_hold``
+    silent: tuple[NeighbourView, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -79,6 +83,7 @@ class Command:
     w: float
     target_x: float
     target_y: float
+    side: int = 0  # safe policy: the committed escape circle, broadcast in the beacon
 
 
 class Policy(Protocol):
@@ -123,7 +128,8 @@ class AntiFlockPolicy:
         d = desired_direction(p, eta_o, eta_c, eta_s, eta_b)
         w = turn_rate(p, signed_angle(obs.phi, d))
         if self.safety is not None:
-            w = self.safety.filter(obs.x, obs.y, obs.phi, w, [(n.x, n.y, n.age_ticks) for n in obs.neighbours])
+            w = self.safety.filter(obs.x, obs.y, obs.phi, w, obs.neighbours + obs.silent, obs.tick)
+            return Command(w, *self.target, side=self.safety.side)
         return Command(w, *self.target)
 
 

@@ -41,7 +41,7 @@ __all__ = [
     "encode",
 ]
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2  # 2: beacons carry the sender's command w and committed side
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 MAX_PAYLOAD = 8 * 1024 * 1024
@@ -124,7 +124,7 @@ class SupervisorReply:
 
 
 def _beacon_list(b: Beacon) -> list[Any]:
-    return [b.sender, b.tick, b.x, b.y, b.phi, b.seq, b.keyframe, list(b.resync), b.delta]
+    return [b.sender, b.tick, b.x, b.y, b.phi, b.seq, b.keyframe, list(b.resync), b.delta, b.w, b.side]
 
 
 def encode(msg: TickMsg | CommandMsg | StatusMsg | ReportMsg | RadioMsg | SupervisorRequest
@@ -185,8 +185,8 @@ def _unpack(data: bytes, mtype: str, arity: int) -> list[Any]:
 
 
 def _beacon(v: Any, what: str) -> Beacon:
-    if not isinstance(v, list) or len(v) != 9:
-        raise ProtocolError(f"{what}: expected a 9-field beacon")
+    if not isinstance(v, list) or len(v) != 11:
+        raise ProtocolError(f"{what}: expected an 11-field beacon")
     sender = _int(v[0], f"{what}.sender", 0, MAX_UAV)
     resync = v[7]
     if not isinstance(resync, list) or len(resync) > MAX_UAV:
@@ -197,7 +197,8 @@ def _beacon(v: Any, what: str) -> Beacon:
         raise ProtocolError(f"{what}.delta: expected bytes")
     return Beacon(sender, _int(v[1], f"{what}.tick"), _float(v[2], f"{what}.x"), _float(v[3], f"{what}.y"),
                   _float(v[4], f"{what}.phi", 100.0), _int(v[5], f"{what}.seq", 1),
-                  v[6], tuple(_int(r, f"{what}.resync", 0, MAX_UAV) for r in resync), v[8])
+                  v[6], tuple(_int(r, f"{what}.resync", 0, MAX_UAV) for r in resync), v[8],
+                  _float(v[9], f"{what}.w", 100.0), _int(v[10], f"{what}.side", -1, 1))
 
 
 def decode_tick(data: bytes, key_uav: int | None = None) -> TickMsg:

@@ -270,7 +270,8 @@ def cmd_experiment(a: argparse.Namespace) -> int:
         if a.spec == "safety":
             from .paper import safety_report
 
-            report = safety_report(out, seeds=a.seeds or 10, workers=a.workers or 2)
+            report = safety_report(out, seeds=a.seeds or 10, workers=a.workers or 2,
+                                   distributed=not a.no_distributed)
         elif a.spec == "paper":
             report = paper_report(out, seeds=a.seeds or 10, workers=a.workers or 2,
                                   table1_runs=a.table1_runs, distributed=not a.no_distributed)
@@ -519,7 +520,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--workers", type=int, help="parallel single-process runs (default 2)")
     ex.add_argument("--seeds", type=int, help="paper/comms: seeds per point (default 10 / 3)")
     ex.add_argument("--table1-runs", type=int, default=50, help="paper: runs per Table 1 column (default 50)")
-    ex.add_argument("--no-distributed", action="store_true", help="paper: skip the distributed subset")
+    ex.add_argument("--no-distributed", action="store_true", help="paper, safety: skip the distributed runs")
     ex.set_defaults(func=cmd_experiment)
 
     mo = sub.add_parser("monitor", help="live terminal view of a run (or of a finished run directory)")

@@ -121,7 +121,8 @@ def job_row(job: Job, run_dir: Path) -> dict[str, Any]:
     row: dict[str, Any] = {"group": job.group, "seed": job.seed, "engine": job.engine, "run": job.run_id}
     row.update({k: v for k, v in job.overrides if not isinstance(v, (list, tuple))})
     for k in ("uavs", "ticks", "sim_time_s", "wall_s", "coverage_final", "t90_s", "t95_s", "t99_s",
-              "out_of_area_s", "min_separation_m", "separation_violations", "obstacle_intrusions",
+              "t95_free_s", "t99_free_s", "out_of_area_s", "min_separation_m", "separation_violations",
+              "obstacle_intrusions",
               "time_in_obstacles_s", "messages_sent", "messages_delivered", "messages_dropped", "bytes_per_uav_s",
               "uavs_failed"):
         row[k] = s.get(k)

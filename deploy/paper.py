@@ -28,7 +28,7 @@ from sim_world.mission import PAPER_OBSTACLES, MissionSpec
 from .experiment import Job, mean_curves, run_jobs, write_rows
 from .plots import _draw_obstacles, plot_run
 
-__all__ = ["comms_report", "paper_report"]
+__all__ = ["comms_report", "paper_report", "safety_report"]
 
 SIZES = (2, 3, 5, 8, 10, 15, 20)
 BASE = MissionSpec(duration_s=2400.0, name="paper")
@@ -278,61 +278,182 @@ def comms_report(out: Path, *, seeds: int = 3, engine: str = "zenoh") -> Path:
     return report
 
 
-def safety_report(out: Path, *, seeds: int = 10, workers: int = 2) -> Path:
-    """``antiflock experiment safety``: faithful against safe, and the safe policy against
-    radio loss and latency (single-process engine: the same agent code and radio medium as
-    the distributed runs)."""
+def _coverable_fraction(spec: MissionSpec) -> float:
+    from antiflock_agents.geometry import Grid
+    from sim_world.metrics import GroundTruth
+
+    return GroundTruth(spec.params, Grid.from_params(spec.params), spec.obstacles, spec.uavs).max_coverage
+
+
+def safety_report(out: Path, *, seeds: int = 10, workers: int = 2, distributed: bool = True) -> Path:
+    """``antiflock experiment safety``: faithful against safe from the same starts (5 UAVs with
+    the §4.3 obstacles, 5/10/20 without), the safe runs with the ideal radio repeated on the
+    distributed engine, and the safe policy at 20 UAVs against radio loss and latency."""
+    from sim_world.initial import initial_poses
+
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     S = list(range(1, seeds + 1))
     cases = [("n5-obstacles", 5, True), ("n5", 5, False), ("n10", 10, False), ("n20", 20, False)]
     jobs: list[Job] = []
     for name, n, obst in cases:
-        for safe in (False, True):
-            spec = replace(BASE, uavs=n, params=Params(safe=safe),
-                           obstacles=PAPER_OBSTACLES if obst else (),
-                           duration_s=320.0 if obst else 2400.0, stop_coverage=None if obst else 0.99)
-            jobs += _jobs(f"{name}-{'safe' if safe else 'faithful'}", spec, S, coverage_at=(320.0,))
-    radio_groups = []
+        obstacles = PAPER_OBSTACLES if obst else ()
+        base = replace(BASE, uavs=n, obstacles=obstacles, duration_s=2400.0)
+        # with obstacles 99 % of all cells is out of reach: stop at 99 % of the coverable ones
+        stop = 0.99 * _coverable_fraction(base) if obst else 0.99
+        for seed in S:
+            # the same starts for both policies: drawn so that the safe policy's invariants hold
+            init = tuple((float(r[0]), float(r[1]), float(r[2]))
+                         for r in initial_poses(Params(safe=True), n, seed, obstacles))
+            for safe in (False, True):
+                spec = replace(base, params=Params(safe=safe), initial=init, stop_coverage=stop)
+                group = f"{name}-{'safe' if safe else 'faithful'}"
+                jobs += _jobs(group, spec, [seed], coverage_at=(320.0,))
+                if safe and distributed:
+                    jobs += _jobs(group, spec, [seed], engine="zenoh", coverage_at=(320.0,))
+    radio_groups: list[tuple[str, str, float]] = []
+    n_radio = 20
     for loss in (0.0, 0.3, 0.5, 0.7):
-        g = f"radio-loss={loss:g}"
-        radio_groups.append(g)
-        jobs += _jobs(g, replace(BASE, params=Params(safe=True), radio=replace(BASE.radio, loss=loss)), S)
+        g = f"loss={loss:g}"
+        radio_groups.append((g, "loss", loss))
+        jobs += _jobs(g, replace(BASE, uavs=n_radio, params=Params(safe=True),
+                                 radio=replace(BASE.radio, loss=loss)), S, coverage_at=(320.0,))
     for ms in (500.0, 1000.0, 2000.0):
-        g = f"radio-latency={ms:g}ms"
-        radio_groups.append(g)
-        jobs += _jobs(g, replace(BASE, params=Params(safe=True),
-                                 radio=replace(BASE.radio, latency="constant", latency_ms=ms)), S)
+        g = f"latency={ms:g}ms"
+        radio_groups.append((g, "latency", ms))
+        jobs += _jobs(g, replace(BASE, uavs=n_radio, params=Params(safe=True),
+                                 radio=replace(BASE.radio, latency="constant", latency_ms=ms)), S,
+                       coverage_at=(320.0,))
     rows = run_jobs(jobs, out, workers, label="safety")
     write_rows(rows, out / "results.csv")
+    inproc = [r for r in rows if r["engine"] == "inproc"]
+    zenoh = [r for r in rows if r["engine"] == "zenoh"]
+    same = sum(1 for j in jobs if j.engine == "zenoh" and _same_trajectory(out, j))
 
-    def line(g: str) -> str:
-        sel = [r for r in rows if r["group"] == g]
-        ac = _mean(rows, g, "ac_320s")
-        return (f"| {g} | {_count(rows, g, 't99_s')[0]}/{len(sel)} | {_fmt(_mean(rows, g, 't95_s'))} | "
-                f"{_fmt(_mean(rows, g, 't99_s'))} | {_fmt(100 * ac if ac else None, ' %', 2)} | "
-                f"{sum(r['obstacle_intrusions'] for r in sel)} | {_fmt(_mean(rows, g, 'out_of_area_s'))} | "
-                f"{min(r['min_separation_m'] for r in sel):.1f} | {sum(r['separation_violations'] for r in sel)} |")
+    def t99(r: dict[str, Any]) -> float | None:
+        v = r.get("t99_free_s")
+        return None if v is None else float(v)
+
+    def mean_t99(g: str) -> float | None:
+        vals = [v for r in inproc if r["group"] == g and (v := t99(r)) is not None]
+        return float(np.mean(vals)) if vals else None
+
+    def line(g: str, sel: list[dict[str, Any]], label: str = "") -> str:
+        rs = [r for r in sel if r["group"] == g]
+        ac = [r["ac_320s"] for r in rs if r.get("ac_320s") is not None]
+        t95 = [r["t95_free_s"] for r in rs if r.get("t95_free_s") is not None]
+        t99s = [v for r in rs if (v := t99(r)) is not None]
+        seps = [r["min_separation_m"] for r in rs if r.get("min_separation_m") is not None]
+        return (f"| {label or g} | {len(t99s)}/{len(rs)} | {_fmt(float(np.mean(t95)) if t95 else None)} | "
+                f"{_fmt(float(np.mean(t99s)) if t99s else None)} | "
+                f"{_fmt(100 * float(np.mean(ac)) if ac else None, ' %', 2)} | "
+                f"{sum(r['obstacle_intrusions'] for r in rs)} | {sum(r['out_of_area_s'] for r in rs):.1f} | "
+                f"{_fmt(min(seps) if seps else None)} | {sum(r['separation_violations'] for r in rs)} |")
 
     head = ["| runs | reach 99 % | mean t95 (s) | mean t99 (s) | mean AC(320 s) | obstacle entries | "
-            "mean out-of-area (s) | min separation (m) | separation violations |",
+            "out-of-area, all runs (s) | min separation (m) | separation violations |",
             "|---|---|---|---|---|---|---|---|---|"]
-    L = ["# Safety: what the escape-circle filter costs", "",
-         f"`antiflock experiment safety` — {len(jobs)} runs, seeds 1…{seeds}, single-process engine, "
-         f"{(time.perf_counter() - t0) / 60:.1f} min (runs on disk are reused). Separation threshold 30 m, "
-         "clearance 10 m. See docs/safety.md for the guarantee and its limits.", "",
+
+    def cost(name: str) -> str:
+        sf, ff = mean_t99(name + "-safe"), mean_t99(name + "-faithful")
+        return f"{100 * (sf / ff - 1):+.1f} %" if sf and ff else "—"
+
+    figs = out / "figures"
+    figs.mkdir(exist_ok=True)
+    _safety_figures(figs, inproc, cases, radio_groups, mean_t99)
+    ideal_safe = [r for r in rows if r["group"].endswith("-safe")]
+    L = ["# Safety: what the safe policy guarantees and what it costs", "",
+         f"`antiflock experiment safety` — {len(jobs)} runs ({len(zenoh)} of them on the distributed engine), "
+         f"seeds 1…{seeds}, {(time.perf_counter() - t0) / 60:.1f} min (runs on disk are reused). Separation "
+         "30 m, clearance 10 m. Faithful and safe runs of one seed start from the same poses. With the "
+         "obstacles, t95/t99 are taken over the coverable cells (2.6 % of the cells lie inside obstacles). "
+         "See docs/safety.md for the guarantee, its assumptions and where it can be lost.", "",
+         "## With the ideal radio: the guarantee", "",
+         f"Over all {len(ideal_safe)} safe runs with the ideal radio ({len(ideal_safe) - len(zenoh)} single-process, "
+         f"{len(zenoh)} distributed): obstacle entries **{sum(r['obstacle_intrusions'] for r in ideal_safe)}**, "
+         f"time out of the area **{sum(r['out_of_area_s'] for r in ideal_safe):.1f} s**, separation violations "
+         f"**{sum(r['separation_violations'] for r in ideal_safe)}**, smallest pair distance "
+         f"**{min(r['min_separation_m'] for r in ideal_safe):.1f} m**. "
+         + (f"The distributed runs (real agent processes over Zenoh) have the same trajectories as the "
+            f"single-process ones in {same}/{len(zenoh)} runs." if zenoh else ""), "",
          "## Faithful against safe", "", *head]
     for name, _, _ in cases:
-        L += [line(f"{name}-faithful"), line(f"{name}-safe")]
-    def cost(name: str) -> str:
-        safe, faithful = _mean(rows, name + "-safe", "t99_s"), _mean(rows, name + "-faithful", "t99_s")
-        return f"{name}: {100 * (safe / faithful - 1):+.1f} %" if safe and faithful else f"{name}: —"
-
-    L += ["", "Cost of safety in t99 (safe / faithful − 1): "
-          + ", ".join(cost(name) for name, _, obst in cases if not obst)
-          + "; with the obstacles t99 is unreachable (2.6 % of the cells lie inside obstacles): compare AC(320 s) "
-          "and t95.", "", "## The safe policy under a bad radio (5 UAVs)", "", *head]
-    L += [line(g) for g in radio_groups]
+        L += [line(f"{name}-faithful", inproc), line(f"{name}-safe", inproc)]
+        if zenoh:
+            L.append(line(f"{name}-safe", zenoh, f"{name}-safe (distributed)"))
+    L += ["", "Cost of safety in mean t99 (safe / faithful − 1): "
+          + ", ".join(f"{name}: {cost(name)}" for name, _, _ in cases)
+          + " (goal: ≤ 10 % without obstacles, ≤ 25 % with them).", "",
+          "![t99 faithful vs safe](figures/cost.png)", "",
+          f"## The safe policy under a bad radio ({n_radio} UAVs)", "",
+          "Loss is Bernoulli per delivery; latency is constant (in ticks of 0.2 s, rounded up). "
+          "The guarantee assumes every pair in range hears each other within a few ticks; these rows "
+          "show how it degrades when that fails.", "", *head]
+    L += [line(g, inproc) for g, _, _ in radio_groups]
+    L += ["", "![separation under loss and latency](figures/radio.png)", "",
+          "![smallest pair distance per run](figures/min_separation.png)", ""]
     report = out / "report.md"
     report.write_text("\n".join(L) + "\n")
     return report
+
+
+def _same_trajectory(out: Path, job: Job) -> bool:
+    a = out / "runs" / job.run_id / "trajectory.csv"
+    b = out / "runs" / replace(job, engine="inproc").run_id / "trajectory.csv"
+    try:
+        return a.read_bytes() == b.read_bytes()
+    except OSError:
+        return False
+
+
+def _safety_figures(figs: Path, rows: list[dict[str, Any]], cases: Sequence[tuple[str, int, bool]],
+                    radio_groups: Sequence[tuple[str, str, float]], mean_t99: Any) -> None:
+    names = [c[0] for c in cases]
+    x = np.arange(len(names))
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for k, (pol, color) in enumerate((("faithful", "tab:gray"), ("safe", "tab:blue"))):
+        means = [mean_t99(f"{n}-{pol}") or 0.0 for n in names]
+        ax.bar(x + (k - 0.5) * 0.38, means, 0.38, color=color, label=pol)
+        for i, n in enumerate(names):
+            vals = [r["t99_free_s"] for r in rows if r["group"] == f"{n}-{pol}" and r.get("t99_free_s") is not None]
+            ax.plot(np.full(len(vals), x[i] + (k - 0.5) * 0.38), vals, "k.", ms=3)
+    ax.set_xticks(x, names)
+    ax.set(ylabel="t99 (s; coverable cells)", title="Time to 99 % coverage: faithful vs safe (dots: seeds)")
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(figs / "cost.png", dpi=110)
+    plt.close(fig)
+
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharey=True)
+    for ax, kind, unit in ((axes[0], "loss", "loss rate"), (axes[1], "latency", "latency (ms)")):
+        groups = [(g, v) for g, k, v in radio_groups if k == kind]
+        if kind == "latency":
+            groups = [("loss=0", 200.0), *groups]
+        xs = [v for _, v in groups]
+        viol = [sum(r["separation_violations"] for r in rows if r["group"] == g) for g, _ in groups]
+        mins = [min((r["min_separation_m"] for r in rows if r["group"] == g), default=np.nan) for g, _ in groups]
+        ax.plot(xs, mins, "o-", label="smallest pair distance (m)")
+        ax.bar(xs, viol, width=(xs[-1] - xs[0]) / 12 if len(xs) > 1 else 1, color="tab:red", alpha=0.6,
+               label="separation violations (all seeds)")
+        ax.axhline(30.0, color="k", ls=":", lw=1)
+        ax.set(xlabel=unit + (" (one tick = 200 ms)" if kind == "latency" else ""))
+    axes[0].legend(fontsize=8)
+    axes[0].set_title("safe policy, 20 UAVs: Bernoulli loss")
+    axes[1].set_title("constant latency")
+    fig.tight_layout()
+    fig.savefig(figs / "radio.png", dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for i, n in enumerate(names):
+        for k, (pol, color) in enumerate((("faithful", "tab:gray"), ("safe", "tab:blue"))):
+            vals = [r["min_separation_m"] for r in rows if r["group"] == f"{n}-{pol}"]
+            ax.plot(np.full(len(vals), i + (k - 0.5) * 0.3), vals, "o", color=color, ms=4,
+                    label=pol if i == 0 else None)
+    ax.axhline(30.0, color="k", ls=":", lw=1, label="separation (30 m)")
+    ax.set_xticks(range(len(names)), names)
+    ax.set(ylabel="smallest pair distance in the run (m)", title="Closest approach per run", ylim=(0, None))
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(figs / "min_separation.png", dpi=110)
+    plt.close(fig)

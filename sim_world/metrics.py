@@ -1,7 +1,8 @@
 """Ground-truth metrics, computed by the world from true poses (never from agents).
 
 Per tick: cumulative coverage AC(t) (cells ever within Rs of a live UAV, over all
-cells — cells inside obstacles count in the area and can never be covered),
+cells — cells inside obstacles count in the area and can never be covered; the thresholds
+are also tracked over the coverable cells alone),
 instantaneous coverage, live UAVs, time out of the mission area (per UAV),
 minimum pairwise separation, obstacle entries and time inside obstacles.
 """
@@ -51,6 +52,7 @@ class GroundTruth:
     intrusions: npt.NDArray[np.int64] = field(init=False)
     min_separation: float = math.inf
     reached: dict[float, float | None] = field(init=False)
+    reached_free: dict[float, float | None] = field(init=False)  # thresholds of the coverable cells
     _inside: npt.NDArray[np.bool_] = field(init=False)
     _outside: npt.NDArray[np.bool_] = field(init=False)
     separation_violations: int = 0
@@ -64,6 +66,7 @@ class GroundTruth:
         self.covered = np.zeros(g.size, dtype=bool)
         self.resize(self.n)
         self.reached = {th: None for th in THRESHOLDS}
+        self.reached_free = {th: None for th in THRESHOLDS}
 
     def resize(self, n: int) -> None:
         """Grow the per-UAV counters when UAVs are spawned mid-run."""
@@ -91,7 +94,9 @@ class GroundTruth:
         now &= self.coverable
         self.covered |= now
         total = g.size
-        cov = float(np.count_nonzero(self.covered)) / total
+        n_cov = np.count_nonzero(self.covered)
+        cov = float(n_cov) / total
+        free = float(n_cov) / max(1, int(np.count_nonzero(self.coverable)))
         inst = float(np.count_nonzero(now)) / total
         outside = alive & ((x < 0) | (x > p.area_w) | (y < 0) | (y > p.area_h))
         self.out_ticks += outside
@@ -129,6 +134,8 @@ class GroundTruth:
             if self.reached[th] is None and cov >= th:
                 self.reached[th] = t
                 now_reached.append(th)
+            if self.reached_free[th] is None and free >= th:
+                self.reached_free[th] = t
         return TickMetrics(tick, t, cov, inst, int(live.size), sep, int(outside.sum()), entered, left,
                            tuple(now_reached), tuple(new_close))
 

@@ -69,6 +69,8 @@ def build_summary(spec: MissionSpec, truth: GroundTruth, *, engine: str, ticks: 
         "t90_s": truth.reached[0.90],
         "t95_s": truth.reached[0.95],
         "t99_s": truth.reached[0.99],
+        "t95_free_s": truth.reached_free[0.95],
+        "t99_free_s": truth.reached_free[0.99],
         "out_of_area_s": round(sum(oor), 6),
         "out_of_area_per_uav_s": [round(v, 6) for v in oor],
         "min_separation_m": truth.min_separation if truth.min_separation != float("inf") else None,
