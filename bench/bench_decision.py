@@ -1,4 +1,5 @@
-"""One agent's decision time per tick on 80×80, 200×200 and 400×400 grids.
+"""One agent's decision time per tick on 80×80, 200×200 and 400×400 grids, faithful and
+with the safe option (``--set safe=true``: the escape-circle filter on top).
 
 ``step`` is the whole AgentCore.step (merge two neighbours' beacons, mark, choose a
 target, control law, compose the broadcast); ``decide`` is the policy alone."""
@@ -21,8 +22,8 @@ from antiflock_agents.policy import Observation
 from bench._common import machine, table
 
 
-def run(cell: float, ticks: int = 300) -> tuple[int, float, float, float]:
-    p = Params(cell=cell)
+def run(cell: float, ticks: int = 300, safe: bool = False) -> tuple[int, float, float, float]:
+    p = Params(cell=cell, safe=safe)
     g = Grid.from_params(p)
     me, n1, n2 = (AgentCore(i, p, g, []) for i in range(3))
     rng = np.random.default_rng(0)
@@ -51,10 +52,11 @@ def run(cell: float, ticks: int = 300) -> tuple[int, float, float, float]:
 def main() -> None:
     rows = []
     for cell in (25.0, 10.0, 5.0):
-        nx, med, p99, dec = run(cell)
-        rows.append([f"{nx}×{nx}", f"{med:.3f}", f"{p99:.3f}", f"{dec:.3f}"])
+        for safe in (False, True):
+            nx, med, p99, dec = run(cell, safe=safe)
+            rows.append([f"{nx}×{nx}", "safe" if safe else "faithful", f"{med:.3f}", f"{p99:.3f}", f"{dec:.3f}"])
     print(f"# agent decision time per tick, 2 neighbours — {machine()}")
-    print(table(["grid", "step median (ms)", "step p99 (ms)", "decide median (ms)"], rows))
+    print(table(["grid", "policy", "step median (ms)", "step p99 (ms)", "decide median (ms)"], rows))
 
 
 if __name__ == "__main__":
