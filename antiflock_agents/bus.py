@@ -107,6 +107,23 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
         raise BusError(f"cannot open a Zenoh session ({where}): {first}") from None
 
 
+class TelemetryPublisher:
+    """Telemetry nobody subscribes to is not even built: ``wanted`` follows Zenoh's matching
+    status (a matching listener flips it from a Zenoh thread; reading a bool is safe)."""
+
+    def __init__(self, bus: ZenohBus, pub: zenoh.Publisher) -> None:
+        self.pub = pub
+        status: Any = pub.matching_status  # a MatchingStatus (the type stubs say bool)
+        self.wanted = bool(getattr(status, "matching", status))
+        bus._declared.append(pub.declare_matching_listener(self._on_matching))
+
+    def _on_matching(self, status: Any) -> None:
+        self.wanted = bool(status.matching)
+
+    def put(self, payload: bytes) -> None:
+        self.pub.put(payload)
+
+
 class ZenohBus:
     """One Zenoh session, owned by one asyncio loop."""
 
@@ -150,6 +167,10 @@ class ZenohBus:
                                              express=False if express is None else express)
         self._declared.append(pub)
         return pub
+
+    def telemetry_publisher(self, key: str) -> TelemetryPublisher:
+        """A JSON publisher that drops under congestion and knows whether anybody listens."""
+        return TelemetryPublisher(self, self.publisher(key, "application/json", block=False))
 
     def put(self, key: str, payload: bytes, encoding: str) -> None:
         self.session.put(key, payload, encoding=zenoh.Encoding(encoding))

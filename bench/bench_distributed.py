@@ -27,20 +27,29 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="5,10,20,50")
     ap.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per run")
+    ap.add_argument("--repeat", type=int, default=3,
+                    help="alternate the two engines this many times per N and report the median ratio "
+                         "(this shared VM's speed drifts by ±30 %% within minutes)")
     args = ap.parse_args()
     rows: list[list[object]] = []
     brk: list[list[object]] = []
     cpus: list[list[object]] = []
     for n in [int(v) for v in args.sizes.split(",")]:
         spec = MissionSpec(uavs=n, seed=1, duration_s=args.seconds, stop_coverage=None)
-        with tempfile.TemporaryDirectory() as tmp:
-            t0 = time.perf_counter()
-            inproc = InprocEngine(spec, out=Path(tmp) / "inproc").run().summary
-            inproc_tps = inproc["ticks"] / (time.perf_counter() - t0)
-            s = run_distributed(spec, Path(tmp) / "zenoh")
+        trials = []
+        for _ in range(max(1, args.repeat)):
+            with tempfile.TemporaryDirectory() as tmp:
+                t0 = time.perf_counter()
+                inproc = InprocEngine(spec, out=Path(tmp) / "inproc").run().summary
+                inproc_tps = inproc["ticks"] / (time.perf_counter() - t0)
+                s = run_distributed(spec, Path(tmp) / "zenoh")
+            trials.append((s["ticks"] / s["wall_s"] / inproc_tps, inproc_tps, inproc, s))
+        trials.sort(key=lambda t: t[0])
+        ratio, inproc_tps, inproc, s = trials[len(trials) // 2]  # the median trial
         ticks, wall = s["ticks"], s["wall_s"]
         tps = ticks / wall
-        rows.append([n, ticks, f"{inproc_tps:.0f}", f"{tps:.0f}", f"{tps / inproc_tps:.2f}"])
+        rows.append([n, ticks, f"{inproc_tps:.0f}", f"{tps:.0f}", f"{ratio:.2f}",
+                     " ".join(f"{t[0]:.2f}" for t in trials)])
         step = sum(a["step_ms_mean"] for a in s["agents"].values()) / max(len(s["agents"]), 1)
         world_ms = 1000 * (wall - s["world_wait_s"]) / ticks
         wait_ms = 1000 * s["world_wait_s"] / ticks
@@ -51,8 +60,9 @@ def main() -> None:
         brk.append([n, f"{1000 * wall / ticks:.2f}", f"{world_ms:.2f}", f"{wait_ms:.2f}", f"{step:.3f}",
                     f"{s['bytes_per_uav_s']:.0f}", f"{full_map_bps:.0f}",
                     f"{100 * s['bytes_per_uav_s'] / full_map_bps:.2f}%"])
-    print(f"# distributed lockstep vs in-process (both recording), {args.seconds:g} s simulated — {machine()}")
-    print(table(["N", "ticks", "inproc ticks/s", "zenoh ticks/s", "ratio"], rows))
+    print(f"# distributed lockstep vs in-process (both recording), {args.seconds:g} s simulated, "
+          f"median of {args.repeat} alternating trials — {machine()}")
+    print(table(["N", "ticks", "inproc ticks/s", "zenoh ticks/s", "ratio (median)", "all ratios"], rows))
     print()
     print("# where a distributed tick goes (ms per tick) and radio bytes")
     print(table(["N", "tick", "world work", "world waits", "agent step (mean)", "radio B/UAV/s",

@@ -8,6 +8,7 @@ import contextlib
 import datetime as _dt
 import json
 import logging
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -552,8 +553,16 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), " \
+                "app: (worker_threads: 1))"
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    # One Zenoh runtime thread per process unless the user says otherwise: seven or more
+    # processes share two cores, and the default five thread pools per process cost more in
+    # wake-ups than they buy (docs/benchmarks.md). Must be set before the first session.
+    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
     if args.command == "router" and not args.listen:
         args.listen = ["tcp/127.0.0.1:7447"]
     return int(args.func(args))

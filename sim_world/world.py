@@ -112,6 +112,7 @@ class WorldSim:
         self.known = np.zeros(spec.uavs, dtype=np.int64)  # cells each agent's map knows (from answers)
         self._recovering: dict[int, int] = {}  # restarted UAV → tick of restart
         self.recoveries: list[int] = []
+        self._measured: tuple[int, TickMetrics] | None = None
         self.restarts = 0
         self.event_counts: dict[str, int] = {}
         self.on_event: Callable[[dict[str, Any]], None] | None = None
@@ -239,6 +240,13 @@ class WorldSim:
         self.alive[i] = True
         self.event(k, "uav_rejoined", uav=i)
 
+    def measure(self, k: int) -> TickMetrics:
+        """Ground truth of tick ``k`` from the poses of tick ``k``; the distributed world calls
+        it while the agents think, ``end_tick`` otherwise (same numbers: answers do not enter)."""
+        m = self.truth.update(k, self.x, self.y, self.alive)
+        self._measured = (k, m)
+        return m
+
     def end_tick(self, k: int, answers: dict[int, Answer]) -> tuple[TickMetrics, str | None]:
         spec, p = self.spec, self.spec.params
         for i, a in answers.items():
@@ -248,7 +256,9 @@ class WorldSim:
                 self.known[i] = a.known
         if self._recovering:
             self._check_recovery(k)
-        m = self.truth.update(k, self.x, self.y, self.alive)
+        measured, self._measured = self._measured, None
+        m = measured[1] if measured is not None and measured[0] == k else self.truth.update(k, self.x, self.y,
+                                                                                             self.alive)
         for i in m.entered_obstacle:
             self.event(k, "obstacle_entry", uav=i, x=float(self.x[i]), y=float(self.y[i]))
         for i in m.left_area:

@@ -33,7 +33,7 @@ import numpy as np
 import zenoh
 
 from antiflock_agents.beacon import Beacon
-from antiflock_agents.bus import BoundedQueue, LivelinessChange, Received, ZenohBus
+from antiflock_agents.bus import BoundedQueue, LivelinessChange, Received, TelemetryPublisher, ZenohBus
 from antiflock_agents.coverage import decode_delta
 from antiflock_agents.errors import ProtocolError
 from antiflock_agents.keys import RunKeys
@@ -124,10 +124,11 @@ class _World:
         self.bus.subscribe(k.all_agent_telemetry, self.inq)  # type: ignore[arg-type]
         self.status_pub = self.bus.publisher(k.world_status, MSGPACK)
         self.sup_pub = self.bus.publisher(k.supervisor_request, MSGPACK)
-        self.swarm_pub = self.bus.publisher(k.telemetry_swarm, JSON, block=False)
+        self.swarm_pub = self.bus.telemetry_publisher(k.telemetry_swarm)
         self.event_pub = self.bus.publisher(k.telemetry_events, JSON, block=False)
-        self.coverage_pub = self.bus.publisher(k.telemetry_coverage, JSON, block=False)
-        self.scenario_pub = self.bus.publisher(k.telemetry_scenario, JSON, block=False)
+        self.coverage_pub = self.bus.telemetry_publisher(k.telemetry_coverage)
+        self.scenario_pub = self.bus.telemetry_publisher(k.telemetry_scenario)
+        self._uav_pubs: dict[int, TelemetryPublisher] = {}
         self._scenario_json = json.dumps(self.spec.to_dict() | {"run_id": self.cfg.run_id}).encode()
         for i in range(self.spec.uavs):
             self._pub("tick", i)
@@ -137,9 +138,14 @@ class _World:
         """Per-UAV publishers, declared on first use (spawned UAVs get theirs late)."""
         pub = self._pubs.get((kind, i))
         if pub is None:
-            key = {"tick": self.keys.tick, "radio": self.keys.radio, "uav": self.keys.telemetry_uav}[kind](i)
-            pub = self._pubs[(kind, i)] = self.bus.publisher(key, JSON if kind == "uav" else MSGPACK,
-                                                               block=kind != "uav")
+            key = {"tick": self.keys.tick, "radio": self.keys.radio}[kind](i)
+            pub = self._pubs[(kind, i)] = self.bus.publisher(key, MSGPACK)
+        return pub
+
+    def _uav_pub(self, i: int) -> TelemetryPublisher:
+        pub = self._uav_pubs.get(i)
+        if pub is None:
+            pub = self._uav_pubs[i] = self.bus.telemetry_publisher(self.keys.telemetry_uav(i))
         return pub
 
     # -- inbound -----------------------------------------------------------------------
@@ -308,31 +314,42 @@ class _World:
                 sim.restarted(k, i)
 
     def _telemetry(self, k: int, m: TickMetrics) -> None:
+        """Telemetry of tick ``k`` (its poses and commands, as recorded), for whoever listens."""
         sim = self.sim
-        n = sim.x.size
+        every = k % self.cfg.telemetry_every == 0
+        uav_wanted = every and any(self._uav_pub(i).wanted for i in range(sim.x.size))
+        if not (self.swarm_pub.wanted or uav_wanted or (every and (self.coverage_pub.wanted
+                                                                   or self.scenario_pub.wanted))):
+            return
+        pose, w = sim.trajectory[-1], sim.commands[-1]
+        n = pose.shape[0]
         status = ["failed" if sim.failed[i] else ("active" if self.agents[i].responsive else "unresponsive")
                   for i in range(n)]
-        uavs = [{"id": i, "x": round(float(sim.x[i]), 3), "y": round(float(sim.y[i]), 3),
-                 "phi": round(float(sim.phi[i]), 5), "w": round(float(sim.w[i]), 5), "status": status[i]}
+        uavs = [{"id": i, "x": round(float(pose[i, 0]), 3), "y": round(float(pose[i, 1]), 3),
+                 "phi": round(float(pose[i, 2]), 5), "w": round(float(w[i]), 5), "status": status[i]}
                 for i in range(n)]
-        r = sim.radio
-        self.swarm_pub.put(json.dumps({
-            "tick": k, "t": round(m.t, 6), "coverage": m.coverage, "instantaneous": m.instantaneous,
-            "alive": m.alive, "uavs": uavs,
-            "radio": {"sent": r.sent, "delivered": r.delivered, "dropped": r.dropped},
-        }).encode())
-        if k % self.cfg.telemetry_every == 0:
+        if self.swarm_pub.wanted:
+            r = sim.radio
+            self.swarm_pub.put(json.dumps({
+                "tick": k, "t": round(m.t, 6), "coverage": m.coverage, "instantaneous": m.instantaneous,
+                "alive": m.alive, "uavs": uavs,
+                "radio": {"sent": r.sent, "delivered": r.delivered, "dropped": r.dropped},
+            }).encode())
+        if not every:
+            return
+        if self.coverage_pub.wanted:
             g = sim.grid
             self.coverage_pub.put(json.dumps({
                 "tick": k, "nx": g.nx, "ny": g.ny,
                 "covered": base64.b64encode(np.packbits(sim.truth.covered).tobytes()).decode()}).encode())
-            if k % (5 * self.cfg.telemetry_every) == 0:  # late joiners learn the scenario within 5 s simulated
-                self.scenario_pub.put(self._scenario_json)
-            for i, u in enumerate(uavs):
+        if self.scenario_pub.wanted and k % (5 * self.cfg.telemetry_every) == 0:
+            self.scenario_pub.put(self._scenario_json)  # late joiners learn the scenario within 5 s simulated
+        for i, u in enumerate(uavs):
+            pub = self._uav_pub(i)
+            if pub.wanted:
                 tel = self.agent_telemetry.get(i, {})
-                self._pub("uav", i).put(json.dumps(u | {"tick": k, "misses": self.agents[i].misses,
-                                                     "neighbours": tel.get("neighbours"),
-                                                     "known": tel.get("known")}).encode())
+                pub.put(json.dumps(u | {"tick": k, "misses": self.agents[i].misses,
+                                        "neighbours": tel.get("neighbours"), "known": tel.get("known")}).encode())
 
     # -- phases --------------------------------------------------------------------------
 
@@ -354,6 +371,7 @@ class _World:
 
     async def lockstep(self) -> str:
         sim, spec = self.sim, self.spec
+        last: tuple[int, TickMetrics] | None = None
         for k in range(spec.max_ticks + 1):
             if self.stop.is_set():
                 return "interrupted"
@@ -364,6 +382,11 @@ class _World:
             answers.clear()  # nothing can answer k before k is sent
             rec = self._send_ticks(k, sim.deliver(k))
             t0 = self._tick_sent_at = time.perf_counter()
+            # while the agents think: ground truth of tick k, telemetry of tick k − 1
+            sim.measure(k)
+            if last is not None:
+                self._telemetry(*last)
+                last = None
             waiting = {i for i in rec if self.agents[i].responsive or self.agents[i].thawed}
             # one timer per tick, not per message: the wait is the hot path of lockstep
             with contextlib.suppress(TimeoutError):
@@ -377,8 +400,9 @@ class _World:
             self.wait_s += time.perf_counter() - t0
             self._account(k, rec, answers)
             m, end = sim.end_tick(k, answers)
-            self._telemetry(k, m)
+            last = (k, m)
             if end:
+                self._telemetry(*last)
                 return end
         return "duration"
 

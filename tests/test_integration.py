@@ -8,6 +8,8 @@ each test, and a check that no process of the test is left behind.
 from __future__ import annotations
 
 import asyncio
+import csv
+import json
 import os
 import signal
 import subprocess
@@ -64,10 +66,22 @@ async def test_equivalence_with_inproc_over_300_ticks(tmp_path, pg):
     async with asyncio.timeout(150):
         ep = start_router(pg)
         run = Run(tmp_path, spec, pg, ep)
-        run.start_all()
-        assert await run.wait_world(120) == 0
+        async with Observer(ep, run.run_id) as obs:
+            run.start_all()
+            assert await run.wait_world(120) == 0
+            telemetry = []
+            while not obs.swarm.empty():
+                telemetry.append(json.loads(obs.swarm.get_nowait().payload))
         assert run.summary()["ticks"] == 321
         assert trajectory(run.out) == inproc_trajectory(spec, tmp_path)
+    # the swarm telemetry of tick k carries the recorded poses and commands of tick k
+    rows = {(int(r["tick"]), int(r["uav"])): r for r in csv.DictReader(trajectory(run.out).splitlines())}
+    assert len(telemetry) > 200 and telemetry[-1]["tick"] == 320
+    for tel in telemetry:
+        for u in tel["uavs"]:
+            r = rows[(tel["tick"], u["id"])]
+            assert (u["x"], u["y"], u["w"]) == (round(float(r["x"]), 3), round(float(r["y"]), 3),
+                                                round(float(r["w"]), 5))
 
 
 async def test_sigkill_marks_uav_failed_and_the_rest_go_on(tmp_path, pg):
