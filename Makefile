@@ -29,6 +29,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_convergence.py
 	$(BIN)/python bench/bench_distributed.py
 	$(BIN)/python bench/bench_realtime.py
+	$(BIN)/python bench/first_contact.py
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache
