@@ -150,7 +150,9 @@ def cmd_run(a: argparse.Namespace) -> int:
     t99 = f"{s['t99_s']:.1f} s" if s["t99_s"] is not None else "not reached"
     print(f"antiflock: coverage {100 * s['coverage_final']:.2f}% after {s['sim_time_s']:.1f} s simulated "
           f"({s['wall_s']:.1f} s wall); t99 {t99}; out of area {s['out_of_area_s']:.1f} s; "
-          f"obstacle intrusions {s['obstacle_intrusions']}", file=sys.stderr)
+          f"obstacle intrusions {s['obstacle_intrusions']}; separation violations {s['separation_violations']}"
+          + (f" (closest pair {s['min_separation_m']:.1f} m)" if s.get("min_separation_m") is not None else ""),
+          file=sys.stderr)
     print(str(out))
     return 0
 
