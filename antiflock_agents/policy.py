@@ -5,7 +5,9 @@ own small state (the current target, a seeded ``numpy.random.Generator``). None 
 I/O or reads a clock.
 
 ``antiflock``
-    The paper: eq. 16 (eq. 11 with boundary processing off), target by eqs. 12–14.
+    The paper: eq. 16 (eq. 11 with boundary processing off), target by eqs. 12–14. With
+    ``params.safe`` its turn rate goes through :class:`~antiflock_agents.safety.SafetyFilter`
+    (committed escape circles, docs/safety.md) and targets near obstacles are excluded.
 ``random``
     The random-search baseline of §4.1, which the paper does not define. Ours: a
     random-waypoint search. The UAV draws a target cell uniformly from the grid with
