@@ -137,14 +137,18 @@ class AgentCore:
 
     def neighbours(self, tick: int) -> tuple[NeighbourView, ...]:
         """N_i as heard: peers whose beacon arrived within the hold time, in id order."""
-        return tuple(NeighbourView(j, p.x, p.y, p.phi, tick - p.sent_tick, p.w, p.side)
-                     for j, p in sorted(self.peers.items()) if tick - p.heard_tick < self._hold)
+        return self._views(tick, None, self._hold)
 
     def silent_neighbours(self, tick: int) -> tuple[NeighbourView, ...]:
         """Safe policy: peers silent for at least the hold time but less than ``safe_hold``
         (the safety filter keeps them, their margin growing with the age of their pose)."""
+        return self._views(tick, self._hold, self._safe_hold)
+
+    def _views(self, tick: int, lo: int | None, hi: int) -> tuple[NeighbourView, ...]:
+        """Peers last heard fewer than ``hi`` (and at least ``lo``) ticks ago, in id order."""
         return tuple(NeighbourView(j, p.x, p.y, p.phi, tick - p.sent_tick, p.w, p.side)
-                     for j, p in sorted(self.peers.items()) if self._hold <= tick - p.heard_tick < self._safe_hold)
+                     for j, p in sorted(self.peers.items())
+                     if (lo is None or lo <= tick - p.heard_tick) and tick - p.heard_tick < hi)
 
     def step(self, tick: int, pose: Pose, inbox: Iterable[Beacon] = ()) -> tuple[Command, Beacon]:
         for b in sorted(inbox, key=lambda b: (b.sender, b.seq)):

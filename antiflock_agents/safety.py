@@ -86,6 +86,13 @@ def circle_centre(p: Params, x: float, y: float, phi: float, side: int) -> tuple
     return x + a * c - side * b * s, y + a * s + side * b * c
 
 
+def _centres_many(p: Params, x: F | float, y: F | float, phi: F, side: int) -> tuple[F, F]:
+    """``circle_centre`` over arrays of headings (and positions)."""
+    a, b = _offsets(p)
+    c, s = np.cos(phi), np.sin(phi)
+    return x + a * c - side * b * s, y + a * s + side * b * c
+
+
 def escape_circles(p: Params, x: float, y: float, phi: float) -> list[tuple[float, float]]:
     """Centres of the left (+1) and right (−1) escape circles of state (x, y, φ)."""
     return [circle_centre(p, x, y, phi, 1), circle_centre(p, x, y, phi, -1)]
@@ -173,10 +180,7 @@ def _reachable_centres(p: Params, x: float, y: float, phi: float, ws: F) -> F:
     X, Y, P = np.full(n, x), np.full(n, y), np.full(n, phi)
     for k in range(ws.shape[1]):
         X, Y, P = X + p.v * p.T * np.cos(P), Y + p.v * p.T * np.sin(P), P + p.T * ws[:, k]
-    a, b = _offsets(p)
-    c, s = np.cos(P), np.sin(P)
-    return np.concatenate([np.stack([X + a * c - b * s, Y + a * s + b * c], 1),
-                           np.stack([X + a * c + b * s, Y + a * s - b * c], 1)])
+    return np.concatenate([np.stack(_centres_many(p, X, Y, P, side), 1) for side in (1, -1)])
 
 
 def first_contact_gap(p: Params, latency_ticks: int, headings: int = 48) -> float:
@@ -216,11 +220,8 @@ class SafetyFilter:
         self.grid = np.array([p.w_max * (2.0 * i / (n - 1) - 1.0) for i in range(n)])
 
     def _centres(self, x1: float, y1: float, phi: float, w: F, side: int) -> tuple[F, F]:
-        p = self.params
-        a, b = _offsets(p)
-        phi1 = phi + p.T * w
-        c, s = np.cos(phi1), np.sin(phi1)
-        return x1 + a * c - side * b * s, y1 + a * s + side * b * c
+        """Side-``side`` circle centres of the next states (x1, y1, φ + T·w) for each w."""
+        return _centres_many(self.params, x1, y1, phi + self.params.T * w, side)
 
     def _pair_ok(self, cx: F, cy: F, c0: tuple[float, float], balls: F, *,
                  yielding: bool = True) -> npt.NDArray[np.bool_]:
@@ -245,7 +246,7 @@ class SafetyFilter:
         if first:
             self.side = initial_side(p, self.obstacles, x, y, phi)
         s = self.side
-        x1, y1 = x + p.v * p.T * math.cos(phi), y + p.v * p.T * math.sin(phi)  # independent of w
+        x1, y1, _ = next_state(p, x, y, phi, 0.0)  # the next position does not depend on w
         c0 = circle_centre(p, x, y, phi, s)
         heard = [(qx, qy, max(n.age_ticks, 0)) for n in neighbours for qx, qy in committed_circles(p, n)]
         balls = np.array([(qx, qy, self.delta * a) for qx, qy, a in heard]).reshape(-1, 3)

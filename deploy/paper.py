@@ -330,23 +330,16 @@ def safety_report(out: Path, *, seeds: int = 10, workers: int = 2, distributed: 
     zenoh = [r for r in rows if r["engine"] == "zenoh"]
     same = sum(1 for j in jobs if j.engine == "zenoh" and _same_trajectory(out, j))
 
-    def t99(r: dict[str, Any]) -> float | None:
-        v = r.get("t99_free_s")
-        return None if v is None else float(v)
-
     def mean_t99(g: str) -> float | None:
-        vals = [v for r in inproc if r["group"] == g and (v := t99(r)) is not None]
-        return float(np.mean(vals)) if vals else None
+        return _mean(inproc, g, "t99_free_s")
 
     def line(g: str, sel: list[dict[str, Any]], label: str = "") -> str:
         rs = [r for r in sel if r["group"] == g]
-        ac = [r["ac_320s"] for r in rs if r.get("ac_320s") is not None]
-        t95 = [r["t95_free_s"] for r in rs if r.get("t95_free_s") is not None]
-        t99s = [v for r in rs if (v := t99(r)) is not None]
+        ac = _mean(sel, g, "ac_320s")
         seps = [r["min_separation_m"] for r in rs if r.get("min_separation_m") is not None]
-        return (f"| {label or g} | {len(t99s)}/{len(rs)} | {_fmt(float(np.mean(t95)) if t95 else None)} | "
-                f"{_fmt(float(np.mean(t99s)) if t99s else None)} | "
-                f"{_fmt(100 * float(np.mean(ac)) if ac else None, ' %', 2)} | "
+        return (f"| {label or g} | {_count(sel, g, 't99_free_s')[0]}/{len(rs)} | "
+                f"{_fmt(_mean(sel, g, 't95_free_s'))} | {_fmt(_mean(sel, g, 't99_free_s'))} | "
+                f"{_fmt(100 * ac if ac is not None else None, ' %', 2)} | "
                 f"{sum(r['obstacle_intrusions'] for r in rs)} | {sum(r['out_of_area_s'] for r in rs):.1f} | "
                 f"{_fmt(min(seps) if seps else None)} | {sum(r['separation_violations'] for r in rs)} |")
 

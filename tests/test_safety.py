@@ -156,12 +156,8 @@ def fly(starts, nominal, *, latency=1, ticks=300, params=SAFE):
             for j in range(n):
                 if j == i:
                     continue
-                if sent >= 0:
-                    pj, wj, sj = history[sent + 1][j]
-                    views.append(NeighbourView(j, *pj, age_ticks=latency, w=wj, side=sj))
-                else:
-                    pj, wj, sj = history[0][j]
-                    views.append(NeighbourView(j, *pj, age_ticks=latency, w=wj, side=sj))
+                pj, wj, sj = history[max(sent, -1) + 1][j]  # history[0]: the loitering before tick 0
+                views.append(NeighbourView(j, *pj, age_ticks=latency, w=wj, side=sj))
             w = filters[i].filter(*pose[i], nominal(i, k, *pose[i]), views, k)
             cmds.append(w)
             ks.append(filters[i].side)
