@@ -9,6 +9,7 @@ import datetime as _dt
 import json
 import logging
 import os
+import signal
 import sys
 import time
 from collections.abc import Sequence
@@ -22,6 +23,7 @@ from antiflock_agents.policy import POLICIES
 from sim_world.metrics import TickMetrics
 from sim_world.mission import PAPER_OBSTACLES, MissionSpec
 
+from .procs import die_with_parent
 from .scenario import Scenario, ScenarioError, load_scenario, parse_latency
 
 __all__ = ["main"]
@@ -218,12 +220,16 @@ def cmd_world(a: argparse.Namespace) -> int:
     except (ConfigError, KeyError, TypeError) as exc:
         print(f"antiflock world: error: {exc}", file=sys.stderr)
         return 2
-    cfg = WorldConfig(run_id=a.run_id, out=Path(a.out), clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents)
+    cfg = WorldConfig(run_id=a.run_id, out=Path(a.out), clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents,
+                      owner_pid=a.owner_pid)
     try:
         s = asyncio.run(run_world(spec, cfg, conf))
     except (RuntimeError, ConnectionError) as exc:
         print(f"antiflock world: error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # a signal before the loop took over signal handling
+        print("antiflock world: interrupted", file=sys.stderr)
+        return 130
     print(f"antiflock world: {s['end_reason']} after {s['ticks']} ticks", file=sys.stderr)
     return 0
 
@@ -247,6 +253,8 @@ def cmd_agent(a: argparse.Namespace) -> int:
     except ConnectionError as exc:
         print(f"antiflock agent {a.id}: error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:  # a signal before the loop took over signal handling
+        return 0
 
 
 def cmd_scenario_check(a: argparse.Namespace) -> int:
@@ -320,8 +328,6 @@ def cmd_experiment(a: argparse.Namespace) -> int:
 
 
 def _web(a: argparse.Namespace) -> int:
-    import signal as _signal
-
     from antiflock_agents.bus import BusError
 
     from .web import WebMonitor
@@ -333,7 +339,6 @@ def _web(a: argparse.Namespace) -> int:
     except (ConfigError, BusError, OSError) as exc:
         print(f"antiflock monitor: error: {exc}", file=sys.stderr)
         return 1
-    _signal.signal(_signal.SIGTERM, lambda *_: (_ for _ in ()).throw(KeyboardInterrupt()))
     print(f"antiflock monitor: http://127.0.0.1:{web.port}/ ({'replay of ' + str(replay) if replay else 'live'})",
           file=sys.stderr, flush=True)
     print(f"READY http://127.0.0.1:{web.port}/", flush=True)
@@ -377,7 +382,6 @@ def cmd_scenario_resolve(a: argparse.Namespace) -> int:
 
 def cmd_host(a: argparse.Namespace) -> int:
     """A per-machine supervisor: starts this machine's agents and acts on them for the world."""
-    import signal as _signal
 
     from antiflock_agents.bus import BusError
 
@@ -406,8 +410,8 @@ def cmd_host(a: argparse.Namespace) -> int:
                           "--lease-ms", str(a.lease_ms), *conn)
 
     stop = {"now": False}
-    for sig in (_signal.SIGTERM, _signal.SIGINT):
-        _signal.signal(sig, lambda *_: stop.update(now=True))
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.update(now=True))
     log_dir = Path(a.log_dir or f"host-{a.name}-logs")
     with ProcessGroup(log_dir) as pg:
         try:
@@ -555,6 +559,10 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt(signal.Signals(signum).name)
+
+
 ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), " \
                 "app: (worker_threads: 1))"
 
@@ -565,6 +573,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     # processes share two cores, and the default five thread pools per process cost more in
     # wake-ups than they buy (docs/benchmarks.md). Must be set before the first session.
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
+    args.owner_pid = die_with_parent()
+    # SIGTERM (a CI timeout, `kill`, systemd) and SIGHUP (a closed terminal) end a command
+    # the way Ctrl-C does, so the launcher stops its children and keeps the recording; the
+    # asyncio commands (world, agent) install their own handlers over these
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _interrupt)
     if args.command == "router" and not args.listen:
         args.listen = ["tcp/127.0.0.1:7447"]
     return int(args.func(args))

@@ -21,7 +21,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-__all__ = ["Child", "ProcessGroup", "cpu_seconds", "free_port", "python_cmd"]
+__all__ = ["PARENT_ENV", "Child", "ProcessGroup", "cpu_seconds", "die_with_parent", "free_port", "python_cmd"]
+
+#: set by :meth:`ProcessGroup.start` to the owner's pid; a child that sees it asks the
+#: kernel for SIGTERM when that owner dies (even by SIGKILL) — see :func:`die_with_parent`
+PARENT_ENV = "ANTIFLOCK_PARENT_PID"
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -38,6 +42,28 @@ def cpu_seconds(pid: int) -> float | None:
     except (OSError, IndexError):
         return None
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def die_with_parent() -> int | None:
+    """In a child of a :class:`ProcessGroup`: get SIGTERM when the owner dies, however it
+    dies, so that nothing is left behind after a SIGKILL'ed launcher. Linux only (prctl
+    PR_SET_PDEATHSIG); a no-op elsewhere or when not started by a ProcessGroup. Called by
+    the child itself at start-up, never between fork and exec. Returns the owner's pid
+    (``os.getppid() != owner`` later means the owner is gone)."""
+    owner = os.environ.pop(PARENT_ENV, None)
+    if owner is None or not owner.isdigit() or not sys.platform.startswith("linux"):
+        return None
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        pr_set_pdeathsig = 1
+        libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+    except (OSError, AttributeError):
+        return None
+    if os.getppid() != int(owner):  # the owner died before we asked: follow it now
+        os.kill(os.getpid(), signal.SIGTERM)
+    return int(owner)
 
 
 def python_cmd(*args: str) -> list[str]:
@@ -119,7 +145,8 @@ class ProcessGroup:
         log = open(log_path, "ab")  # noqa: SIM115 - owned by the Child, closed in stop_all
         popen = subprocess.Popen(
             list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if pipe_stdout else log, stderr=log,
-            start_new_session=True, env={**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1"})
+            start_new_session=True,
+            env={**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())})
         child = Child(name, popen, log_path, log)
         self.children.append(child)
         return child

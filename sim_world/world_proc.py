@@ -22,6 +22,7 @@ import base64
 import contextlib
 import json
 import logging
+import os
 import signal
 import time
 from collections.abc import Callable
@@ -69,6 +70,7 @@ class WorldConfig:
     wait_agents_s: float = 60.0
     report_grace_s: float = 3.0
     telemetry_every: int = 5
+    owner_pid: int | None = None  # the launcher that started this world, if one did
 
 
 @dataclass(slots=True)
@@ -403,8 +405,14 @@ class _World:
             last = (k, m)
             if end:
                 self._telemetry(*last)
-                return end
+                return self._ending(end)
         return "duration"
+
+    def _ending(self, reason: str) -> str:
+        """When the launcher dies, all its children get SIGTERM at once and the agents' exits
+        may reach the world before its own signal: that run was interrupted, not emptied."""
+        owner_gone = self.cfg.owner_pid is not None and os.getppid() != self.cfg.owner_pid
+        return "interrupted" if reason == "no_uav_left" and (self.stop.is_set() or owner_gone) else reason
 
     def _account(self, k: int, recipients: list[int], answers: dict[int, Answer]) -> None:
         for i in self.sim.frozen:  # frozen on purpose: not waited for, but its misses count
@@ -471,7 +479,7 @@ class _World:
             if end:
                 sim.extra["tick_jitter_ms_p50"] = round(float(np.percentile(jitter, 50)), 3)
                 sim.extra["tick_jitter_ms_p99"] = round(float(np.percentile(jitter, 99)), 3)
-                return end
+                return self._ending(end)
         return "duration"
 
     async def collect_reports(self, reason: str) -> dict[int, np.ndarray]:

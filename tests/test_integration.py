@@ -29,7 +29,7 @@ from sim_world.events import Event
 from sim_world.mission import MissionSpec
 from sim_world.radio import RadioConfig
 
-from .zharness import Observer, Run, leftovers
+from .zharness import Observer, Run, kill_leftovers, leftover_pids, leftovers, wait_gone
 
 pytestmark = pytest.mark.integration
 
@@ -250,7 +250,8 @@ def _launcher_ready(proc: subprocess.Popen[str], timeout: float) -> tuple[str, s
     raise TimeoutError("the launcher did not announce its run")
 
 
-async def test_ctrl_c_stops_every_child_and_keeps_the_recording(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=lambda s: s.name)
+async def test_ctrl_c_or_sigterm_stops_every_child_and_keeps_the_recording(tmp_path, sig):
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
                              "--target", "0", "--out", str(out), "--quiet", "--no-plots"],
@@ -260,20 +261,53 @@ async def test_ctrl_c_stops_every_child_and_keeps_the_recording(tmp_path):
             run_id, ep = _launcher_ready(proc, 60)
             async with Observer(ep, run_id) as obs:
                 await obs.until_tick(50)
-            proc.send_signal(signal.SIGINT)
+            proc.send_signal(sig)
             rc = await asyncio.to_thread(proc.wait)
         assert rc == 130
         s = __import__("json").loads((out / "summary.json").read_text())
         assert s["complete"] and s["end_reason"] == "interrupted" and s["ticks"] >= 51
         rows = (out / "metrics.csv").read_text().splitlines()
         assert len(rows) - 1 == s["ticks"]
-        assert leftovers(str(out)) == []
+        assert leftovers(str(out)) == [] and leftovers(ep) == []
     finally:
         if proc.poll() is None:
             proc.kill()
         proc.wait()
         if proc.stderr:
             proc.stderr.close()
+
+
+async def test_sigkilled_launcher_leaves_no_process_behind(tmp_path):
+    """The launcher cannot clean up after SIGKILL: its children follow it by themselves
+    (parent-death signal), the world closing its recording on the way out."""
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
+                             "--target", "0", "--out", str(out), "--quiet", "--no-plots"],
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    ep = ""
+    try:
+        async with asyncio.timeout(120):
+            run_id, ep = _launcher_ready(proc, 60)
+            async with Observer(ep, run_id) as obs:
+                await obs.until_tick(30)
+            children = sorted(set(leftover_pids(str(out)) + leftover_pids(ep)) - {proc.pid})
+            assert len(children) == 7  # router, world, 5 agents
+            proc.kill()
+            await asyncio.to_thread(proc.wait)
+            await wait_gone(children)  # each gets SIGTERM from the kernel and stops
+        assert leftovers(str(out)) == [] and leftovers(ep) == []
+        s = json.loads((out / "summary.json").read_text())
+        assert s["complete"] and s["end_reason"] == "interrupted" and s["ticks"] >= 31
+        assert len((out / "metrics.csv").read_text().splitlines()) - 1 == s["ticks"]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        if proc.stderr:
+            proc.stderr.close()
+        for marker in (str(out), ep):  # never leave one behind, even when the test fails
+            if marker:
+                kill_leftovers(marker)
 
 
 async def test_world_killed_agents_exit_and_recording_is_complete_to_last_tick(tmp_path, pg):

@@ -8,9 +8,11 @@ child stopped and reaped in ``finally``, and a check that none is left behind.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import secrets
+import signal
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -24,6 +26,38 @@ from sim_world.recording import write_json_atomic
 
 def leftovers(marker: str) -> list[str]:
     """Command lines of live processes that mention ``marker``."""
+    return [cmd for _, cmd in _live(marker)]
+
+
+def leftover_pids(marker: str) -> list[int]:
+    return [pid for pid, _ in _live(marker)]
+
+
+async def wait_gone(pids: list[int]) -> None:
+    """Until every one of these processes (not necessarily our children) has ended: one
+    pidfd per process, readable when it terminates — an event, not a polling sleep."""
+    loop = asyncio.get_running_loop()
+    for pid in pids:
+        try:
+            fd = os.pidfd_open(pid)
+        except ProcessLookupError:
+            continue
+        gone = loop.create_future()
+        loop.add_reader(fd, lambda f=gone: f.done() or f.set_result(None))
+        try:
+            await gone
+        finally:
+            loop.remove_reader(fd)
+            os.close(fd)
+
+
+def kill_leftovers(marker: str) -> None:
+    for pid in leftover_pids(marker):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(pid, signal.SIGKILL)
+
+
+def _live(marker: str) -> list[tuple[int, str]]:
     found = []
     for pid in os.listdir("/proc"):
         if not pid.isdigit() or int(pid) == os.getpid():
@@ -34,7 +68,7 @@ def leftovers(marker: str) -> list[str]:
         except OSError:
             continue
         if marker.encode() in raw and stat.split()[2] != "Z":
-            found.append(raw.replace(b"\0", b" ").decode(errors="replace"))
+            found.append((int(pid), raw.replace(b"\0", b" ").decode(errors="replace")))
     return found
 
 
