@@ -13,12 +13,16 @@ Pure and seeded (a ``numpy.random.Generator`` passed in): the world calls
 - Bandwidth: ``bandwidth_bps`` per sender; a beacon waits for the sender's earlier ones
   (queueing adds delay); one that would wait longer than ``queue_s`` is dropped.
 Random draws happen in (sender, receiver) order, so a run is a function of its seed.
+
+Latency statistics are kept as a histogram at 10 µs resolution (:class:`LatencyHistogram`),
+not as one number per delivery: memory and the cost of a summary stay flat however long
+and large the run (50 UAVs for an hour would otherwise hold tens of millions of floats).
 """
 
 from __future__ import annotations
 
 import math
-from collections import defaultdict
+from collections import Counter, defaultdict
 from collections.abc import Iterable
 from dataclasses import dataclass, field, replace
 from typing import Any, Generic, TypeVar
@@ -27,7 +31,7 @@ import numpy as np
 
 from antiflock_agents.errors import ConfigError
 
-__all__ = ["LinkStats", "RadioConfig", "RadioMedium"]
+__all__ = ["LatencyHistogram", "LinkStats", "RadioConfig", "RadioMedium"]
 
 M = TypeVar("M")
 LATENCY_KINDS = ("ticks", "constant", "uniform", "exponential")
@@ -95,6 +99,45 @@ class LinkStats:
     latency_ms_sum: float = 0.0
 
 
+class LatencyHistogram:
+    """Counts of latencies rounded to ``RESOLUTION_MS``; percentiles interpolate between
+    order statistics exactly as ``numpy.percentile`` (method "linear") does on the rounded
+    samples. Lockstep latencies are whole ticks, so there they are exact."""
+
+    RESOLUTION_MS = 0.01
+
+    __slots__ = ("counts", "n")
+
+    def __init__(self) -> None:
+        self.counts: Counter[int] = Counter()  # in units of RESOLUTION_MS
+        self.n = 0
+
+    def add(self, ms: float) -> None:
+        self.counts[round(ms / self.RESOLUTION_MS)] += 1
+        self.n += 1
+
+    def samples(self) -> list[float]:
+        """Every recorded latency (rounded), in increasing order — for tests and small runs."""
+        return [v * self.RESOLUTION_MS for v in sorted(self.counts) for _ in range(self.counts[v])]
+
+    def percentile(self, q: float) -> float:
+        if self.n == 0:
+            return 0.0
+        pos = q / 100.0 * (self.n - 1)
+        lo, hi = math.floor(pos), math.ceil(pos)
+        v_lo = v_hi = None
+        seen = 0
+        for v in sorted(self.counts):
+            seen += self.counts[v]
+            if v_lo is None and seen > lo:
+                v_lo = v
+            if seen > hi:
+                v_hi = v
+                break
+        assert v_lo is not None and v_hi is not None
+        return (v_lo + (v_hi - v_lo) * (pos - lo)) * self.RESOLUTION_MS
+
+
 @dataclass(slots=True)
 class RadioMedium(Generic[M]):
     config: RadioConfig
@@ -103,7 +146,7 @@ class RadioMedium(Generic[M]):
     rng: np.random.Generator
     partition: dict[int, int] = field(default_factory=dict)  # uav → group; absent: group 0
     links: dict[tuple[int, int], LinkStats] = field(default_factory=lambda: defaultdict(LinkStats))
-    latencies_ms: list[float] = field(default_factory=list)
+    latency: LatencyHistogram = field(default_factory=LatencyHistogram)
     sent: int = 0
     delivered: int = 0
     dropped: int = 0
@@ -165,12 +208,12 @@ class RadioMedium(Generic[M]):
             link.messages += 1
             link.bytes += size
             link.latency_ms_sum += lat_ms
-            self.latencies_ms.append(lat_ms)
             self.delivered += 1
             if self.realtime:
-                self.latencies_ms[-1] = max(arrive - now, 0.0) * 1000.0
+                self.latency.add(max(arrive - now, 0.0) * 1000.0)
                 routed.append((j, max(arrive - now, 0.0)))
             else:
+                self.latency.add(lat_ms)
                 self._queue[at].append((j, sender, message))
         return routed
 
@@ -195,14 +238,13 @@ class RadioMedium(Generic[M]):
             self._queue[k] = [e for e in self._queue[k] if e[0] not in gone]
 
     def stats(self, uavs: int, sim_s: float) -> dict[str, Any]:
-        lat = np.array(self.latencies_ms) if self.latencies_ms else np.zeros(1)
         return {
             "messages_sent": self.sent,
             "messages_delivered": self.delivered,
             "messages_dropped": self.dropped,
             "bytes_per_uav_s": round(self.bytes_sent / max(uavs, 1) / max(sim_s, self.T), 3),
-            "latency_ms_p50": round(float(np.percentile(lat, 50)), 3),
-            "latency_ms_p99": round(float(np.percentile(lat, 99)), 3),
+            "latency_ms_p50": round(self.latency.percentile(50), 3),
+            "latency_ms_p99": round(self.latency.percentile(99), 3),
         }
 
     def link_table(self) -> list[dict[str, Any]]:

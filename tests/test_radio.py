@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from antiflock_agents.errors import ConfigError
-from sim_world.radio import RadioConfig, RadioMedium
+from sim_world.radio import LatencyHistogram, RadioConfig, RadioMedium
 
 T = 0.2
 
@@ -45,7 +47,7 @@ def test_random_latencies_stay_in_their_range():
     m = medium(latency="uniform", latency_ms=200.0, latency_ms_max=1000.0)
     for k in range(200):
         m.send(k, 0, "x", 10, X, Y, ALIVE)
-    lat = np.array(m.latencies_ms)
+    lat = np.array(m.latency.samples())
     assert lat.min() >= 200.0 and lat.max() <= 1200.0 and len(set(lat)) > 2
 
 
@@ -114,3 +116,24 @@ def test_killed_uav_flies_on_when_configured():
     assert path(fly) == pytest.approx(40 * 18.0 * 0.2)  # kept flying on its last command
     assert path(stop) == 0  # removed: stopped
     assert np.all(fly.commands[50:, 1] == fly.commands[50, 1])
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.lists(st.floats(0.0, 5000.0), min_size=1, max_size=300), st.floats(0.0, 100.0))
+def test_latency_histogram_percentiles_match_numpy_on_the_rounded_samples(values, q):
+    h = LatencyHistogram()
+    for v in values:
+        h.add(v)
+    rounded = np.array([round(v / h.RESOLUTION_MS) * h.RESOLUTION_MS for v in values])
+    assert h.n == len(values) and len(h.samples()) == len(values)
+    assert h.percentile(q) == pytest.approx(float(np.percentile(rounded, q)), abs=1e-9)
+    assert abs(h.percentile(q) - float(np.percentile(values, q))) <= h.RESOLUTION_MS
+
+
+def test_latency_histogram_stays_small_over_a_long_lockstep_run():
+    m = medium(latency="ticks", latency_ticks=2)
+    for k in range(5000):
+        m.send(k, 0, "x", 10, X, Y, ALIVE)
+    assert m.delivered > 5000 and len(m.latency.counts) == 1  # one bucket: every delivery took 2 ticks
+    s = m.stats(3, 5000 * 0.2)
+    assert s["latency_ms_p50"] == s["latency_ms_p99"] == 400.0
