@@ -172,6 +172,12 @@ class ZenohBus:
         """A JSON publisher that drops under congestion and knows whether anybody listens."""
         return TelemetryPublisher(self, self.publisher(key, "application/json", block=False))
 
+    def connected(self) -> bool:
+        """Whether the session has a router or peer right now (a client cut off from its
+        router sees every remote liveliness token vanish)."""
+        info = self.session.info
+        return bool(info.routers_zid() or info.peers_zid())
+
     def put(self, key: str, payload: bytes, encoding: str) -> None:
         self.session.put(key, payload, encoding=zenoh.Encoding(encoding))
 

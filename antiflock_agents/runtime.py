@@ -10,7 +10,10 @@ Ticks: the world sends ``TickMsg`` (pose + delivered beacons). If several are qu
 tick is answered — a late answer would be useless to the world anyway.
 
 Exit status: 0 after the world's "ended" or a signal; 3 when the world disappears
-(liveliness lost) mid-mission; 4 when no world appears within ``world_timeout``.
+(liveliness lost, and not back within ``world_grace_s``) mid-mission; 4 when no world
+appears within ``world_timeout``. An agent that lost its router (frozen past its lease)
+sees the world's token vanish too: it waits up to ``world_timeout`` for Zenoh to
+reconnect instead of leaving.
 """
 
 from __future__ import annotations
@@ -66,6 +69,7 @@ class AgentConfig:
     run_id: str
     scenario: dict[str, Any]
     world_timeout_s: float = 60.0
+    world_grace_s: float = 1.0  # how long a vanished world token may take to come back
     telemetry_every: int = 5
 
 
@@ -165,15 +169,41 @@ class _Agent:
             item = await self.control.get()
             if isinstance(item, LivelinessChange):
                 if not item.alive:
-                    raise _Stop(EXIT_WORLD_GONE, "the world is gone (its liveliness token vanished)")
+                    await self._world_lost()
                 continue
-            try:
-                st = decode_status(item.payload)
-            except ProtocolError as exc:
-                self.reject("status", exc)
-                continue
-            if st.state == "ended":
-                raise _Stop(EXIT_OK, f"mission over at tick {st.tick}: {st.reason}")
+            self._status(item)
+
+    def _status(self, item: Received) -> None:
+        try:
+            st = decode_status(item.payload)
+        except ProtocolError as exc:
+            self.reject("status", exc)
+            return
+        if st.state == "ended":
+            raise _Stop(EXIT_OK, f"mission over at tick {st.tick}: {st.reason}")
+
+    async def _world_lost(self) -> None:
+        """The world's token vanished. Either the world is gone, or this agent lost its
+        router (it was frozen past its lease, or the network broke) and sees every remote
+        token vanish: then wait for Zenoh to reconnect and the token to come back. A short
+        grace even when connected covers the race between the two notifications."""
+        connected = self.bus.connected()
+        wait = self.cfg.world_grace_s if connected else self.cfg.world_timeout_s
+        if not connected:
+            log.warning("uav %d lost its router; waiting up to %g s to reconnect", self.cfg.uav, wait)
+        try:
+            async with asyncio.timeout(wait):
+                while True:
+                    item = await self.control.get()
+                    if isinstance(item, LivelinessChange):
+                        if item.alive:
+                            log.info("uav %d: the world is back", self.cfg.uav)
+                            return
+                    else:
+                        self._status(item)
+        except TimeoutError:
+            why = "its liveliness token vanished" if connected else f"no router within {wait:g} s"
+            raise _Stop(EXIT_WORLD_GONE, f"the world is gone ({why})") from None
 
     async def stopper(self) -> None:
         await self.stop.wait()

@@ -133,6 +133,39 @@ async def test_sigstop_then_sigcont_counts_misses_and_rejoins(tmp_path, pg):
     assert all(v == 0 for k, v in s["deadline_misses"].items() if k != "1")
 
 
+async def test_freeze_longer_than_the_lease_fails_the_uav_and_it_rejoins_after_reconnecting(tmp_path, pg):
+    """SIGSTOP past the agent's link lease: the router drops its session, the world marks
+    the UAV failed (liveliness lost); after SIGCONT the agent's client reconnects, its token
+    reappears and its next answer brings the UAV back."""
+    # long enough that the lease (1 s, noticed within a few) expires well before the end:
+    # the frozen agent is not waited for, so ticks run at full speed meanwhile
+    spec = MissionSpec(seed=4, duration_s=800.0, stop_coverage=None, deadline_s=0.5)
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        async with Observer(ep, run.run_id) as obs:
+            run.start_world()
+            for i in range(spec.uavs):
+                run.start_agent(i, lease_ms=1000)
+            await obs.until_tick(30)
+            agent = run.child("agent-1")
+            os.kill(agent.pid, signal.SIGSTOP)
+            try:
+                failed = await obs.until_event(lambda e: e["event"] == "uav_failed")
+                assert failed["uav"] == 1 and failed["reason"] == "liveliness lost"
+            finally:
+                os.kill(agent.pid, signal.SIGCONT)
+            back = await obs.until_event(lambda e: e["event"] == "uav_rejoined")
+            assert back["uav"] == 1 and back["tick"] > failed["tick"]
+            assert await run.wait_world(120) == 0
+    s = run.summary()
+    assert s["end_reason"] == "duration" and s["uavs_failed"] == 0 and s["deadline_misses"]["1"] >= 1
+    rows = [r for r in csv.DictReader(trajectory(run.out).splitlines()) if r["uav"] == "1"]
+    assert rows[-1]["alive"] == "1"
+    moving_after = {(r["x"], r["y"]) for r in rows if int(r["tick"]) > back["tick"]}
+    assert len(moving_after) > 10  # it flies again
+
+
 async def test_malformed_payloads_are_counted_and_ignored(tmp_path, pg):
     spec = MissionSpec(seed=5, duration_s=40.0, stop_coverage=None)
     async with asyncio.timeout(150):
