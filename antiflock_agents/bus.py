@@ -103,7 +103,7 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
         return zenoh.open(config)
     except zenoh.ZError as exc:
         where = config.get_json("connect/endpoints") or config.get_json("listen/endpoints")
-        first = str(exc).split(" at ")[0]
+        first = str(exc).split(" at ")[0].strip()
         raise BusError(f"cannot open a Zenoh session ({where}): {first}") from None
 
 

@@ -20,7 +20,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from antiflock_agents.bus import zenoh_config
+from antiflock_agents.bus import BusError, zenoh_config
 from sim_world.mission import MissionSpec
 from sim_world.recording import write_json_atomic
 
@@ -84,14 +84,19 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
         conn: list[str] = []
         for ep in endpoints:
             conn += ["--connect", ep]
-        world = pg.start("world", python_cmd("world", "--scenario", str(scenario_path), "--run-id", run_id,
-                                             "--out", str(out), "--clock", clock, "--speed", str(speed), *conn))
+
         def agent_argv(i: int) -> list[str]:
             return python_cmd("agent", "--id", str(i), "--scenario", str(scenario_path), "--run-id", run_id,
                               "--lease-ms", str(lease_ms), *conn)
 
-        sup = Supervisor(pg, run_id, zenoh_config(connect=endpoints), agent_argv, agent_env=agent_env)
+        try:  # first: it is also the check that the routers can be reached
+            sup = Supervisor(pg, run_id, zenoh_config(connect=endpoints), agent_argv, agent_env=agent_env)
+        except BusError as exc:
+            raise DistributedRunError(f"{exc} — is a router listening there? (nothing was started)") from None
+        world = None
         try:
+            world = pg.start("world", python_cmd("world", "--scenario", str(scenario_path), "--run-id", run_id,
+                                                 "--out", str(out), "--clock", clock, "--speed", str(speed), *conn))
             for i in range(spec.uavs):
                 sup.start_agent(i)
             last_shown = 0.0
@@ -107,7 +112,8 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
         except BaseException:
             # Ctrl-C or an error here: stop the world first so that it closes its recording
             # (it ends the run as "interrupted"), then everybody else (the with-block)
-            pg.stop([world], grace=10)
+            if world is not None:
+                pg.stop([world], grace=10)
             raise
         finally:
             sup.close()

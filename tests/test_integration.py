@@ -61,6 +61,19 @@ def test_cli_default_run_completes_and_leaves_nothing(tmp_path):
     assert leftovers(str(out)) == []
 
 
+def test_run_against_a_router_that_is_not_there_fails_clearly(tmp_path):
+    from deploy.procs import free_port
+
+    out = tmp_path / "run"
+    dead = f"tcp/127.0.0.1:{free_port()}"
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--connect", dead, "--duration", "10",
+                           "--out", str(out), "--quiet", "--no-plots"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 1
+    assert "is a router listening there? (nothing was started)" in proc.stderr and dead in proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert leftovers(str(out)) == []
+
+
 async def test_equivalence_with_inproc_over_300_ticks(tmp_path, pg):
     spec = MissionSpec(seed=3, duration_s=64.0, stop_coverage=None)  # 321 ticks
     async with asyncio.timeout(150):
