@@ -155,6 +155,21 @@ class ZenohBus:
 
         self._declared.append(self.session.liveliness().declare_subscriber(key, on_change, history=history))
 
+    def serve(self, key: str, payload: bytes, encoding: str) -> None:
+        """Answer every query on ``key`` with ``payload``. The query is handed to the loop
+        like a sample and answered there (the callback itself never calls Zenoh)."""
+        enc = zenoh.Encoding(encoding)
+
+        def answer(query: zenoh.Query) -> None:
+            with query:  # finalised on exit: the querier gets its answer now
+                query.reply(key, payload, encoding=enc)
+
+        def on_query(query: zenoh.Query) -> None:
+            with contextlib.suppress(RuntimeError):  # the loop is closing
+                self.loop.call_soon_threadsafe(answer, query)
+
+        self._declared.append(self.session.declare_queryable(key, on_query))
+
     def token(self, key: str) -> None:
         self._declared.append(self.session.liveliness().declare_token(key))
 

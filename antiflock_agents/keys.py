@@ -88,6 +88,11 @@ class RunKeys:
     def world_status(self) -> str:
         return f"{self.base}/world/status"
 
+    # world queryable: the run's resolved scenario (JSON), for agents and hosts without a copy
+    @property
+    def world_scenario(self) -> str:
+        return f"{self.base}/world/scenario"
+
     # telemetry for people and stock tools (JSON)
     @property
     def telemetry_swarm(self) -> str:

@@ -50,7 +50,8 @@ from .wire import (
     encode,
 )
 
-__all__ = ["EXIT_NO_WORLD", "EXIT_OK", "EXIT_WORLD_GONE", "AgentConfig", "core_from_scenario", "run_agent"]
+__all__ = ["EXIT_NO_WORLD", "EXIT_OK", "EXIT_WORLD_GONE", "AgentConfig", "core_from_scenario", "fetch_scenario",
+           "run_agent"]
 
 log = logging.getLogger("antiflock.agent")
 EXIT_OK, EXIT_WORLD_GONE, EXIT_NO_WORLD = 0, 3, 4
@@ -232,6 +233,38 @@ class _Agent:
         self.bus.put(self.keys.report(self.cfg.uav),
                      encode(ReportMsg(self.cfg.uav, max(self.last_tick, 0), m.digest(), blob)), MSGPACK)
         self.publish_telemetry()
+
+
+def fetch_scenario(zconf: zenoh.Config, run_id: str, timeout_s: float) -> dict[str, Any]:
+    """The resolved scenario of run ``run_id``, asked from its world over Zenoh (key
+    ``…/world/scenario``): for agents and hosts on machines without a copy of the file.
+    Waits up to ``timeout_s`` for the world to answer; raises ``ConfigError`` naming what
+    is wrong (no world, or an answer that is not this run's scenario)."""
+    from .bus import open_session
+    from .errors import ConfigError
+
+    key = RunKeys(run_id).world_scenario
+    deadline = time.monotonic() + timeout_s
+    session = open_session(zconf)
+    try:
+        while True:
+            left = deadline - time.monotonic()
+            for reply in session.get(key, timeout=max(0.1, min(left, 2.0))):
+                if reply.ok is None:
+                    continue
+                try:
+                    data = json.loads(reply.ok.payload.to_bytes())
+                except ValueError as exc:
+                    raise ConfigError("scenario", f"the world's answer on {key} is not JSON: {exc}") from None
+                if not isinstance(data, dict) or data.get("run_id") != run_id:
+                    raise ConfigError("scenario", f"the answer on {key} is not the scenario of run {run_id!r}")
+                return data
+            if time.monotonic() >= deadline:
+                raise ConfigError("--scenario", f"not given, and no world of run {run_id!r} answered on {key} "
+                                                f"within {timeout_s:g} s")
+            time.sleep(0.2)  # no world yet: it may still be starting
+    finally:
+        session.close()
 
 
 async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:

@@ -22,6 +22,7 @@ from antiflock_agents.params import Params
 from antiflock_agents.policy import POLICIES
 from sim_world.metrics import TickMetrics
 from sim_world.mission import PAPER_OBSTACLES, MissionSpec
+from sim_world.recording import write_json_atomic
 
 from .procs import die_with_parent
 from .scenario import Scenario, ScenarioError, load_scenario, parse_latency
@@ -235,16 +236,16 @@ def cmd_world(a: argparse.Namespace) -> int:
 
 
 def cmd_agent(a: argparse.Namespace) -> int:
-    from antiflock_agents.runtime import AgentConfig, run_agent
+    from antiflock_agents.runtime import AgentConfig, fetch_scenario, run_agent
 
     _logging(a.verbose)
     try:
-        scenario = _load_scenario_json(a.scenario)
+        conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms)
+        scenario = _load_scenario_json(a.scenario) if a.scenario else fetch_scenario(conf, a.run_id, a.world_timeout)
         n = int(scenario["uavs"]) + sum(1 for e in scenario.get("events", []) if e.get("kind") == "spawn")
         if not 0 <= a.id < n:
             raise ConfigError("--id", f"must be in [0, {n}), got {a.id}")
-        conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms)
-    except (ConfigError, KeyError, TypeError, ValueError) as exc:
+    except (ConfigError, KeyError, TypeError, ValueError, ConnectionError) as exc:
         print(f"antiflock agent: error: {exc}", file=sys.stderr)
         return 2
     cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout)
@@ -384,20 +385,29 @@ def cmd_host(a: argparse.Namespace) -> int:
     """A per-machine supervisor: starts this machine's agents and acts on them for the world."""
 
     from antiflock_agents.bus import BusError
+    from antiflock_agents.runtime import fetch_scenario
 
     from .procs import ProcessGroup, python_cmd
     from .supervisor import Supervisor
 
     _logging(a.verbose)
+    log_dir = Path(a.log_dir or f"host-{a.name}-logs")
     try:
-        scenario = _load_scenario_json(a.scenario)
+        conf = _zenoh_conf(a, "client")
+        if a.scenario:
+            scenario_path = a.scenario
+            scenario = _load_scenario_json(a.scenario)
+        else:  # ask the world once; this host's agents read the copy (also after restarts)
+            scenario = fetch_scenario(conf, a.run_id, 60.0)
+            log_dir.mkdir(parents=True, exist_ok=True)
+            scenario_path = str(log_dir / "scenario.json")
+            write_json_atomic(Path(scenario_path), scenario)
         uavs = [int(u) for u in a.uavs.split(",")] if a.uavs else []
         n = int(scenario["uavs"])
         for u in uavs:
             if not 0 <= u < n:
                 raise ConfigError("--uavs", f"UAV {u} does not exist in the scenario (ids 0…{n - 1})")
-        conf = _zenoh_conf(a, "client")
-    except (ConfigError, KeyError, ValueError) as exc:
+    except (ConfigError, KeyError, ValueError, ConnectionError) as exc:
         print(f"antiflock host: error: {exc}", file=sys.stderr)
         return 2
     # the agents get this host's Zenoh settings: file, endpoints, overrides
@@ -406,13 +416,12 @@ def cmd_host(a: argparse.Namespace) -> int:
     conn += [x for kv in a.cfg or [] for x in ("--cfg", kv)]
 
     def agent_argv(i: int) -> list[str]:
-        return python_cmd("agent", "--id", str(i), "--scenario", a.scenario, "--run-id", a.run_id,
+        return python_cmd("agent", "--id", str(i), "--scenario", scenario_path, "--run-id", a.run_id,
                           "--lease-ms", str(a.lease_ms), *conn)
 
     stop = {"now": False}
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.update(now=True))
-    log_dir = Path(a.log_dir or f"host-{a.name}-logs")
     with ProcessGroup(log_dir) as pg:
         try:
             sup = Supervisor(pg, a.run_id, conf, agent_argv, uavs=uavs, host=a.name, spawns=a.spawn)
@@ -502,7 +511,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     ag = sub.add_parser("agent", help="run one UAV's agent process")
     ag.add_argument("--id", type=int, required=True, help="UAV id, 0 … N−1")
-    ag.add_argument("--scenario", required=True, help="resolved scenario JSON")
+    ag.add_argument("--scenario", help="resolved scenario JSON (default: ask the run's world over Zenoh)")
     ag.add_argument("--run-id", required=True)
     ag.add_argument("--lease-ms", type=int, default=3000,
                     help="Zenoh link lease: a frozen agent is declared gone after this (default 3000)")
@@ -541,7 +550,8 @@ def build_parser() -> argparse.ArgumentParser:
     mo.set_defaults(func=cmd_monitor)
 
     h = sub.add_parser("host", help="per-machine supervisor: run this machine's agents, inject their failures")
-    h.add_argument("--scenario", required=True, help="resolved scenario JSON (the run's scenario.json)")
+    h.add_argument("--scenario", help="resolved scenario JSON, the run's scenario.json (default: ask the "
+                                      "run's world over Zenoh and keep a copy in the log directory)")
     h.add_argument("--run-id", required=True)
     h.add_argument("--uavs", default="", help="comma-separated ids of the agents this machine runs")
     h.add_argument("--name", default="local", help="this host's name (default local)")

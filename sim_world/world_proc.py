@@ -132,6 +132,7 @@ class _World:
         self.scenario_pub = self.bus.telemetry_publisher(k.telemetry_scenario)
         self._uav_pubs: dict[int, TelemetryPublisher] = {}
         self._scenario_json = json.dumps(self.spec.to_dict() | {"run_id": self.cfg.run_id}).encode()
+        self.bus.serve(k.world_scenario, self._scenario_json, JSON)  # agents without a scenario file ask
         for i in range(self.spec.uavs):
             self._pub("tick", i)
         self.bus.token(k.world_alive)

@@ -146,6 +146,28 @@ async def test_sigstop_then_sigcont_counts_misses_and_rejoins(tmp_path, pg):
     assert all(v == 0 for k, v in s["deadline_misses"].items() if k != "1")
 
 
+async def test_agents_without_a_scenario_file_ask_the_world_and_fly_the_same(tmp_path, pg):
+    spec = MissionSpec(seed=6, duration_s=20.0, stop_coverage=None)
+    async with asyncio.timeout(120):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        for i in range(spec.uavs):  # before the world: they wait for it to answer
+            run.start_agent(i, scenario_file=False)
+        run.start_world()
+        assert await run.wait_world(100) == 0
+    assert run.summary()["ticks"] == 101
+    assert trajectory(run.out) == inproc_trajectory(spec, tmp_path)
+
+
+def test_agent_without_a_scenario_and_no_world_fails_clearly(tmp_path, pg):
+    ep = start_router(pg)
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "agent", "--id", "0", "--run-id", "t-nobody",
+                           "--connect", ep, "--world-timeout", "1"], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2
+    assert "--scenario: not given, and no world of run 't-nobody' answered" in proc.stderr
+    assert "Traceback" not in proc.stderr
+
+
 async def test_freeze_longer_than_the_lease_fails_the_uav_and_it_rejoins_after_reconnecting(tmp_path, pg):
     """SIGSTOP past the agent's link lease: the router drops its session, the world marks
     the UAV failed (liveliness lost); after SIGCONT the agent's client reconnects, its token

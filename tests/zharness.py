@@ -129,9 +129,11 @@ class Run:
             "world", "--scenario", str(self.scenario), "--run-id", self.run_id, "--out", str(self.out),
             "--clock", clock, "--speed", str(speed), "--connect", self.endpoint, "--wait-agents", "60"))
 
-    def start_agent(self, i: int, lease_ms: int = 3000) -> None:
+    def start_agent(self, i: int, lease_ms: int = 3000, scenario_file: bool = True) -> None:
+        """``scenario_file=False``: the agent asks the world for the scenario over Zenoh."""
+        given = ["--scenario", str(self.scenario)] if scenario_file else []
         self.pg.start(f"{self.name}-agent-{i}", python_cmd(
-            "agent", "--id", str(i), "--scenario", str(self.scenario), "--run-id", self.run_id,
+            "agent", "--id", str(i), *given, "--run-id", self.run_id,
             "--connect", self.endpoint, "--lease-ms", str(lease_ms)))
 
     def start_all(self, clock: str = "lockstep") -> None:
