@@ -8,12 +8,14 @@ each test, and a check that no process of the test is left behind.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import csv
 import json
 import os
 import signal
 import subprocess
 import sys
+from collections.abc import Iterator
 from pathlib import Path
 
 import msgpack
@@ -318,13 +320,28 @@ def _launcher_ready(proc: subprocess.Popen[str], timeout: float) -> tuple[str, s
     raise TimeoutError("the launcher did not announce its run")
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=lambda s: s.name)
-async def test_ctrl_c_or_sigterm_stops_every_child_and_keeps_the_recording(tmp_path, sig):
-    out = tmp_path / "run"
+@contextlib.contextmanager
+def _launched_run(out: Path) -> Iterator[subprocess.Popen[str]]:
+    """`antiflock run` as a child of the test, 600 s of simulated mission; on the way out
+    the launcher and anything of its run still alive are killed and reaped."""
     proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
                              "--target", "0", "--out", str(out), "--quiet", "--no-plots"],
                             stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        if proc.stderr:
+            proc.stderr.close()
+        kill_leftovers(str(out))  # world and agents name the run directory; never leave one behind
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=lambda s: s.name)
+async def test_ctrl_c_or_sigterm_stops_every_child_and_keeps_the_recording(tmp_path, sig):
+    out = tmp_path / "run"
+    with _launched_run(out) as proc:
         async with asyncio.timeout(120):
             run_id, ep = _launcher_ready(proc, 60)
             async with Observer(ep, run_id) as obs:
@@ -332,28 +349,18 @@ async def test_ctrl_c_or_sigterm_stops_every_child_and_keeps_the_recording(tmp_p
             proc.send_signal(sig)
             rc = await asyncio.to_thread(proc.wait)
         assert rc == 130
-        s = __import__("json").loads((out / "summary.json").read_text())
+        s = json.loads((out / "summary.json").read_text())
         assert s["complete"] and s["end_reason"] == "interrupted" and s["ticks"] >= 51
         rows = (out / "metrics.csv").read_text().splitlines()
         assert len(rows) - 1 == s["ticks"]
         assert leftovers(str(out)) == [] and leftovers(ep) == []
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
-        if proc.stderr:
-            proc.stderr.close()
 
 
 async def test_sigkilled_launcher_leaves_no_process_behind(tmp_path):
     """The launcher cannot clean up after SIGKILL: its children follow it by themselves
     (parent-death signal), the world closing its recording on the way out."""
     out = tmp_path / "run"
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
-                             "--target", "0", "--out", str(out), "--quiet", "--no-plots"],
-                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-    ep = ""
-    try:
+    with _launched_run(out) as proc:
         async with asyncio.timeout(120):
             run_id, ep = _launcher_ready(proc, 60)
             async with Observer(ep, run_id) as obs:
@@ -362,20 +369,14 @@ async def test_sigkilled_launcher_leaves_no_process_behind(tmp_path):
             assert len(children) == 7  # router, world, 5 agents
             proc.kill()
             await asyncio.to_thread(proc.wait)
-            await wait_gone(children)  # each gets SIGTERM from the kernel and stops
+            try:
+                await wait_gone(children)  # each gets SIGTERM from the kernel and stops
+            finally:
+                kill_leftovers(ep)  # the router's command line names only its endpoint
         assert leftovers(str(out)) == [] and leftovers(ep) == []
         s = json.loads((out / "summary.json").read_text())
         assert s["complete"] and s["end_reason"] == "interrupted" and s["ticks"] >= 31
         assert len((out / "metrics.csv").read_text().splitlines()) - 1 == s["ticks"]
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
-        if proc.stderr:
-            proc.stderr.close()
-        for marker in (str(out), ep):  # never leave one behind, even when the test fails
-            if marker:
-                kill_leftovers(marker)
 
 
 async def test_world_killed_agents_exit_and_recording_is_complete_to_last_tick(tmp_path, pg):
