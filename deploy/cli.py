@@ -245,7 +245,10 @@ def cmd_agent(a: argparse.Namespace) -> int:
         n = int(scenario["uavs"]) + sum(1 for e in scenario.get("events", []) if e.get("kind") == "spawn")
         if not 0 <= a.id < n:
             raise ConfigError("--id", f"must be in [0, {n}), got {a.id}")
-    except (ConfigError, KeyError, TypeError, ValueError, ConnectionError) as exc:
+    except ConnectionError as exc:
+        print(f"antiflock agent {a.id}: error: {exc}", file=sys.stderr)
+        return 1
+    except (ConfigError, KeyError, TypeError, ValueError) as exc:
         print(f"antiflock agent: error: {exc}", file=sys.stderr)
         return 2
     cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout)
@@ -591,7 +594,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         signal.signal(sig, _interrupt)
     if args.command == "router" and not args.listen:
         args.listen = ["tcp/127.0.0.1:7447"]
-    return int(args.func(args))
+    try:
+        return int(args.func(args))
+    except KeyboardInterrupt:  # Ctrl-C or a signal where a command has no handler of its own
+        print(f"antiflock {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
