@@ -246,6 +246,7 @@ def fetch_scenario(zconf: zenoh.Config, run_id: str, timeout_s: float) -> dict[s
     key = RunKeys(run_id).world_scenario
     deadline = time.monotonic() + timeout_s
     session = open_session(zconf)
+    log.info("asking the world of run %s for the scenario (%s)", run_id, key)
     try:
         while True:
             left = deadline - time.monotonic()

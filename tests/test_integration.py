@@ -26,6 +26,7 @@ from antiflock_agents.beacon import Beacon
 from antiflock_agents.params import Params
 from antiflock_agents.wire import SCHEMA_VERSION, CommandMsg, encode
 from deploy.launcher import start_router
+from deploy.procs import python_cmd
 from sim_world.engine import InprocEngine
 from sim_world.events import Event
 from sim_world.mission import MissionSpec
@@ -168,6 +169,31 @@ def test_agent_without_a_scenario_and_no_world_fails_clearly(tmp_path, pg):
     assert proc.returncode == 2
     assert "--scenario: not given, and no world of run 't-nobody' answered" in proc.stderr
     assert "Traceback" not in proc.stderr
+
+
+async def test_agent_interrupted_while_asking_for_the_scenario_exits_cleanly(tmp_path, pg):
+    ep = start_router(pg)
+    proc = subprocess.Popen(python_cmd("agent", "--id", "0", "--run-id", "t-nobody", "--connect", ep,
+                                       "--world-timeout", "60"),
+                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    try:
+        async with asyncio.timeout(60):
+            assert proc.stderr is not None
+            seen = []
+            while not any("asking the world of run t-nobody" in line for line in seen):
+                line = await asyncio.to_thread(proc.stderr.readline)
+                assert line, f"the agent exited early: {seen}"
+                seen.append(line)
+            proc.send_signal(signal.SIGTERM)
+            rest = await asyncio.to_thread(proc.stderr.read)
+            assert await asyncio.to_thread(proc.wait) == 130
+        assert "antiflock agent: interrupted" in rest and "Traceback" not in rest
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        if proc.stderr:
+            proc.stderr.close()
 
 
 async def test_freeze_longer_than_the_lease_fails_the_uav_and_it_rejoins_after_reconnecting(tmp_path, pg):
