@@ -173,13 +173,11 @@ def test_agent_without_a_scenario_and_no_world_fails_clearly(tmp_path, pg):
 
 async def test_agent_interrupted_while_asking_for_the_scenario_exits_cleanly(tmp_path, pg):
     ep = start_router(pg)
-    proc = subprocess.Popen(python_cmd("agent", "--id", "0", "--run-id", "t-nobody", "--connect", ep,
-                                       "--world-timeout", "60"),
-                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-    try:
+    argv = python_cmd("agent", "--id", "0", "--run-id", "t-nobody", "--connect", ep, "--world-timeout", "60")
+    with _child(argv) as proc:
         async with asyncio.timeout(60):
             assert proc.stderr is not None
-            seen = []
+            seen: list[str] = []
             while not any("asking the world of run t-nobody" in line for line in seen):
                 line = await asyncio.to_thread(proc.stderr.readline)
                 assert line, f"the agent exited early: {seen}"
@@ -188,12 +186,6 @@ async def test_agent_interrupted_while_asking_for_the_scenario_exits_cleanly(tmp
             rest = await asyncio.to_thread(proc.stderr.read)
             assert await asyncio.to_thread(proc.wait) == 130
         assert "antiflock agent: interrupted" in rest and "Traceback" not in rest
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
-        if proc.stderr:
-            proc.stderr.close()
 
 
 async def test_freeze_longer_than_the_lease_fails_the_uav_and_it_rejoins_after_reconnecting(tmp_path, pg):
@@ -347,12 +339,10 @@ def _launcher_ready(proc: subprocess.Popen[str], timeout: float) -> tuple[str, s
 
 
 @contextlib.contextmanager
-def _launched_run(out: Path) -> Iterator[subprocess.Popen[str]]:
-    """`antiflock run` as a child of the test, 600 s of simulated mission; on the way out
-    the launcher and anything of its run still alive are killed and reaped."""
-    proc = subprocess.Popen([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
-                             "--target", "0", "--out", str(out), "--quiet", "--no-plots"],
-                            stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+def _child(argv: list[str], leftovers_of: str | None = None) -> Iterator[subprocess.Popen[str]]:
+    """A CLI process of the test with its stderr piped; on the way out it is killed and
+    reaped, and so is anything still alive whose command line names ``leftovers_of``."""
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
     try:
         yield proc
     finally:
@@ -361,7 +351,14 @@ def _launched_run(out: Path) -> Iterator[subprocess.Popen[str]]:
         proc.wait()
         if proc.stderr:
             proc.stderr.close()
-        kill_leftovers(str(out))  # world and agents name the run directory; never leave one behind
+        if leftovers_of:
+            kill_leftovers(leftovers_of)
+
+
+def _launched_run(out: Path) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
+    """`antiflock run` for 600 s of simulated mission; world and agents name ``out``."""
+    return _child([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
+                   "--target", "0", "--out", str(out), "--quiet", "--no-plots"], leftovers_of=str(out))
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=lambda s: s.name)
