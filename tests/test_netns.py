@@ -108,8 +108,10 @@ def test_router_world_and_two_hosts_in_separate_namespaces(tmp_path, netns):
                                        "127.0.0.1", "7447", "10.213.3.1", "7447", "20"], pipe_stdout=True)
             relay.wait_line(lambda s: s == "READY", timeout=30)
             b_router = "tcp/127.0.0.1:7447"
-        for role, ep, uavs in (("a", "tcp/10.213.2.1:7447", "0,1,2"), ("b", b_router, "3,4")):
-            pg.start(f"host-{role}", in_ns(role, "host", "--scenario", str(resolved), "--run-id", run_id,
+        # host a reads the file; host b has none and asks the world for it over its slow link
+        for role, ep, uavs, given in (("a", "tcp/10.213.2.1:7447", "0,1,2", ["--scenario", str(resolved)]),
+                                      ("b", b_router, "3,4", [])):
+            pg.start(f"host-{role}", in_ns(role, "host", *given, "--run-id", run_id,
                                            "--uavs", uavs, "--name", role, "--connect", ep,
                                            "--log-dir", str(tmp_path / f"logs-{role}")))
         assert world.popen.wait(timeout=240) == 0, world.tail()
@@ -119,6 +121,8 @@ def test_router_world_and_two_hosts_in_separate_namespaces(tmp_path, netns):
     s = json.loads((out / "summary.json").read_text())
     assert s["complete"] and s["ticks"] == 81 and s["uavs_failed"] == 1
     assert "kill agent 4: done" in (tmp_path / "logs" / "host-b.log").read_text()
+    fetched = json.loads((tmp_path / "logs-b" / "scenario.json").read_text())
+    assert fetched["run_id"] == run_id and fetched["seed"] == 5 and fetched["uavs"] == 5
     p50 = {int(k): v for k, v in s["answer_ms_p50"].items()}
     # host b's agents sit behind 20 ms each way: their answers come ≥ 40 ms after the tick
     assert min(p50[3], p50[4]) >= 40.0 > max(p50[0], p50[1], p50[2])
