@@ -19,7 +19,7 @@ import asyncio
 import contextlib
 import json
 import logging
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
 
@@ -139,19 +139,20 @@ class ZenohBus:
     async def __aexit__(self, *exc: object) -> None:
         self.close()
 
-    def _hand_over(self, queue: BoundedQueue[Any], item: Any) -> None:
-        with contextlib.suppress(RuntimeError):  # the loop is closing; the sample has nowhere to go
-            self.loop.call_soon_threadsafe(queue.offer, item)
+    def _hand_over(self, handle: Callable[[Any], None], item: Any) -> None:
+        """From a Zenoh thread: run ``handle(item)`` on the loop (a queue's ``offer``)."""
+        with contextlib.suppress(RuntimeError):  # the loop is closing; the item has nowhere to go
+            self.loop.call_soon_threadsafe(handle, item)
 
     def subscribe(self, key: str, queue: BoundedQueue[Received]) -> None:
         def on_sample(sample: zenoh.Sample) -> None:
-            self._hand_over(queue, Received(str(sample.key_expr), sample.payload.to_bytes()))
+            self._hand_over(queue.offer, Received(str(sample.key_expr), sample.payload.to_bytes()))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
     def watch_liveliness(self, key: str, queue: BoundedQueue[LivelinessChange], history: bool = True) -> None:
         def on_change(sample: zenoh.Sample) -> None:
-            self._hand_over(queue, LivelinessChange(str(sample.key_expr), sample.kind != zenoh.SampleKind.DELETE))
+            self._hand_over(queue.offer, LivelinessChange(str(sample.key_expr), sample.kind != zenoh.SampleKind.DELETE))
 
         self._declared.append(self.session.liveliness().declare_subscriber(key, on_change, history=history))
 
@@ -164,11 +165,7 @@ class ZenohBus:
             with query:  # finalised on exit: the querier gets its answer now
                 query.reply(key, payload, encoding=enc)
 
-        def on_query(query: zenoh.Query) -> None:
-            with contextlib.suppress(RuntimeError):  # the loop is closing
-                self.loop.call_soon_threadsafe(answer, query)
-
-        self._declared.append(self.session.declare_queryable(key, on_query))
+        self._declared.append(self.session.declare_queryable(key, lambda query: self._hand_over(answer, query)))
 
     def token(self, key: str) -> None:
         self._declared.append(self.session.liveliness().declare_token(key))

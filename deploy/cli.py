@@ -228,9 +228,6 @@ def cmd_world(a: argparse.Namespace) -> int:
     except (RuntimeError, ConnectionError) as exc:
         print(f"antiflock world: error: {exc}", file=sys.stderr)
         return 1
-    except KeyboardInterrupt:  # a signal before the loop took over signal handling
-        print("antiflock world: interrupted", file=sys.stderr)
-        return 130
     print(f"antiflock world: {s['end_reason']} after {s['ticks']} ticks", file=sys.stderr)
     return 0
 

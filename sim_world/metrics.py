@@ -57,12 +57,14 @@ class GroundTruth:
     _outside: npt.NDArray[np.bool_] = field(init=False)
     separation_violations: int = 0
     _close: set[tuple[int, int]] = field(default_factory=set)
+    _n_coverable: int = field(init=False)
 
     def __post_init__(self) -> None:
         g = self.grid
         self.coverable = np.ones(g.size, dtype=bool)
         for ob in self.obstacles:
             self.coverable &= ~ob.contains_many(g.cx, g.cy)
+        self._n_coverable = int(np.count_nonzero(self.coverable))  # obstacles are static
         self.covered = np.zeros(g.size, dtype=bool)
         self.resize(self.n)
         self.reached = {th: None for th in THRESHOLDS}
@@ -96,7 +98,7 @@ class GroundTruth:
         total = g.size
         n_cov = np.count_nonzero(self.covered)
         cov = float(n_cov) / total
-        free = float(n_cov) / max(1, int(np.count_nonzero(self.coverable)))
+        free = float(n_cov) / max(1, self._n_coverable)
         inst = float(np.count_nonzero(now)) / total
         outside = alive & ((x < 0) | (x > p.area_w) | (y < 0) | (y > p.area_h))
         self.out_ticks += outside
@@ -146,7 +148,7 @@ class GroundTruth:
     @property
     def max_coverage(self) -> float:
         """The best AC(t) can get: cells inside obstacles are never covered."""
-        return float(np.count_nonzero(self.coverable)) / self.grid.size
+        return self._n_coverable / self.grid.size
 
     def out_of_area_s(self) -> list[float]:
         return [float(v) * self.params.T for v in self.out_ticks]
