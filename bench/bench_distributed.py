@@ -5,11 +5,16 @@ per second of the distributed lockstep run and of the in-process engine, their r
 and where a tick's wall time goes: the world's own work, the agents' decision step
 (mean per agent), and the rest of the world's wait (transport, scheduling, wake-ups).
 Also: radio bytes per UAV per second with deltas against sending full maps.
+
+``--layouts fixed,random`` measures every N twice: with the children's address-space
+layout fixed (antiflock's default, ``deploy.procs.fixed_layout``) and randomised
+(``ANTIFLOCK_ASLR=keep``), trials of the two interleaved.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
@@ -19,6 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from bench._common import machine, table
 from deploy.launcher import run_distributed
+from deploy.procs import ASLR_ENV
 from sim_world.engine import InprocEngine
 from sim_world.mission import MissionSpec
 
@@ -26,30 +32,38 @@ from sim_world.mission import MissionSpec
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="5,10,20,50")
-    ap.add_argument("--seconds", type=float, default=60.0, help="simulated seconds per run")
+    ap.add_argument("--seconds", type=float, default=120.0, help="simulated seconds per run")
     ap.add_argument("--repeat", type=int, default=3,
                     help="alternate the two engines this many times per N and report the median ratio "
                          "(this shared VM's speed drifts by ±30 %% within minutes)")
+    ap.add_argument("--layouts", default="fixed", help="fixed, random, or both (fixed,random)")
     args = ap.parse_args()
+    layouts = args.layouts.split(",")
+    saved_layout = os.environ.get(ASLR_ENV)
     rows: list[list[object]] = []
     brk: list[list[object]] = []
     cpus: list[list[object]] = []
     for n in [int(v) for v in args.sizes.split(",")]:
         spec = MissionSpec(uavs=n, seed=1, duration_s=args.seconds, stop_coverage=None)
-        trials = []
+        per_layout: dict[str, list[tuple[float, float, dict, dict]]] = {lay: [] for lay in layouts}
         for _ in range(max(1, args.repeat)):
-            with tempfile.TemporaryDirectory() as tmp:
-                t0 = time.perf_counter()
-                inproc = InprocEngine(spec, out=Path(tmp) / "inproc").run().summary
-                inproc_tps = inproc["ticks"] / (time.perf_counter() - t0)
-                s = run_distributed(spec, Path(tmp) / "zenoh")
-            trials.append((s["ticks"] / s["wall_s"] / inproc_tps, inproc_tps, inproc, s))
-        trials.sort(key=lambda t: t[0])
-        ratio, inproc_tps, inproc, s = trials[len(trials) // 2]  # the median trial
+            for layout in layouts:
+                os.environ[ASLR_ENV] = "keep" if layout == "random" else "fixed"
+                with tempfile.TemporaryDirectory() as tmp:
+                    t0 = time.perf_counter()
+                    inproc = InprocEngine(spec, out=Path(tmp) / "inproc").run().summary
+                    inproc_tps = inproc["ticks"] / (time.perf_counter() - t0)
+                    s = run_distributed(spec, Path(tmp) / "zenoh")
+                per_layout[layout].append((s["ticks"] / s["wall_s"] / inproc_tps, inproc_tps, inproc, s))
+        os.environ.pop(ASLR_ENV, None) if saved_layout is None else os.environ.update({ASLR_ENV: saved_layout})
+        medians = {}
+        for layout in layouts:
+            trials = sorted(per_layout[layout], key=lambda t: t[0])
+            medians[layout] = ratio, inproc_tps, _, s = trials[len(trials) // 2]  # the median trial
+            rows.append([n, layout, s["ticks"], f"{inproc_tps:.0f}", f"{s['ticks'] / s['wall_s']:.0f}",
+                         f"{ratio:.2f}", " ".join(f"{t[0]:.2f}" for t in trials)])
+        ratio, inproc_tps, inproc, s = medians[layouts[0]]  # the other tables: the first layout
         ticks, wall = s["ticks"], s["wall_s"]
-        tps = ticks / wall
-        rows.append([n, ticks, f"{inproc_tps:.0f}", f"{tps:.0f}", f"{ratio:.2f}",
-                     " ".join(f"{t[0]:.2f}" for t in trials)])
         step = sum(a["step_ms_mean"] for a in s["agents"].values()) / max(len(s["agents"]), 1)
         world_ms = 1000 * (wall - s["world_wait_s"]) / ticks
         wait_ms = 1000 * s["world_wait_s"] / ticks
@@ -62,9 +76,9 @@ def main() -> None:
                     f"{100 * s['bytes_per_uav_s'] / full_map_bps:.2f}%"])
     print(f"# distributed lockstep vs in-process (both recording), {args.seconds:g} s simulated, "
           f"median of {args.repeat} alternating trials — {machine()}")
-    print(table(["N", "ticks", "inproc ticks/s", "zenoh ticks/s", "ratio (median)", "all ratios"], rows))
+    print(table(["N", "layout", "ticks", "inproc ticks/s", "zenoh ticks/s", "ratio (median)", "all ratios"], rows))
     print()
-    print("# where a distributed tick goes (ms per tick) and radio bytes")
+    print(f"# where a distributed tick goes (ms per tick) and radio bytes; layout {layouts[0]}")
     print(table(["N", "tick", "world work", "world waits", "agent step (mean)", "radio B/UAV/s",
                  "full maps B/UAV/s", "delta/full"], brk))
     print()

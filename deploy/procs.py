@@ -16,16 +16,53 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-__all__ = ["PARENT_ENV", "Child", "ProcessGroup", "cpu_seconds", "die_with_parent", "free_port", "python_cmd"]
+__all__ = ["ASLR_ENV", "PARENT_ENV", "Child", "ProcessGroup", "cpu_seconds", "die_with_parent", "fixed_layout",
+           "free_port", "python_cmd"]
 
 #: set by :meth:`ProcessGroup.start` to the owner's pid; a child that sees it asks the
 #: kernel for SIGTERM when that owner dies (even by SIGKILL) — see :func:`die_with_parent`
 PARENT_ENV = "ANTIFLOCK_PARENT_PID"
+
+#: ``keep`` leaves address-space randomisation on for the children (see :func:`fixed_layout`)
+ASLR_ENV = "ANTIFLOCK_ASLR"
+_ADDR_NO_RANDOMIZE = 0x0040000  # <linux/personality.h>
+_QUERY = 0xFFFFFFFF  # personality(0xffffffff) reads without changing
+
+
+@contextlib.contextmanager
+def fixed_layout() -> Iterator[bool]:
+    """While inside, processes this thread starts run without address-space randomisation
+    (Linux ``personality(ADDR_NO_RANDOMIZE)``, what ``setarch -R`` does), so that every
+    antiflock process maps the interpreter, numpy and Zenoh at the same addresses. Seven or
+    more Python processes take turns on two cores every tick; with one layout they share
+    the CPU's address-indexed state (branch prediction, TLB reach) instead of evicting each
+    other's: distributed lockstep at N = 5 ran 10–20 % faster on the 2-core VM
+    (docs/benchmarks.md). The flag is per thread and inherited by children only; this
+    process's own layout is untouched and the old value is restored on exit. ``ANTIFLOCK_ASLR=keep``
+    in the environment keeps randomisation; a no-op off Linux. Yields whether it applied."""
+    if not sys.platform.startswith("linux") or os.environ.get(ASLR_ENV, "").lower() == "keep":
+        yield False
+        return
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        old = int(libc.personality(ctypes.c_ulong(_QUERY)))
+    except (OSError, AttributeError):
+        yield False
+        return
+    if old == -1 or old & _ADDR_NO_RANDOMIZE or libc.personality(ctypes.c_ulong(old | _ADDR_NO_RANDOMIZE)) == -1:
+        yield bool(old != -1 and old & _ADDR_NO_RANDOMIZE)
+        return
+    try:
+        yield True
+    finally:
+        libc.personality(ctypes.c_ulong(old))
 
 
 def free_port(host: str = "127.0.0.1") -> int:
@@ -143,10 +180,11 @@ class ProcessGroup:
               env: dict[str, str] | None = None) -> Child:
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "ab")  # noqa: SIM115 - owned by the Child, closed in stop_all
-        popen = subprocess.Popen(
-            list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if pipe_stdout else log, stderr=log,
-            start_new_session=True,
-            env={**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())})
+        with fixed_layout():
+            popen = subprocess.Popen(
+                list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if pipe_stdout else log, stderr=log,
+                start_new_session=True,
+                env={**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())})
         child = Child(name, popen, log_path, log)
         self.children.append(child)
         return child
