@@ -32,7 +32,9 @@ from sim_world.mission import MissionSpec
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--sizes", default="5,10,20,50")
-    ap.add_argument("--seconds", type=float, default=120.0, help="simulated seconds per run")
+    ap.add_argument("--seconds", type=float, default=None,
+                    help="simulated seconds per run, no coverage stop (default: the default mission, "
+                         "paper scenario until 99 %% coverage, as `antiflock run --seed 1 --uavs N`)")
     ap.add_argument("--repeat", type=int, default=3,
                     help="alternate the two engines this many times per N and report the median ratio "
                          "(this shared VM's speed drifts by ±30 %% within minutes)")
@@ -44,7 +46,8 @@ def main() -> None:
     brk: list[list[object]] = []
     cpus: list[list[object]] = []
     for n in [int(v) for v in args.sizes.split(",")]:
-        spec = MissionSpec(uavs=n, seed=1, duration_s=args.seconds, stop_coverage=None)
+        spec = (MissionSpec(uavs=n, seed=1) if args.seconds is None
+                else MissionSpec(uavs=n, seed=1, duration_s=args.seconds, stop_coverage=None))
         per_layout: dict[str, list[tuple[float, float, dict, dict]]] = {lay: [] for lay in layouts}
         for _ in range(max(1, args.repeat)):
             for layout in layouts:
@@ -74,7 +77,8 @@ def main() -> None:
         brk.append([n, f"{1000 * wall / ticks:.2f}", f"{world_ms:.2f}", f"{wait_ms:.2f}", f"{step:.3f}",
                     f"{s['bytes_per_uav_s']:.0f}", f"{full_map_bps:.0f}",
                     f"{100 * s['bytes_per_uav_s'] / full_map_bps:.2f}%"])
-    print(f"# distributed lockstep vs in-process (both recording), {args.seconds:g} s simulated, "
+    what = "the default mission (to 99 % coverage)" if args.seconds is None else f"{args.seconds:g} s simulated"
+    print(f"# distributed lockstep vs in-process (both recording), {what}, "
           f"median of {args.repeat} alternating trials — {machine()}")
     print(table(["N", "layout", "ticks", "inproc ticks/s", "zenoh ticks/s", "ratio (median)", "all ratios"], rows))
     print()

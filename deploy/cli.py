@@ -12,10 +12,10 @@ import os
 import signal
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 from antiflock_agents.errors import ConfigError
 from antiflock_agents.params import Params
@@ -224,7 +224,7 @@ def cmd_world(a: argparse.Namespace) -> int:
     cfg = WorldConfig(run_id=a.run_id, out=Path(a.out), clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents,
                       owner_pid=a.owner_pid)
     try:
-        s = asyncio.run(run_world(spec, cfg, conf))
+        s = run_async(run_world(spec, cfg, conf))
     except (RuntimeError, ConnectionError) as exc:
         print(f"antiflock world: error: {exc}", file=sys.stderr)
         return 1
@@ -250,7 +250,7 @@ def cmd_agent(a: argparse.Namespace) -> int:
         return 2
     cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout)
     try:
-        return asyncio.run(run_agent(cfg, conf))
+        return run_async(run_agent(cfg, conf))
     except ConnectionError as exc:
         print(f"antiflock agent {a.id}: error: {exc}", file=sys.stderr)
         return 1
@@ -567,6 +567,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=cmd_params)
     return ap
+
+
+LOOP_ENV = "ANTIFLOCK_LOOP"
+T = TypeVar("T")
+
+
+def run_async(main: Coroutine[Any, Any, T]) -> T:
+    """Run a world's or an agent's coroutine on uvloop when it is installed (a libuv loop:
+    less Python per wake-up, and every Zenoh sample costs one; distributed lockstep ran
+    about 10 % faster at N = 5, docs/benchmarks.md), else on asyncio's own loop.
+    ``ANTIFLOCK_LOOP=asyncio`` picks asyncio's loop regardless."""
+    factory: Callable[[], asyncio.AbstractEventLoop] | None = None
+    if os.environ.get(LOOP_ENV, "").lower() != "asyncio":
+        try:
+            import uvloop
+        except ImportError:
+            pass
+        else:
+            factory = uvloop.new_event_loop
+    with asyncio.Runner(loop_factory=factory) as runner:
+        return runner.run(main)
 
 
 def _interrupt(signum: int, frame: object) -> None:

@@ -1,12 +1,15 @@
-"""Children started through ProcessGroup: one address-space layout for all of them."""
+"""How antiflock's processes are set up: one address-space layout for the children a
+ProcessGroup starts, and the event loop the world and the agents run on."""
 
 from __future__ import annotations
 
+import asyncio
 import sys
 from pathlib import Path
 
 import pytest
 
+from deploy.cli import LOOP_ENV, run_async
 from deploy.procs import ASLR_ENV, ProcessGroup, fixed_layout
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="personality(2) is Linux-only")
@@ -55,3 +58,15 @@ def test_fixed_layout_restores_the_flag_even_when_the_block_raises(monkeypatch):
         assert _own_personality() & 0x0040000
         raise RuntimeError("spawn failed")
     assert _own_personality() == before
+
+
+async def _loop_module() -> str:
+    return type(asyncio.get_running_loop()).__module__
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="uvloop (a dependency elsewhere) does not run on Windows")
+def test_worlds_and_agents_run_on_uvloop_unless_told_otherwise(monkeypatch):
+    monkeypatch.delenv(LOOP_ENV, raising=False)
+    assert run_async(_loop_module()).startswith("uvloop")
+    monkeypatch.setenv(LOOP_ENV, "asyncio")
+    assert run_async(_loop_module()).startswith("asyncio")
