@@ -27,6 +27,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/bench_decision.py
 	$(BIN)/python bench/bench_delta.py
 	$(BIN)/python bench/bench_convergence.py
+	$(BIN)/python bench/bench_transport.py
 	$(BIN)/python bench/bench_distributed.py
 	$(BIN)/python bench/bench_realtime.py
 	$(BIN)/python bench/first_contact.py

@@ -224,7 +224,7 @@ def cmd_world(a: argparse.Namespace) -> int:
     cfg = WorldConfig(run_id=a.run_id, out=Path(a.out), clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents,
                       owner_pid=a.owner_pid)
     try:
-        s = run_async(run_world(spec, cfg, conf))
+        s = run_async(run_world(spec, cfg, conf), fast_loop=cfg.clock == "lockstep")
     except (RuntimeError, ConnectionError) as exc:
         print(f"antiflock world: error: {exc}", file=sys.stderr)
         return 1
@@ -573,13 +573,15 @@ LOOP_ENV = "ANTIFLOCK_LOOP"
 T = TypeVar("T")
 
 
-def run_async(main: Coroutine[Any, Any, T]) -> T:
-    """Run a world's or an agent's coroutine on uvloop when it is installed (a libuv loop:
-    less Python per wake-up, and every Zenoh sample costs one; distributed lockstep ran
-    about 10 % faster at N = 5, docs/benchmarks.md), else on asyncio's own loop.
-    ``ANTIFLOCK_LOOP=asyncio`` picks asyncio's loop regardless."""
+def run_async(main: Coroutine[Any, Any, T], *, fast_loop: bool = True) -> T:
+    """Run a world's or an agent's coroutine. With ``fast_loop``, on uvloop when it is
+    installed (a libuv loop: less Python per wake-up, and every Zenoh sample costs one;
+    about 8 % less CPU per distributed lockstep tick at N = 5, docs/benchmarks.md), else on
+    asyncio's own loop. ``ANTIFLOCK_LOOP=asyncio`` picks asyncio's loop regardless. The
+    realtime world asks for asyncio's loop: libuv's clock counts whole milliseconds and is
+    read once per loop iteration, too coarse for radio delays and tick pacing."""
     factory: Callable[[], asyncio.AbstractEventLoop] | None = None
-    if os.environ.get(LOOP_ENV, "").lower() != "asyncio":
+    if fast_loop and os.environ.get(LOOP_ENV, "").lower() != "asyncio":
         try:
             import uvloop
         except ImportError:

@@ -65,8 +65,9 @@ async def _loop_module() -> str:
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="uvloop (a dependency elsewhere) does not run on Windows")
-def test_worlds_and_agents_run_on_uvloop_unless_told_otherwise(monkeypatch):
+def test_lockstep_worlds_and_agents_run_on_uvloop_unless_told_otherwise(monkeypatch):
     monkeypatch.delenv(LOOP_ENV, raising=False)
     assert run_async(_loop_module()).startswith("uvloop")
+    assert run_async(_loop_module(), fast_loop=False).startswith("asyncio")  # the realtime world
     monkeypatch.setenv(LOOP_ENV, "asyncio")
     assert run_async(_loop_module()).startswith("asyncio")
