@@ -2,8 +2,8 @@
 
 A hub (standing in for the world) and N echo processes (standing in for the agents),
 each an asyncio process with its own Zenoh client session through one embedded router,
-all started like antiflock's own processes (``ProcessGroup``, one Zenoh runtime thread)
-and using the product's bus layer and key expressions. Per round the hub puts one
+all started like antiflock's own processes (``ProcessGroup``, one Zenoh runtime thread,
+the same event loop) and using the product's bus layer and key expressions. Per round the hub puts one
 message on each echo's tick key and waits for all N answers on their command keys —
 the message pattern of a lockstep tick: one message down and one up per agent, each
 through the router. Payload sizes are those of a tick message and a command at N = 5.
@@ -205,11 +205,13 @@ def main() -> None:
     from deploy.cli import ZENOH_RUNTIME
 
     os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # as every antiflock process has it
+    from deploy.cli import run_async  # the event loop antiflock's own processes use
+
     if args.role == "echo":
-        asyncio.run(_echo(args))
+        run_async(_echo(args))
         return
     if args.role == "hub":
-        asyncio.run(_hub(args))
+        run_async(_hub(args))
         return
     from bench._common import machine, table
 
