@@ -4,7 +4,9 @@ For N = 5, 10, 20, 50 agent processes (plus world and router) on this machine: t
 per second of the distributed lockstep run and of the in-process engine, their ratio,
 and where a tick's wall time goes: the world's own work, the agents' decision step
 (mean per agent), and the rest of the world's wait (transport, scheduling, wake-ups).
-Also: radio bytes per UAV per second with deltas against sending full maps.
+Also: radio bytes per UAV per second with deltas against sending full maps. "steal %"
+is the share of the vCPUs' time the hypervisor gave to other guests during each
+distributed run (from /proc/stat): on a shared VM it explains most of the spread.
 
 ``--layouts fixed,random`` measures every N twice: with the children's address-space
 layout fixed (antiflock's default, ``deploy.procs.fixed_layout``) and randomised
@@ -27,6 +29,21 @@ from deploy.launcher import run_distributed
 from deploy.procs import ASLR_ENV
 from sim_world.engine import InprocEngine
 from sim_world.mission import MissionSpec
+
+
+def _cpu_times() -> list[int]:
+    """The machine's aggregate CPU times from /proc/stat (user … steal), in clock ticks."""
+    try:
+        with open("/proc/stat") as f:
+            return [int(v) for v in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return [0] * 8
+
+
+def _steal_pct(before: list[int], after: list[int]) -> float:
+    """Share of the vCPUs' time the hypervisor gave to someone else (steal) in between."""
+    d = [a - b for a, b in zip(after, before, strict=True)]
+    return 100.0 * d[7] / max(sum(d), 1)
 
 
 def main() -> None:
@@ -56,7 +73,9 @@ def main() -> None:
                     t0 = time.perf_counter()
                     inproc = InprocEngine(spec, out=Path(tmp) / "inproc").run().summary
                     inproc_tps = inproc["ticks"] / (time.perf_counter() - t0)
+                    c0 = _cpu_times()
                     s = run_distributed(spec, Path(tmp) / "zenoh")
+                    s["steal_pct"] = _steal_pct(c0, _cpu_times())
                 per_layout[layout].append((s["ticks"] / s["wall_s"] / inproc_tps, inproc_tps, inproc, s))
         os.environ.pop(ASLR_ENV, None) if saved_layout is None else os.environ.update({ASLR_ENV: saved_layout})
         medians = {}
@@ -64,7 +83,8 @@ def main() -> None:
             trials = sorted(per_layout[layout], key=lambda t: t[0])
             medians[layout] = ratio, inproc_tps, _, s = trials[len(trials) // 2]  # the median trial
             rows.append([n, layout, s["ticks"], f"{inproc_tps:.0f}", f"{s['ticks'] / s['wall_s']:.0f}",
-                         f"{ratio:.2f}", " ".join(f"{t[0]:.2f}" for t in trials)])
+                         f"{ratio:.2f}", " ".join(f"{t[0]:.2f}" for t in trials),
+                         " ".join(f"{t[3]['steal_pct']:.0f}" for t in trials)])
         ratio, inproc_tps, inproc, s = medians[layouts[0]]  # the other tables: the first layout
         ticks, wall = s["ticks"], s["wall_s"]
         step = sum(a["step_ms_mean"] for a in s["agents"].values()) / max(len(s["agents"]), 1)
@@ -80,7 +100,8 @@ def main() -> None:
     what = "the default mission (to 99 % coverage)" if args.seconds is None else f"{args.seconds:g} s simulated"
     print(f"# distributed lockstep vs in-process (both recording), {what}, "
           f"median of {args.repeat} alternating trials — {machine()}")
-    print(table(["N", "layout", "ticks", "inproc ticks/s", "zenoh ticks/s", "ratio (median)", "all ratios"], rows))
+    print(table(["N", "layout", "ticks", "inproc ticks/s", "zenoh ticks/s", "ratio (median)", "all ratios",
+                 "steal % (zenoh runs)"], rows))
     print()
     print(f"# where a distributed tick goes (ms per tick) and radio bytes; layout {layouts[0]}")
     print(table(["N", "tick", "world work", "world waits", "agent step (mean)", "radio B/UAV/s",
