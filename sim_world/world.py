@@ -113,6 +113,7 @@ class WorldSim:
         self._recovering: dict[int, int] = {}  # restarted UAV → tick of restart
         self.recoveries: list[int] = []
         self._measured: tuple[int, TickMetrics] | None = None
+        self._unwritten: Callable[[], None] | None = None  # see end_tick(write_later=True)
         self.restarts = 0
         self.event_counts: dict[str, int] = {}
         self.on_event: Callable[[dict[str, Any]], None] | None = None
@@ -247,7 +248,12 @@ class WorldSim:
         self._measured = (k, m)
         return m
 
-    def end_tick(self, k: int, answers: dict[int, Answer]) -> tuple[TickMetrics, str | None]:
+    def end_tick(self, k: int, answers: dict[int, Answer], *,
+                 write_later: bool = False) -> tuple[TickMetrics, str | None]:
+        """Integrate tick ``k``. ``write_later``: keep tick ``k``'s recording (its rows and,
+        every ``summary_every`` ticks, the summary, both taken now) until :meth:`write_tick`,
+        so that a distributed world can send tick ``k + 1`` first and write while the agents
+        think. What is on disk is still every tick up to a complete one."""
         spec, p = self.spec, self.spec.params
         for i, a in answers.items():
             self.w[i] = a.w
@@ -269,8 +275,12 @@ class WorldSim:
             self.event(k, "coverage_reached", threshold=th, coverage=m.coverage)
         self.trajectory.append(np.stack([self.x, self.y, self.phi], axis=1))
         self.commands.append(self.w.copy())
-        if self.rec:
-            self.rec.tick(m, self.x, self.y, self.phi, self.w, self.alive, self.targets)
+        self.write_tick()  # the previous tick's, if it was kept
+        rec = self.rec
+        if rec:
+            row = (m, self.x.copy(), self.y.copy(), self.phi.copy(), self.w.copy(), self.alive.copy(),
+                   self.targets.copy())
+            self._unwritten = lambda: rec.tick(*row)
         self.ticks = k + 1
         for i in sorted(answers):
             b = answers[i].beacon
@@ -288,9 +298,24 @@ class WorldSim:
             reason = "no_uav_left"
         if reason is None:
             self.x, self.y, self.phi = step_unicycle(self.x, self.y, self.phi, self.w, p.v, p.T, p.w_max, self.alive)
-            if self.rec and k % self.rec.summary_every == 0:
-                self.rec.summary(self.summary(False))
+            if rec and k % rec.summary_every == 0:
+                summary, write_row = self.summary(False), self._unwritten
+
+                def write_both() -> None:
+                    if write_row is not None:
+                        write_row()
+                    rec.summary(summary)
+
+                self._unwritten = write_both
+        if not write_later or reason is not None:
+            self.write_tick()
         return m, reason
+
+    def write_tick(self) -> None:
+        """Write the recording :meth:`end_tick` kept back, if any."""
+        write, self._unwritten = self._unwritten, None
+        if write is not None:
+            write()
 
     def summary(self, complete: bool, reason: str | None = None) -> dict[str, Any]:
         sim = max(self.ticks - 1, 1) * self.spec.params.T
@@ -307,6 +332,7 @@ class WorldSim:
         return s
 
     def finish(self, reason: str, agent_maps: dict[int, np.ndarray] | None = None) -> dict[str, Any]:
+        self.write_tick()
         self.finished = True
         s = self.summary(True, reason)
         if self.rec:

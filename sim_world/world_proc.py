@@ -378,14 +378,19 @@ class _World:
         for k in range(spec.max_ticks + 1):
             if self.stop.is_set():
                 return "interrupted"
-            for ev in sim.due_events(k):
+            events = sim.due_events(k)
+            if events:  # injecting can take a while (a supervisor's answer): write first
+                sim.write_tick()
+            for ev in events:
                 await self._inject(k, ev)
             answers: dict[int, Answer] = {}
             self._drain(k, answers)
             answers.clear()  # nothing can answer k before k is sent
             rec = self._send_ticks(k, sim.deliver(k))
             t0 = self._tick_sent_at = time.perf_counter()
-            # while the agents think: ground truth of tick k, telemetry of tick k − 1
+            # while the agents think: the recording of tick k − 1, ground truth of tick k,
+            # telemetry of tick k − 1
+            sim.write_tick()
             sim.measure(k)
             if last is not None:
                 self._telemetry(*last)
@@ -402,7 +407,7 @@ class _World:
             self._drain(k, answers)
             self.wait_s += time.perf_counter() - t0
             self._account(k, rec, answers)
-            m, end = sim.end_tick(k, answers)
+            m, end = sim.end_tick(k, answers, write_later=True)
             last = (k, m)
             if end:
                 self._telemetry(*last)

@@ -115,3 +115,28 @@ def test_cli_default_out_dir(tmp_path, monkeypatch, capsys):
     assert main(["run", "--duration", "2", "--quiet", "--no-plots"]) == 0
     printed = capsys.readouterr().out.strip()
     assert printed.startswith("runs/") and (tmp_path / printed / "summary.json").exists()
+
+
+def test_a_kept_back_tick_is_written_later_and_the_files_are_the_same(tmp_path, monkeypatch):
+    """end_tick(write_later=True) — the distributed world's order, which writes tick k while
+    the agents think about k + 1 — holds tick k's rows until write_tick, and the run
+    directory ends up byte-identical to writing at once."""
+    from sim_world.world import WorldSim
+
+    spec = MissionSpec(seed=4, duration_s=60.0, stop_coverage=None)  # 301 ticks: summaries at 0, 50, …
+    sim = WorldSim(spec, tmp_path / "direct", "inproc")
+    sim.end_tick(0, {}, write_later=True)
+    assert len((tmp_path / "direct" / "metrics.csv").read_text().splitlines()) <= 1  # no row yet
+    sim.write_tick()
+    assert (tmp_path / "direct" / "metrics.csv").read_text().splitlines()[1].startswith("0,")
+    sim.finish("duration")
+
+    InprocEngine(spec, out=tmp_path / "now").run()
+    end_tick = WorldSim.end_tick
+    monkeypatch.setattr(WorldSim, "end_tick", lambda self, k, answers: end_tick(self, k, answers, write_later=True))
+    InprocEngine(spec, out=tmp_path / "later").run()
+    for name in ("metrics.csv", "trajectory.csv", "events.jsonl"):
+        assert (tmp_path / "now" / name).read_bytes() == (tmp_path / "later" / name).read_bytes(), name
+    now, later = (json.loads((tmp_path / d / "summary.json").read_text()) for d in ("now", "later"))
+    assert now.pop("wall_s") >= 0 and later.pop("wall_s") >= 0
+    assert now == later
