@@ -39,12 +39,13 @@ def fixed_layout() -> Iterator[bool]:
     """While inside, processes this thread starts run without address-space randomisation
     (Linux ``personality(ADDR_NO_RANDOMIZE)``, what ``setarch -R`` does), so that every
     antiflock process maps the interpreter, numpy and Zenoh at the same addresses. Seven or
-    more Python processes take turns on two cores every tick; with one layout they share
-    the CPU's address-indexed state (branch prediction, TLB reach) instead of evicting each
-    other's: distributed lockstep at N = 5 ran 10–20 % faster on the 2-core VM
-    (docs/benchmarks.md). The flag is per thread and inherited by children only; this
-    process's own layout is untouched and the old value is restored on exit. ``ANTIFLOCK_ASLR=keep``
-    in the environment keeps randomisation; a no-op off Linux. Yields whether it applied."""
+    more Python processes take turns on two cores every tick; with one layout, the
+    address-indexed state one leaves in the CPU (branch targets, predictor history) serves
+    the next instead of being useless to it: distributed lockstep ran 15–30 % faster at
+    N = 5–20 on the 2-core VM (docs/benchmarks.md). The flag is per thread and inherited by
+    children only; this process's own layout is untouched and the old value is restored on
+    exit. ``ANTIFLOCK_ASLR=keep`` in the environment keeps randomisation; a no-op off Linux.
+    Yields whether the children get the fixed layout."""
     if not sys.platform.startswith("linux") or os.environ.get(ASLR_ENV, "").lower() == "keep":
         yield False
         return
