@@ -210,8 +210,9 @@ class RadioMedium(Generic[M]):
             link.latency_ms_sum += lat_ms
             self.delivered += 1
             if self.realtime:
-                self.latency.add(max(arrive - now, 0.0) * 1000.0)
-                routed.append((j, max(arrive - now, 0.0)))
+                delay = max(arrive - now, 0.0)
+                self.latency.add(delay * 1000.0)
+                routed.append((j, delay))
             else:
                 self.latency.add(lat_ms)
                 self._queue[at].append((j, sender, message))

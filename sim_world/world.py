@@ -113,7 +113,9 @@ class WorldSim:
         self._recovering: dict[int, int] = {}  # restarted UAV → tick of restart
         self.recoveries: list[int] = []
         self._measured: tuple[int, TickMetrics] | None = None
-        self._unwritten: Callable[[], None] | None = None  # see end_tick(write_later=True)
+        # kept back by end_tick(write_later=True) until write_tick: tick rows, a summary
+        self._unwritten_row: tuple[Any, ...] | None = None
+        self._unwritten_summary: dict[str, Any] | None = None
         self.restarts = 0
         self.event_counts: dict[str, int] = {}
         self.on_event: Callable[[dict[str, Any]], None] | None = None
@@ -275,12 +277,13 @@ class WorldSim:
             self.event(k, "coverage_reached", threshold=th, coverage=m.coverage)
         self.trajectory.append(np.stack([self.x, self.y, self.phi], axis=1))
         self.commands.append(self.w.copy())
-        self.write_tick()  # the previous tick's, if it was kept
-        rec = self.rec
-        if rec:
-            row = (m, self.x.copy(), self.y.copy(), self.phi.copy(), self.w.copy(), self.alive.copy(),
-                   self.targets.copy())
-            self._unwritten = lambda: rec.tick(*row)
+        self.write_tick()  # the previous tick's, if it was kept back
+        if self.rec:
+            if write_later:  # copies: the world may change these before it writes
+                self._unwritten_row = (m, self.x.copy(), self.y.copy(), self.phi.copy(), self.w.copy(),
+                                       self.alive.copy(), self.targets.copy())
+            else:
+                self.rec.tick(m, self.x, self.y, self.phi, self.w, self.alive, self.targets)
         self.ticks = k + 1
         for i in sorted(answers):
             b = answers[i].beacon
@@ -298,24 +301,21 @@ class WorldSim:
             reason = "no_uav_left"
         if reason is None:
             self.x, self.y, self.phi = step_unicycle(self.x, self.y, self.phi, self.w, p.v, p.T, p.w_max, self.alive)
-            if rec and k % rec.summary_every == 0:
-                summary, write_row = self.summary(False), self._unwritten
-
-                def write_both() -> None:
-                    if write_row is not None:
-                        write_row()
-                    rec.summary(summary)
-
-                self._unwritten = write_both
+            if self.rec and k % self.rec.summary_every == 0:
+                self._unwritten_summary = self.summary(False)
         if not write_later or reason is not None:
             self.write_tick()
         return m, reason
 
     def write_tick(self) -> None:
-        """Write the recording :meth:`end_tick` kept back, if any."""
-        write, self._unwritten = self._unwritten, None
-        if write is not None:
-            write()
+        """Write the recording :meth:`end_tick` kept back, if any: the rows, then the summary."""
+        row, summary = self._unwritten_row, self._unwritten_summary
+        self._unwritten_row = self._unwritten_summary = None
+        if self.rec:
+            if row is not None:
+                self.rec.tick(*row)
+            if summary is not None:
+                self.rec.summary(summary)
 
     def summary(self, complete: bool, reason: str | None = None) -> dict[str, Any]:
         sim = max(self.ticks - 1, 1) * self.spec.params.T
