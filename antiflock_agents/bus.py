@@ -25,6 +25,8 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
+from .errors import BusError, ConfigError
+
 __all__ = ["BoundedQueue", "BusError", "LivelinessChange", "Received", "ZenohBus", "open_session", "zenoh_config"]
 
 log = logging.getLogger(__name__)
@@ -44,41 +46,81 @@ class LivelinessChange:
 
 
 class BoundedQueue(Generic[T]):
-    """An asyncio queue fed from other threads. ``policy``: ``drop_newest`` refuses the
-    new item when full; ``drop_oldest`` discards the oldest to make room."""
+    """An asyncio queue fed from other threads, bounded in items *and* in payload bytes.
 
-    def __init__(self, maxsize: int, policy: str = "drop_newest") -> None:
+    ``policy``: ``drop_newest`` refuses the new item when full; ``drop_oldest`` discards the
+    oldest to make room. Items with a ``payload`` (``Received``) count their bytes against
+    ``max_bytes``; what does not fit is dropped and counted (``dropped``), never queued."""
+
+    def __init__(self, maxsize: int, policy: str = "drop_newest", max_bytes: int = 64 * 1024 * 1024) -> None:
         if policy not in ("drop_newest", "drop_oldest"):
             raise ValueError(policy)
         self.q: asyncio.Queue[T] = asyncio.Queue(maxsize)
         self.policy = policy
+        self.max_bytes = max_bytes
+        self.bytes = 0
         self.dropped = 0
         self.received = 0
+        self.oversized = 0  # refused at the Zenoh callback: larger than the subscription allows
+
+    @staticmethod
+    def _size(item: object) -> int:
+        payload = getattr(item, "payload", None)
+        return len(payload) if isinstance(payload, bytes) else 0
 
     def offer(self, item: T) -> None:  # runs on the loop thread
         self.received += 1
-        if self.q.full():
+        size = self._size(item)
+        if size > self.max_bytes:
             self.dropped += 1
-            if self.policy == "drop_newest":
+            return
+        while self.q.full() or self.bytes + size > self.max_bytes:
+            if self.policy == "drop_newest" or self.q.empty():
+                self.dropped += 1
                 return
-            self.q.get_nowait()
+            self.dropped += 1
+            self.bytes -= self._size(self.q.get_nowait())
+        self.bytes += size
         self.q.put_nowait(item)
 
+    def refuse(self, _size: int) -> None:  # runs on the loop thread
+        self.received += 1
+        self.oversized += 1
+
     async def get(self) -> T:
-        return await self.q.get()
+        item = await self.q.get()
+        self.bytes -= self._size(item)
+        return item
 
     def get_nowait(self) -> T:
-        return self.q.get_nowait()
+        item = self.q.get_nowait()
+        self.bytes -= self._size(item)
+        return item
 
     def empty(self) -> bool:
         return self.q.empty()
+
+    def qsize(self) -> int:
+        return self.q.qsize()
+
+    def clear(self) -> None:
+        while not self.q.empty():
+            self.get_nowait()
 
 
 def zenoh_config(*, mode: str = "client", connect: Iterable[str] = (), listen: Iterable[str] = (),
                  lease_ms: int | None = None, config_file: str | None = None,
                  overrides: Iterable[tuple[str, str]] = ()) -> zenoh.Config:
-    """Layered as zenoh's own tools do: file → these flags → ``KEY:VALUE`` overrides."""
-    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    """Layered as zenoh's own tools do: file → these flags → ``KEY:VALUE`` overrides. A file
+    that cannot be read or parsed, or an override Zenoh refuses, is a :class:`ConfigError`
+    naming it."""
+    if config_file:
+        try:
+            conf = zenoh.Config.from_file(config_file)
+        except zenoh.ZError as exc:
+            raise ConfigError("--zenoh-config", f"cannot use {config_file}: {_first_line(exc)}") from None
+    else:
+        conf = zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     conf.insert_json5("scouting/multicast/enabled", "false")
     conf.insert_json5("transport/shared_memory/enabled", "false")
@@ -90,12 +132,15 @@ def zenoh_config(*, mode: str = "client", connect: Iterable[str] = (), listen: I
     if lease_ms is not None:
         conf.insert_json5("transport/link/tx/lease", str(int(lease_ms)))
     for key, value in overrides:
-        conf.insert_json5(key, value)
+        try:
+            conf.insert_json5(key, value)
+        except zenoh.ZError as exc:
+            raise ConfigError("--cfg", f"{key}:{value[:80]}: {_first_line(exc)}") from None
     return conf
 
 
-class BusError(ConnectionError):
-    """No Zenoh session could be opened (nothing listening where we connect, a bad config)."""
+def _first_line(exc: BaseException) -> str:
+    return str(exc).split(" at ")[0].strip().splitlines()[0][:200] if str(exc) else type(exc).__name__
 
 
 def open_session(config: zenoh.Config) -> zenoh.Session:
@@ -103,8 +148,7 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
         return zenoh.open(config)
     except zenoh.ZError as exc:
         where = config.get_json("connect/endpoints") or config.get_json("listen/endpoints")
-        first = str(exc).split(" at ")[0].strip()
-        raise BusError(f"cannot open a Zenoh session ({where}): {first}") from None
+        raise BusError(f"cannot open a Zenoh session ({where}): {_first_line(exc)}") from None
 
 
 class TelemetryPublisher:
@@ -144,8 +188,20 @@ class ZenohBus:
         with contextlib.suppress(RuntimeError):  # the loop is closing; the item has nowhere to go
             self.loop.call_soon_threadsafe(handle, item)
 
-    def subscribe(self, key: str, queue: BoundedQueue[Received]) -> None:
+    @property
+    def zid(self) -> str:
+        """This session's Zenoh id, as liveliness keys and messages carry it."""
+        return str(self.session.info.zid())
+
+    def subscribe(self, key: str, queue: BoundedQueue[Received], max_payload: int = 8 * 1024 * 1024) -> None:
+        """Samples on ``key`` into ``queue``; a payload larger than ``max_payload`` is refused
+        on the Zenoh thread, before it is copied (counted in ``queue.oversized``)."""
+
         def on_sample(sample: zenoh.Sample) -> None:
+            n = len(sample.payload)
+            if n > max_payload:
+                self._hand_over(queue.refuse, n)
+                return
             self._hand_over(queue.offer, Received(str(sample.key_expr), sample.payload.to_bytes()))
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
@@ -167,8 +223,29 @@ class ZenohBus:
 
         self._declared.append(self.session.declare_queryable(key, lambda query: self._hand_over(answer, query)))
 
-    def token(self, key: str) -> None:
-        self._declared.append(self.session.liveliness().declare_token(key))
+    def token(self, key: str) -> Any:
+        tok = self.session.liveliness().declare_token(key)
+        self._declared.append(tok)
+        return tok
+
+    def undeclare(self, declared: Any) -> None:
+        with contextlib.suppress(ValueError):
+            self._declared.remove(declared)
+        with contextlib.suppress(Exception):
+            declared.undeclare()
+
+    def tokens(self, key: str, timeout_s: float = 2.0) -> list[str]:
+        """The liveliness tokens present now under ``key`` (a blocking liveliness query: call
+        it where a short wait is acceptable, e.g. at start-up)."""
+        return [str(r.ok.key_expr) for r in self.session.liveliness().get(key, timeout=timeout_s) if r.ok is not None]
+
+    def claim(self, own: str, pattern: str, timeout_s: float = 2.0) -> list[str]:
+        """Declare this process's token ``own`` and return the *other* tokens matching
+        ``pattern`` present now: another live process holding the same identity. Token
+        first, then the query, so that of two processes starting at once each sees the
+        other (both refuse; neither flies under a shared identity)."""
+        self.token(own)
+        return [k for k in self.tokens(pattern, timeout_s) if k != own]
 
     def publisher(self, key: str, encoding: str, *, block: bool = True, express: bool | None = None) -> zenoh.Publisher:
         """``block``: control traffic blocks rather than drops under congestion (lockstep

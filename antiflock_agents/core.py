@@ -98,16 +98,23 @@ class AgentCore:
 
     def _reject(self, reason: str) -> None:
         self.stats.beacons_rejected += 1
-        self.stats.rejected_reasons[reason] = self.stats.rejected_reasons.get(reason, 0) + 1
+        if reason in self.stats.rejected_reasons or len(self.stats.rejected_reasons) < 32:
+            self.stats.rejected_reasons[reason] = self.stats.rejected_reasons.get(reason, 0) + 1
 
     def receive(self, tick: int, beacon: Beacon) -> None:
         """Merge one delivered beacon. Malformed content is counted and dropped."""
         if beacon.sender == self.uav:
             return
+        if not beacon.tick < tick:  # a radio delay is at least one tick
+            self._reject("beacon: sent at or after the tick it arrives")
+            return
         try:
             delta = decode_delta(beacon.delta, self.grid.nx, self.grid.ny)
         except DeltaDecodeError as exc:
-            self._reject(f"delta: {exc}")
+            self._reject(f"delta: {exc.reason}")
+            return
+        if delta.stamps.size and int(delta.stamps.max()) > beacon.tick + 1:  # a cell seen after it was sent
+            self._reject("delta: stamps after the beacon's tick")
             return
         self.stats.beacons_heard += 1
         self.map.merge(delta)

@@ -204,6 +204,13 @@ def encode_delta(delta: Delta, nx: int, ny: int) -> bytes:
     return runs
 
 
+def max_encoded_delta(nx: int, ny: int) -> int:
+    """An upper bound of ``len(encode_delta(...))`` for any delta of an nx × ny grid (the dense
+    form of the whole grid, incompressible, or the runs form below the dense threshold):
+    receivers refuse anything larger before decoding it."""
+    return max(_DENSE_TRY_BYTES, 4 * nx * ny + (4 * nx * ny) // 1000 + 64) + 64
+
+
 def _int_list(value: object, what: str, lo: int, hi: int) -> IntArray:
     if not isinstance(value, list):
         raise DeltaDecodeError(f"{what}: expected a list of integers")
@@ -214,9 +221,9 @@ def _int_list(value: object, what: str, lo: int, hi: int) -> IntArray:
     try:
         arr = np.array(value, dtype=np.int64)
     except OverflowError:
-        raise DeltaDecodeError(f"{what}: value out of range [{lo}, {hi}]") from None
+        raise DeltaDecodeError(f"{what}: value out of range [{lo}, {hi}]", f"{what}: value out of range") from None
     if arr.min() < lo or arr.max() > hi:
-        raise DeltaDecodeError(f"{what}: value out of range [{lo}, {hi}]")
+        raise DeltaDecodeError(f"{what}: value out of range [{lo}, {hi}]", f"{what}: value out of range")
     return arr.astype(np.int64)
 
 
@@ -228,14 +235,14 @@ def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1
     if not data:
         raise DeltaDecodeError("empty delta")
     if len(data) > max_bytes:
-        raise DeltaDecodeError(f"delta of {len(data)} bytes exceeds {max_bytes}")
+        raise DeltaDecodeError(f"delta of {len(data)} bytes exceeds {max_bytes}", "oversized delta")
     form = data[0]
     try:
         body = msgpack.unpackb(data[1:], raw=False, strict_map_key=True, max_bin_len=max_bytes)
     except Exception as exc:  # msgpack raises several types; all mean "malformed"
-        raise DeltaDecodeError(f"not msgpack: {exc}") from None
+        raise DeltaDecodeError(f"not msgpack: {exc}", "not msgpack") from None
     if not isinstance(body, list) or len(body) < 2 or body[0] != ny or body[1] != nx:
-        raise DeltaDecodeError(f"grid mismatch: expected header [{ny}, {nx}, ...]")
+        raise DeltaDecodeError(f"grid mismatch: expected header [{ny}, {nx}, ...]", "grid mismatch")
     size = nx * ny
     if form == FORMAT_DENSE:
         if len(body) != 3 or not isinstance(body[2], bytes):
@@ -243,7 +250,7 @@ def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1
         try:
             raw = zlib.decompressobj().decompress(body[2], 4 * size + 1)
         except zlib.error as exc:
-            raise DeltaDecodeError(f"dense delta: {exc}") from None
+            raise DeltaDecodeError(f"dense delta: {exc}", "dense delta: zlib error") from None
         if len(raw) != 4 * size:
             raise DeltaDecodeError("dense delta: wrong size")
         planes = np.frombuffer(raw, dtype=np.uint8).reshape(4, size)
@@ -251,7 +258,7 @@ def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1
         idx = np.flatnonzero(grid).astype(np.int64)
         return Delta(idx, grid[idx])
     if form != FORMAT_RUNS:
-        raise DeltaDecodeError(f"unknown delta format 0x{form:02x}")
+        raise DeltaDecodeError(f"unknown delta format 0x{form:02x}", "unknown delta format")
     if len(body) != 5:
         raise DeltaDecodeError("runs delta: expected [ny, nx, stamps, nruns, runs]")
     stamps = _int_list(body[2], "stamps", 1, STAMP_MAX)

@@ -1,25 +1,36 @@
-"""The project's error hierarchy.
+"""The project's error hierarchy: every error raised on purpose derives from one root.
 
-    AntiflockError
-    ├── ConfigError        -- the user's configuration is wrong (names the field)
-    └── ProtocolError      -- a peer sent something we cannot accept
-        └── DeltaDecodeError  -- a coverage-map delta is malformed
+    AntiflockError            -- exit status 1 unless a subclass says otherwise
+    ├── ConfigError           -- the user's input is wrong (names the field; status 2)
+    │   ├── ScenarioError     -- a scenario file is wrong (every problem, ``FILE: key: reason``)
+    │   └── SecurityError     -- a certificate, key or secure directory is missing or wrong
+    ├── ProtocolError         -- a peer sent something we cannot accept (counted, never fatal)
+    │   └── DeltaDecodeError  -- a coverage-map delta is malformed
+    ├── BusError              -- no Zenoh session could be opened (status 1)
+    ├── ClaimError            -- another live process already holds this identity (status 5)
+    └── RunError              -- a run could not be carried out (status 1)
 
 Local misuse of an API (wrong argument types from our own code) raises the usual
-``TypeError``/``ValueError``; these classes are for faults the user or a peer caused.
+``TypeError``/``ValueError``: that is a bug and shows its traceback. ``deploy.cli.main``
+maps an :class:`AntiflockError` to one line on stderr and :attr:`exit_code`, in one place.
 """
 
 from __future__ import annotations
 
-__all__ = ["AntiflockError", "ConfigError", "DeltaDecodeError", "ProtocolError"]
+__all__ = ["AntiflockError", "BusError", "ClaimError", "ConfigError", "DeltaDecodeError", "ProtocolError",
+           "RunError", "ScenarioError", "SecurityError"]
 
 
 class AntiflockError(Exception):
     """Base of every error this project raises on purpose."""
 
+    exit_code = 1
+
 
 class ConfigError(AntiflockError, ValueError):
     """A configuration value is invalid. ``field`` names it, ``reason`` says why."""
+
+    exit_code = 2
 
     def __init__(self, field: str, reason: str) -> None:
         super().__init__(f"{field}: {reason}")
@@ -27,9 +38,44 @@ class ConfigError(AntiflockError, ValueError):
         self.reason = reason
 
 
+class ScenarioError(ConfigError):
+    """A scenario file has mistakes: ``problems`` lists every one as (key, reason)."""
+
+    def __init__(self, path: str, problems: list[tuple[str, str]]) -> None:
+        self.path = path
+        self.problems = problems
+        AntiflockError.__init__(self, "\n".join(f"{path}: {key}: {why}" for key, why in problems))
+        self.field, self.reason = (problems[0] if problems else ("(file)", "invalid"))
+
+
+class SecurityError(ConfigError):
+    """Secure mode cannot start: a certificate or key is missing, unreadable, expired, not
+    signed by the run's CA, or made for another identity."""
+
+
 class ProtocolError(AntiflockError, ValueError):
-    """A message from a peer is malformed, out of range or not ours to accept."""
+    """A message from a peer is malformed, out of range or not ours to accept. ``reason``
+    is a short, bounded category (no payload values): receivers count by it."""
+
+    def __init__(self, message: str, reason: str | None = None) -> None:
+        super().__init__(message)
+        self.reason = reason or message
 
 
 class DeltaDecodeError(ProtocolError):
     """An encoded coverage-map delta cannot be decoded."""
+
+
+class BusError(AntiflockError, ConnectionError):
+    """No Zenoh session could be opened (nothing listening where we connect, a bad config)."""
+
+
+class ClaimError(AntiflockError):
+    """Another live process already holds this identity (the same agent id, the same run's
+    world, the same host name): this one refuses to start."""
+
+    exit_code = 5
+
+
+class RunError(AntiflockError, RuntimeError):
+    """A run could not be carried out (a child failed to start, a supervisor never answered)."""

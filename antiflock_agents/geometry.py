@@ -186,18 +186,44 @@ class Polygon:
         return {"type": "polygon", "vertices": [list(v) for v in self.vertices]}
 
 
-def obstacle_from_dict(d: dict[str, object]) -> Circle | Rect | Polygon:
-    """Inverse of ``to_dict``; used by recordings and the wire."""
+MAX_VERTICES = 1000  # of one polygon obstacle
+_COORD = 1e8  # |coordinate| bound, m
+
+
+def _coord(v: object, where: str) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > _COORD:
+        raise ConfigError(where, f"must be a finite number (|x| <= {_COORD:g}), got {v!r:.40}")
+    return float(v)
+
+
+def _pair(v: object, where: str) -> tuple[float, float]:
+    if not isinstance(v, (list, tuple)) or len(v) != 2:
+        raise ConfigError(where, f"must be a list of 2 numbers, got {v!r:.60}")
+    return _coord(v[0], where), _coord(v[1], where)
+
+
+def obstacle_from_dict(d: object, where: str = "obstacle") -> Circle | Rect | Polygon:
+    """Inverse of ``to_dict`` (recordings, the resolved scenario from a file or the wire),
+    checked field by field: a wrong or missing value is a ``ConfigError`` naming it."""
+    if not isinstance(d, dict):
+        raise ConfigError(where, "must be an object")
     kind = d.get("type")
+    fields = {"circle": {"type", "center", "radius"}, "rect": {"type", "min", "max"},
+              "polygon": {"type", "vertices"}}.get(str(kind))
+    if fields is None:
+        raise ConfigError(f"{where}.type", f"must be circle, rect or polygon, got {kind!r:.40}")
+    if set(d) != fields:
+        raise ConfigError(where, f"a {kind} has exactly the fields {', '.join(sorted(fields))}")
     if kind == "circle":
-        c = d["center"]
-        return Circle(float(c[0]), float(c[1]), float(d["radius"]))  # type: ignore[index,arg-type]
+        cx, cy = _pair(d["center"], f"{where}.center")
+        return Circle(cx, cy, _coord(d["radius"], f"{where}.radius"))
     if kind == "rect":
-        lo, hi = d["min"], d["max"]
-        return Rect(float(lo[0]), float(lo[1]), float(hi[0]), float(hi[1]))  # type: ignore[index]
-    if kind == "polygon":
-        return Polygon(tuple((float(a), float(b)) for a, b in d["vertices"]))  # type: ignore[attr-defined]
-    raise ConfigError("obstacle.type", f"must be circle, rect or polygon, got {kind!r}")
+        lo, hi = _pair(d["min"], f"{where}.min"), _pair(d["max"], f"{where}.max")
+        return Rect(lo[0], lo[1], hi[0], hi[1])
+    verts = d["vertices"]
+    if not isinstance(verts, list) or not 3 <= len(verts) <= MAX_VERTICES:
+        raise ConfigError(f"{where}.vertices", f"must be a list of 3 to {MAX_VERTICES} [x, y] points")
+    return Polygon(tuple(_pair(v, f"{where}.vertices[{i}]") for i, v in enumerate(verts)))
 
 
 def in_area(p: Params, x: float, y: float) -> bool:

@@ -3,17 +3,30 @@
 Structure: a single ``asyncio.TaskGroup`` holding four tasks — the tick loop, the
 realtime radio inbox, a watcher of the world's liveliness and status, and a stopper
 that ends the group on SIGTERM/SIGINT or when the world says the mission is over.
-The decision logic is :class:`AgentCore` (sans-I/O); this module only moves bytes.
+The decision logic is :class:`AgentCore` (sans-I/O); this module only moves bytes, and
+checks every one of them where it arrives.
+
+Identity. The agent claims its UAV id with a liveliness token ``alive/agent/<i>/<zid>``
+(its session's Zenoh id) and refuses to start when another live process already holds
+the id (exit 5). It binds to one world, the first whose token ``alive/world/<zid>`` it
+sees, and takes ticks, beacons and status only from that world's messages (they carry
+its Zenoh id); a tick addressed to another process of the same id is not answered, and
+a process the world keeps addressing others for has been replaced (exit 5).
 
 Ticks: the world sends ``TickMsg`` (pose + delivered beacons). If several are queued
 (the agent was frozen or slow), beacons of all of them are merged and only the newest
-tick is answered — a late answer would be useless to the world anyway.
+tick is answered — a late answer would be useless to the world anyway. A tick must be
+newer than every tick seen before and inside the mission; a second message for a tick
+already seen, or one older than it, is counted as an *integrity* problem (something
+other than this run's world is sending), reported in the agent's telemetry. In a
+lockstep run beacons arrive only inside ticks: a radio message is rejected.
 
-Exit status: 0 after the world's "ended" or a signal; 3 when the world disappears
-(liveliness lost, and not back within ``world_grace_s``) mid-mission; 4 when no world
-appears within ``world_timeout``. An agent that lost its router (frozen past its lease)
-sees the world's token vanish too: it waits up to ``world_timeout`` for Zenoh to
-reconnect instead of leaving.
+Exit status: 0 after the world's "ended" or a signal (SIGTERM/SIGINT; 130 if it came
+while the scenario was still being asked for); 3 when the world
+disappears (liveliness lost, and not back within ``world_grace_s``) mid-mission; 4 when
+no world appears within ``world_timeout``; 5 when another process holds the UAV id. An
+agent that lost its router (frozen past its lease) sees the world's token vanish too: it
+waits up to ``world_timeout`` for Zenoh to reconnect instead of leaving.
 """
 
 from __future__ import annotations
@@ -33,28 +46,32 @@ import zenoh
 from .beacon import Beacon
 from .bus import BoundedQueue, LivelinessChange, Received, ZenohBus
 from .core import AgentCore, Pose
-from .coverage import encode_delta
-from .errors import ProtocolError
-from .geometry import Grid, obstacle_from_dict
+from .coverage import encode_delta, max_encoded_delta
+from .errors import ClaimError, ConfigError, ProtocolError, RunError
+from .geometry import Grid
 from .keys import RunKeys
-from .params import Params
+from .mission import MissionSpec
+from .rejections import Rejections
 from .wire import (
     JSON,
     MSGPACK,
     CommandMsg,
     ReportMsg,
     TickMsg,
+    decode_json,
     decode_radio,
     decode_status,
     decode_tick,
     encode,
 )
 
-__all__ = ["EXIT_NO_WORLD", "EXIT_OK", "EXIT_WORLD_GONE", "AgentConfig", "core_from_scenario", "fetch_scenario",
-           "run_agent"]
+__all__ = ["EXIT_CLAIMED", "EXIT_NO_WORLD", "EXIT_OK", "EXIT_SIGNAL", "EXIT_WORLD_GONE", "AgentConfig",
+           "core_from_scenario", "fetch_scenario", "run_agent"]
 
 log = logging.getLogger("antiflock.agent")
-EXIT_OK, EXIT_WORLD_GONE, EXIT_NO_WORLD = 0, 3, 4
+EXIT_OK, EXIT_WORLD_GONE, EXIT_NO_WORLD, EXIT_CLAIMED, EXIT_SIGNAL = 0, 3, 4, 5, 130
+MAX_SCENARIO_BYTES = 1024 * 1024
+SUPERSEDED_TICKS = 25  # consecutive ticks addressed to another process of this id: replaced
 
 
 class _Stop(Exception):
@@ -68,82 +85,187 @@ class _Stop(Exception):
 class AgentConfig:
     uav: int
     run_id: str
-    scenario: dict[str, Any]
+    scenario: dict[str, Any] | None  # the resolved scenario; None: ask the run's world
     world_timeout_s: float = 60.0
     world_grace_s: float = 1.0  # how long a vanished world token may take to come back
     telemetry_every: int = 5
 
 
-def core_from_scenario(scenario: dict[str, Any], uav: int) -> AgentCore:
+def core_from_scenario(spec: MissionSpec, uav: int) -> AgentCore:
     """Build the agent's core from the resolved scenario (no simulator import)."""
-    params = Params(**scenario["params"])
-    grid = Grid.from_params(params)
-    obstacles = [obstacle_from_dict(o) for o in scenario.get("obstacles", [])]
-    policies = scenario.get("policies", ["antiflock"])
-    policy = policies[0] if len(policies) == 1 or uav >= len(policies) else policies[uav]
-    for ev in scenario.get("events", []):  # a spawned UAV may bring its own policy
-        if ev.get("kind") == "spawn" and ev.get("uav") == uav and ev.get("policy"):
-            policy = ev["policy"]
-    return AgentCore(uav, params, grid, obstacles, policy, int(scenario["seed"]))
+    return AgentCore(uav, spec.params, Grid.from_params(spec.params), spec.obstacles, spec.policy_of(uav), spec.seed)
+
+
+def read_scenario(data: Any, run_id: str | None = None, where: str = "scenario") -> MissionSpec:
+    """The resolved scenario as a checked :class:`MissionSpec` (``ConfigError`` naming the field)."""
+    spec = MissionSpec.from_dict(data, where)
+    if run_id is not None and data.get("run_id") not in (None, run_id):
+        raise ConfigError(f"{where}.run_id", f"is {data.get('run_id')!r:.70}, not this run's {run_id!r}")
+    return spec
+
+
+def _world_zids(keys: RunKeys, tokens: list[str]) -> list[str]:
+    out = []
+    for key in tokens:
+        p = keys.parse(key)
+        if p is not None and p.kind == "alive_world" and p.zid is not None:
+            out.append(p.zid)
+    return sorted(set(out))
+
+
+def fetch_scenario(session: zenoh.Session, run_id: str, timeout_s: float) -> dict[str, Any]:
+    """The resolved scenario of run ``run_id``, asked from its world over Zenoh (the
+    queryable ``…/world/scenario``), for agents and hosts on machines without a copy.
+
+    Only the world's answer counts: the run must have exactly one world token
+    ``alive/world/<zid>``, and only a reply from that Zenoh id is read (answers from any
+    other process are logged and ignored). Waits up to ``timeout_s`` for the world;
+    raises ``ConfigError`` when none answers or its answer is not a valid scenario of this
+    run, ``RunError`` when two processes claim to be the run's world."""
+    keys = RunKeys(run_id)
+    deadline = time.monotonic() + timeout_s
+    log.info("asking the world of run %s for the scenario (%s)", run_id, keys.world_scenario)
+    ignored = 0
+    while True:
+        left = deadline - time.monotonic()
+        replies = session.liveliness().get(keys.all_worlds_alive, timeout=max(0.1, min(left, 2.0)))
+        worlds = _world_zids(keys, [str(r.ok.key_expr) for r in replies if r.ok is not None])
+        if len(worlds) > 1 and left <= 0:
+            raise RunError(f"two processes claim to be the world of run {run_id!r} (Zenoh ids {', '.join(worlds)}): "
+                           f"refusing to take a scenario from either")
+        if len(worlds) == 1:
+            for reply in session.get(keys.world_scenario, timeout=max(0.1, min(left, 2.0))):
+                if reply.ok is None:
+                    continue
+                replier = reply.replier_id
+                if replier is None or str(replier.zid) != worlds[0]:
+                    ignored += 1
+                    log.warning("ignored an answer on %s from %s, which is not the run's world (%s)",
+                                keys.world_scenario, replier.zid if replier else "an unknown process", worlds[0])
+                    continue
+                try:
+                    data = decode_json(reply.ok.payload.to_bytes(), "scenario", MAX_SCENARIO_BYTES)
+                except ProtocolError as exc:
+                    raise ConfigError("scenario", f"the world's answer on {keys.world_scenario} is not valid: "
+                                                  f"{exc}") from None
+                read_scenario(data, run_id, "scenario (from the world)")  # every field checked
+                return dict(data)
+        if time.monotonic() >= deadline:
+            raise ConfigError("--scenario", f"not given, and no world of run {run_id!r} answered on "
+                                            f"{keys.world_scenario} within {timeout_s:g} s"
+                                            + (f" ({ignored} answers from other processes ignored)" if ignored else ""))
+        time.sleep(0.2)  # no world yet, or two for a moment: it may still be starting
 
 
 class _Agent:
-    def __init__(self, cfg: AgentConfig, bus: ZenohBus) -> None:
+    def __init__(self, cfg: AgentConfig, spec: MissionSpec, bus: ZenohBus) -> None:
         self.cfg = cfg
+        self.spec = spec
         self.keys = RunKeys(cfg.run_id)
-        self.core = core_from_scenario(cfg.scenario, cfg.uav)
+        self.core = core_from_scenario(spec, cfg.uav)
         self.bus = bus
-        self.ticks: BoundedQueue[Received] = BoundedQueue(256, "drop_oldest")
-        self.radio: BoundedQueue[Received] = BoundedQueue(4096, "drop_oldest")
-        self.control: BoundedQueue[Received | LivelinessChange] = BoundedQueue(64)
+        self.zid = bus.zid
+        self.max_uav = spec.max_uavs - 1
+        g = self.core.grid
+        self.max_message = max_encoded_delta(g.nx, g.ny) + 4096
+        self.ticks: BoundedQueue[Received] = BoundedQueue(256, "drop_oldest", max_bytes=64 * 1024 * 1024)
+        self.radio: BoundedQueue[Received] = BoundedQueue(4096, "drop_oldest", max_bytes=32 * 1024 * 1024)
+        self.control: BoundedQueue[Received | LivelinessChange] = BoundedQueue(256, max_bytes=1024 * 1024)
         self.pending_radio: list[Beacon] = []
         self.last_tick = -1
         self.steps = 0
         self.step_s = 0.0  # time inside AgentCore.step, for "where does a tick go"
-        self.rejected: dict[str, int] = {}
+        self.rejected = Rejections(log, who=f"uav {cfg.uav} ")
+        self.integrity: dict[str, int] = {}
+        self.world: str | None = None  # the Zenoh id of the world this agent flies for
+        self.world_known = asyncio.Event()
+        self.started = False  # a tick of the world was answered
+        self.not_mine = 0  # consecutive ticks addressed to another process of this id
         self.stop = asyncio.Event()
-        self.exit: _Stop | None = None
 
-    def reject(self, where: str, exc: Exception) -> None:
-        reason = f"{where}: {exc}"
-        n = self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        if n == 1 or n % 100 == 0:
-            log.warning("uav %d dropped a malformed message (%s), %d so far", self.cfg.uav, reason, n)
+    def reject(self, exc: ProtocolError | str) -> None:
+        if isinstance(exc, ProtocolError):
+            self.rejected.add(exc.reason, str(exc))
+        else:
+            self.rejected.add(exc)
 
-    def declare(self) -> None:
+    def suspect(self, what: str) -> None:
+        """Something only another sender than this run's world could cause: counted, reported."""
+        self.reject(what)
+        if what in self.integrity or len(self.integrity) < 16:
+            self.integrity[what] = self.integrity.get(what, 0) + 1
+
+    async def claim(self) -> None:
         k, uav = self.keys, self.cfg.uav
-        self.bus.subscribe(k.tick(uav), self.ticks)
-        self.bus.subscribe(k.radio(uav), self.radio)
-        self.bus.subscribe(k.world_status, self.control)  # type: ignore[arg-type]
-        self.bus.watch_liveliness(k.world_alive, self.control)  # type: ignore[arg-type]
+        self.bus.subscribe(k.tick(uav), self.ticks, max_payload=64 * 1024 * 1024)
+        self.bus.subscribe(k.radio(uav), self.radio, max_payload=self.max_message)
+        self.bus.subscribe(k.world_status, self.control, max_payload=4096)  # type: ignore[arg-type]
+        self.bus.watch_liveliness(k.all_worlds_alive, self.control)  # type: ignore[arg-type]
         self.cmd_pub = self.bus.publisher(k.command(uav), MSGPACK)
         self.tel_pub = self.bus.publisher(k.telemetry_agent(uav), JSON, block=False)
-        self.bus.token(k.agent_alive(uav))  # last: the world starts once it sees this
+        # last: the world starts once it sees this token (the subscriptions are in place)
+        others = await asyncio.to_thread(self.bus.claim, k.agent_alive(uav, self.zid), k.agent_alive_any(uav))
+        if others:
+            raise ClaimError(f"UAV {uav} of run {self.cfg.run_id} is already flown by another live process "
+                             f"({others[0].rsplit('/', 1)[1]}): refusing to start a second one")
+
+    # -- ticks -------------------------------------------------------------------------
+
+    def _admissible(self, r: Received) -> TickMsg | None:
+        try:
+            m = decode_tick(r.payload, self.cfg.uav, self.max_uav)
+        except ProtocolError as exc:
+            self.reject(exc)
+            return None
+        if m.world != self.world:
+            self.reject("tick: not from this agent's world")
+            return None
+        if m.agent != self.zid:
+            self.reject("tick: addressed to another process of this UAV")
+            self.not_mine += 1
+            if self.not_mine >= SUPERSEDED_TICKS:
+                raise _Stop(EXIT_CLAIMED, f"the world flies UAV {self.cfg.uav} with another process ({m.agent}): "
+                                          f"this one was replaced")
+            return None
+        self.not_mine = 0
+        if m.tick > self.spec.max_ticks:
+            self.reject("tick: beyond the mission's last tick")
+            return None
+        if m.tick <= self.last_tick:
+            self.suspect("tick: a second message for a tick already seen" if m.tick == self.last_tick
+                         else "tick: older than a tick already seen")
+            return None
+        return m
 
     async def tick_loop(self) -> None:
+        await self.world_known.wait()
         while True:
             batch = [await self.ticks.get()]
             while not self.ticks.empty():
                 batch.append(self.ticks.get_nowait())
-            msgs: list[TickMsg] = []
-            for r in batch:
-                try:
-                    msgs.append(decode_tick(r.payload, self.cfg.uav))
-                except ProtocolError as exc:
-                    self.reject("tick", exc)
-            msgs = [m for m in msgs if m.tick > self.last_tick]
+            msgs = [m for m in map(self._admissible, batch) if m is not None]
             if not msgs:
                 continue
             newest = max(msgs, key=lambda m: m.tick)
-            inbox = [b for m in msgs for b in m.beacons] + self.pending_radio
-            self.pending_radio = []
+            ticks = {m.tick for m in msgs}
+            if len(ticks) < len(msgs):  # two messages for one tick in one batch
+                self.suspect("tick: a second message for a tick already seen")
+            inbox = [b for m in msgs for b in m.beacons]
+            if self.pending_radio:
+                if newest.realtime:
+                    inbox += self.pending_radio
+                else:
+                    for _ in self.pending_radio:
+                        self.reject("radio: a beacon outside a tick in a lockstep run")
+                self.pending_radio = []
             t0 = time.perf_counter()
             cmd, beacon = self.core.step(newest.tick, Pose(newest.x, newest.y, newest.phi), inbox)
             self.step_s += time.perf_counter() - t0
             self.steps += 1
             self.last_tick = newest.tick
+            self.started = True
             self.cmd_pub.put(encode(CommandMsg(self.cfg.uav, newest.tick, cmd.w, cmd.target_x, cmd.target_y,
-                                                self.core.map.known_cells(), beacon)))
+                                               self.core.map.known_cells(), beacon, self.zid)))
             if newest.tick % self.cfg.telemetry_every == 0:
                 self.publish_telemetry()
 
@@ -151,43 +273,89 @@ class _Agent:
         while True:
             r = await self.radio.get()
             try:
-                self.pending_radio.append(decode_radio(r.payload, self.cfg.uav).beacon)
+                m = decode_radio(r.payload, self.cfg.uav, self.max_uav)
             except ProtocolError as exc:
-                self.reject("radio", exc)
+                self.reject(exc)
+                continue
+            if m.world != self.world:
+                self.reject("radio: not from this agent's world")
+            elif len(self.pending_radio) >= 10_000:
+                self.reject("radio: more beacons than one tick can take")
+            else:
+                self.pending_radio.append(m.beacon)
+
+    # -- the world ------------------------------------------------------------------------
+
+    def _world_token(self, item: LivelinessChange) -> str | None:
+        p = self.keys.parse(item.key)
+        if p is None or p.kind != "alive_world":
+            self.reject("liveliness: not a world token of this run")
+            return None
+        return p.zid
 
     async def control_loop(self) -> None:
-        seen_world = False
         try:
             async with asyncio.timeout(self.cfg.world_timeout_s):
-                while not seen_world:
-                    item = await self.control.get()
-                    if isinstance(item, LivelinessChange):
-                        seen_world = item.alive
+                await self._bind_world()
         except TimeoutError:
             raise _Stop(EXIT_NO_WORLD, f"no world appeared on run {self.cfg.run_id!r} "
                                        f"within {self.cfg.world_timeout_s:g} s") from None
         while True:
             item = await self.control.get()
             if isinstance(item, LivelinessChange):
-                if not item.alive:
-                    await self._world_lost()
+                zid = self._world_token(item)
+                if zid is None or zid == self.world:
+                    if zid is not None and not item.alive:
+                        await self._world_lost()
+                elif item.alive:
+                    self.reject("liveliness: a second world token for this run")
                 continue
             self._status(item)
+
+    async def _bind_world(self) -> None:
+        while self.world is None:
+            item = await self.control.get()
+            if isinstance(item, LivelinessChange):
+                zid = self._world_token(item)
+                if zid is not None and item.alive:
+                    self.world = zid
+                    log.info("uav %d flies for world %s", self.cfg.uav, zid)
+            else:
+                self.reject("status: before any world was seen")
+        self.world_known.set()
 
     def _status(self, item: Received) -> None:
         try:
             st = decode_status(item.payload)
         except ProtocolError as exc:
-            self.reject("status", exc)
+            self.reject(exc)
             return
-        if st.state == "ended":
+        if st.world != self.world:
+            self.reject("status: not from this agent's world")
+        elif st.state == "ended":
+            if st.tick < self.last_tick:
+                self.suspect("status: ended at a tick older than one already seen")
+                return
             raise _Stop(EXIT_OK, f"mission over at tick {st.tick}: {st.reason}")
 
     async def _world_lost(self) -> None:
         """The world's token vanished. Either the world is gone, or this agent lost its
         router (it was frozen past its lease, or the network broke) and sees every remote
         token vanish: then wait for Zenoh to reconnect and the token to come back. A short
-        grace even when connected covers the race between the two notifications."""
+        grace even when connected covers the race between the two notifications. A world
+        lost before this agent answered any tick (a second world that refused to start, for
+        instance) is simply forgotten: the agent waits for a world again."""
+        if not self.started:
+            log.info("uav %d: world %s left before the first tick; waiting for a world", self.cfg.uav, self.world)
+            self.world = None
+            self.world_known.clear()
+            try:
+                async with asyncio.timeout(self.cfg.world_timeout_s):
+                    await self._bind_world()
+            except TimeoutError:
+                raise _Stop(EXIT_NO_WORLD, f"no world appeared on run {self.cfg.run_id!r} "
+                                           f"within {self.cfg.world_timeout_s:g} s") from None
+            return
         connected = self.bus.connected()
         wait = self.cfg.world_grace_s if connected else self.cfg.world_timeout_s
         if not connected:
@@ -197,7 +365,7 @@ class _Agent:
                 while True:
                     item = await self.control.get()
                     if isinstance(item, LivelinessChange):
-                        if item.alive:
+                        if item.alive and self._world_token(item) == self.world:
                             log.info("uav %d: the world is back", self.cfg.uav)
                             return
                     else:
@@ -210,17 +378,25 @@ class _Agent:
         await self.stop.wait()
         raise _Stop(EXIT_OK, "stopped by signal")
 
+    # -- telemetry and the final report ---------------------------------------------------
+
     def telemetry(self) -> dict[str, Any]:
         s = self.core.stats
+        reasons = self.rejected.as_dict()
+        for r, n in s.rejected_reasons.items():
+            key = f"beacon: {r}"
+            if key in reasons or len(reasons) < 48:
+                reasons[key] = reasons.get(key, 0) + n
         return {
-            "uav": self.cfg.uav, "tick": self.last_tick,
+            "uav": self.cfg.uav, "zid": self.zid, "tick": self.last_tick,
             "neighbours": [n.uav for n in self.core.neighbours(max(self.last_tick, 0))],
             "known": round(self.core.map.known_fraction(), 6), "digest": self.core.map.digest(),
             "beacons_heard": s.beacons_heard, "beacons_rejected": s.beacons_rejected,
-            "messages_rejected": sum(self.rejected.values()), "rejected_reasons": self.rejected,
+            "messages_rejected": self.rejected.total, "rejected_reasons": reasons,
+            "integrity": dict(self.integrity),
             "keyframes_sent": s.keyframes_sent, "keyframes_heard": s.keyframes_heard,
             "resync_requests": s.resync_requests, "bytes_sent": s.bytes_sent,
-            "queue_dropped": self.ticks.dropped + self.radio.dropped,
+            "queue_dropped": self.ticks.dropped + self.radio.dropped + self.ticks.oversized + self.radio.oversized,
             "steps": self.steps, "step_ms_mean": round(1000 * self.step_s / max(self.steps, 1), 4),
         }
 
@@ -231,53 +407,40 @@ class _Agent:
         m = self.core.map
         blob = encode_delta(m.full(), m.nx, m.ny)
         self.bus.put(self.keys.report(self.cfg.uav),
-                     encode(ReportMsg(self.cfg.uav, max(self.last_tick, 0), m.digest(), blob)), MSGPACK)
+                     encode(ReportMsg(self.cfg.uav, max(self.last_tick, 0), m.digest(), blob, self.zid)), MSGPACK)
         self.publish_telemetry()
 
 
-def fetch_scenario(zconf: zenoh.Config, run_id: str, timeout_s: float) -> dict[str, Any]:
-    """The resolved scenario of run ``run_id``, asked from its world over Zenoh (key
-    ``…/world/scenario``): for agents and hosts on machines without a copy of the file.
-    Waits up to ``timeout_s`` for the world to answer; raises ``ConfigError`` naming what
-    is wrong (no world, or an answer that is not this run's scenario)."""
-    from .bus import open_session
-    from .errors import ConfigError
-
-    key = RunKeys(run_id).world_scenario
-    deadline = time.monotonic() + timeout_s
-    session = open_session(zconf)
-    log.info("asking the world of run %s for the scenario (%s)", run_id, key)
-    try:
-        while True:
-            left = deadline - time.monotonic()
-            for reply in session.get(key, timeout=max(0.1, min(left, 2.0))):
-                if reply.ok is None:
-                    continue
-                try:
-                    data = json.loads(reply.ok.payload.to_bytes())
-                except ValueError as exc:
-                    raise ConfigError("scenario", f"the world's answer on {key} is not JSON: {exc}") from None
-                if not isinstance(data, dict) or data.get("run_id") != run_id:
-                    raise ConfigError("scenario", f"the answer on {key} is not the scenario of run {run_id!r}")
-                return data
-            if time.monotonic() >= deadline:
-                raise ConfigError("--scenario", f"not given, and no world of run {run_id!r} answered on {key} "
-                                                f"within {timeout_s:g} s")
-            time.sleep(0.2)  # no world yet: it may still be starting
-    finally:
-        session.close()
-
-
 async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
+    """Run one agent until the mission ends; returns its exit status (module docstring)."""
     loop = asyncio.get_running_loop()
-    bus = ZenohBus(zconf)
-    agent = _Agent(cfg, bus)
+    stop = asyncio.Event()
     for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, agent.stop.set)
+        loop.add_signal_handler(sig, stop.set)
+    bus = ZenohBus(zconf)
     code = EXIT_OK
+    agent: _Agent | None = None
     try:
-        agent.declare()
-        log.info("uav %d ready on run %s", cfg.uav, cfg.run_id)
+        data = cfg.scenario
+        if data is None:  # ask the run's world; a signal meanwhile ends the wait
+            fetch = asyncio.ensure_future(asyncio.to_thread(fetch_scenario, bus.session, cfg.run_id,
+                                                            cfg.world_timeout_s))
+            stopped = asyncio.ensure_future(stop.wait())
+            await asyncio.wait({fetch, stopped}, return_when=asyncio.FIRST_COMPLETED)
+            if not fetch.done():
+                stopped.cancel()
+                print(f"antiflock agent {cfg.uav}: interrupted (while asking the world for the scenario)",
+                      file=sys.stderr)
+                return EXIT_SIGNAL
+            stopped.cancel()
+            data = fetch.result()
+        spec = read_scenario(data, cfg.run_id)
+        if not 0 <= cfg.uav < spec.max_uavs:
+            raise ConfigError("--id", f"must be in [0, {spec.max_uavs}), got {cfg.uav}")
+        agent = _Agent(cfg, spec, bus)
+        agent.stop = stop
+        await agent.claim()
+        log.info("uav %d ready on run %s (process %s)", cfg.uav, cfg.run_id, agent.zid)
         try:
             async with asyncio.TaskGroup() as tg:
                 tg.create_task(agent.tick_loop())
@@ -285,14 +448,15 @@ async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
                 tg.create_task(agent.control_loop())
                 tg.create_task(agent.stopper())
         except* _Stop as group:
-            stop = group.exceptions[0]
-            assert isinstance(stop, _Stop)
-            code = stop.code
-            (log.info if code == EXIT_OK else log.error)("uav %d: %s", cfg.uav, stop.why)
+            first = group.exceptions[0]
+            assert isinstance(first, _Stop)
+            code = first.code
+            (log.info if code == EXIT_OK else log.error)("uav %d: %s", cfg.uav, first.why)
             if code != EXIT_OK:
-                print(f"antiflock agent {cfg.uav}: {stop.why}", file=sys.stderr)
-        with contextlib.suppress(Exception):  # best effort: the world may be gone
-            agent.report()
+                print(f"antiflock agent {cfg.uav}: {first.why}", file=sys.stderr)
+        if code != EXIT_CLAIMED:
+            with contextlib.suppress(Exception):  # best effort: the world may be gone
+                agent.report()
     finally:
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.remove_signal_handler(sig)

@@ -3,13 +3,20 @@
 Every hot-path payload is a msgpack array whose first two items are the schema
 version and the message type: ``[SCHEMA_VERSION, TYPE, ...fields]`` (arrays, not maps:
 smaller and faster; docs/protocol.md lists the fields in order). ``decode_*`` checks
-version, type, arity, every field's type and range, finiteness, sizes, and that the
-sender id in the payload matches the key it arrived on; anything else raises
-:class:`ProtocolError` with the reason, which receivers count and log.
+size, version, type, arity, every field's type and range, finiteness, that the sender id
+in the payload matches the key it arrived on, and the Zenoh ids that say which process
+sent it (``world`` in the world's messages, ``agent`` in an agent's); anything else
+raises :class:`ProtocolError` whose ``reason`` is a short category without payload values
+(receivers count by it, so the number of distinct reasons stays bounded).
+
+JSON payloads (agent telemetry, the scenario answer) go through :func:`decode_json`:
+bounded size, no ``NaN``/``Infinity``, no nesting deep enough to exhaust the stack, and
+agent telemetry through a field-by-field schema (:func:`decode_agent_telemetry`).
 """
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import dataclass
 from typing import Any
@@ -18,12 +25,15 @@ import msgpack
 
 from .beacon import Beacon
 from .errors import ProtocolError
+from .keys import valid_host, valid_zid
 
 __all__ = [
     "JSON",
     "MAX_PAYLOAD",
+    "MAX_TELEMETRY",
     "MSGPACK",
     "SCHEMA_VERSION",
+    "SUPERVISOR_ACTIONS",
     "CommandMsg",
     "RadioMsg",
     "ReportMsg",
@@ -31,7 +41,9 @@ __all__ = [
     "SupervisorReply",
     "SupervisorRequest",
     "TickMsg",
+    "decode_agent_telemetry",
     "decode_command",
+    "decode_json",
     "decode_radio",
     "decode_report",
     "decode_status",
@@ -41,20 +53,27 @@ __all__ = [
     "encode",
 ]
 
-SCHEMA_VERSION = 2  # 2: beacons carry the sender's command w and committed side
+SCHEMA_VERSION = 3  # 3: messages name the sending (or bound) process by its Zenoh id; requests name their event
 MSGPACK = "application/msgpack"
 JSON = "application/json"
-MAX_PAYLOAD = 8 * 1024 * 1024
+MAX_PAYLOAD = 8 * 1024 * 1024  # any msgpack message
 MAX_UAV = 100_000
 MAX_BEACONS = 10_000
 MAX_DELTA = 4 * 1024 * 1024
+MAX_TICK = 2**40  # far beyond any mission; keeps stamps (tick + 1) inside uint32 only with the mission's own bound
+MAX_TELEMETRY = 16 * 1024  # one agent's JSON telemetry
+MAX_REASONS = 64  # rejected_reasons entries an agent may report
 
 T_TICK, T_COMMAND, T_STATUS, T_REPORT, T_RADIO = "tick", "cmd", "status", "report", "radio"
+T_SUP, T_SUP_REPLY = "sup", "supr"
+STATES = ("ready", "ended")
 
 
 @dataclass(frozen=True, slots=True)
 class TickMsg:
-    """World → agent ``uav``: its true pose at ``tick`` and the beacons delivered to it."""
+    """World ``world`` → agent ``uav``: its true pose at ``tick`` and the beacons delivered to
+    it; ``agent`` is the process the world expects the answer from (another process holding
+    the same id learns from it that it was not admitted)."""
 
     uav: int
     tick: int
@@ -62,11 +81,14 @@ class TickMsg:
     y: float
     phi: float
     beacons: tuple[Beacon, ...]
+    world: str
+    agent: str
+    realtime: bool = False  # the world's clock: in lockstep, beacons arrive only inside ticks
 
 
 @dataclass(frozen=True, slots=True)
 class CommandMsg:
-    """Agent → world: the turn rate for ``tick`` and the radio broadcast sent at it."""
+    """Agent process ``agent`` → world: the turn rate for ``tick`` and the radio broadcast sent at it."""
 
     uav: int
     tick: int
@@ -75,6 +97,7 @@ class CommandMsg:
     target_y: float
     known: int  # cells the agent's map knows (for map-recovery measurement)
     beacon: Beacon
+    agent: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,6 +107,7 @@ class StatusMsg:
     state: str
     tick: int
     reason: str
+    world: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,6 +118,7 @@ class ReportMsg:
     tick: int
     digest: str
     map: bytes
+    agent: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -102,6 +127,7 @@ class RadioMsg:
 
     uav: int
     beacon: Beacon
+    world: str
 
 
 SUPERVISOR_ACTIONS = ("kill", "freeze", "thaw", "restart", "spawn")
@@ -109,11 +135,14 @@ SUPERVISOR_ACTIONS = ("kill", "freeze", "thaw", "restart", "spawn")
 
 @dataclass(frozen=True, slots=True)
 class SupervisorRequest:
-    """World → supervisor: carry out ``action`` on agent ``uav``'s process."""
+    """World → supervisor: carry out ``action`` on agent ``uav``'s process, as the scenario's
+    event number ``event`` (its index in the timeline) asks."""
 
     req: int
     action: str
     uav: int
+    event: int
+    world: str
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +150,8 @@ class SupervisorReply:
     req: int
     ok: bool
     detail: str
+    host: str
+    supervisor: str  # the replying supervisor's Zenoh id
 
 
 def _beacon_list(b: Beacon) -> list[Any]:
@@ -131,20 +162,20 @@ def encode(msg: TickMsg | CommandMsg | StatusMsg | ReportMsg | RadioMsg | Superv
            | SupervisorReply) -> bytes:
     if isinstance(msg, TickMsg):
         body: list[Any] = [SCHEMA_VERSION, T_TICK, msg.uav, msg.tick, msg.x, msg.y, msg.phi,
-                           [_beacon_list(b) for b in msg.beacons]]
+                           [_beacon_list(b) for b in msg.beacons], msg.world, msg.agent, msg.realtime]
     elif isinstance(msg, CommandMsg):
         body = [SCHEMA_VERSION, T_COMMAND, msg.uav, msg.tick, msg.w, msg.target_x, msg.target_y, msg.known,
-                _beacon_list(msg.beacon)]
+                _beacon_list(msg.beacon), msg.agent]
     elif isinstance(msg, StatusMsg):
-        body = [SCHEMA_VERSION, T_STATUS, msg.state, msg.tick, msg.reason]
+        body = [SCHEMA_VERSION, T_STATUS, msg.state, msg.tick, msg.reason, msg.world]
     elif isinstance(msg, SupervisorRequest):
-        body = [SCHEMA_VERSION, "sup", msg.req, msg.action, msg.uav]
+        body = [SCHEMA_VERSION, T_SUP, msg.req, msg.action, msg.uav, msg.event, msg.world]
     elif isinstance(msg, SupervisorReply):
-        body = [SCHEMA_VERSION, "supr", msg.req, msg.ok, msg.detail]
+        body = [SCHEMA_VERSION, T_SUP_REPLY, msg.req, msg.ok, msg.detail, msg.host, msg.supervisor]
     elif isinstance(msg, ReportMsg):
-        body = [SCHEMA_VERSION, T_REPORT, msg.uav, msg.tick, msg.digest, msg.map]
+        body = [SCHEMA_VERSION, T_REPORT, msg.uav, msg.tick, msg.digest, msg.map, msg.agent]
     elif isinstance(msg, RadioMsg):
-        body = [SCHEMA_VERSION, T_RADIO, msg.uav, _beacon_list(msg.beacon)]
+        body = [SCHEMA_VERSION, T_RADIO, msg.uav, _beacon_list(msg.beacon), msg.world]
     else:  # local misuse
         raise TypeError(f"not a message: {msg!r}")
     return msgpack.packb(body, use_bin_type=True)
@@ -153,112 +184,218 @@ def encode(msg: TickMsg | CommandMsg | StatusMsg | ReportMsg | RadioMsg | Superv
 # --- validation -------------------------------------------------------------------
 
 
-def _int(v: Any, what: str, lo: int = 0, hi: int = 2**53) -> int:
+def _bad(what: str, problem: str, value: Any = None) -> ProtocolError:
+    shown = "" if value is None else f", got {value!r:.40}"
+    return ProtocolError(f"{what}: {problem}{shown}", f"{what}: {problem}")
+
+
+def _int(v: Any, what: str, lo: int = 0, hi: int = MAX_TICK) -> int:
     if type(v) is not int or not lo <= v <= hi:
-        raise ProtocolError(f"{what}: expected an integer in [{lo}, {hi}], got {v!r:.40}")
+        raise _bad(what, f"not an integer in [{lo}, {hi}]", v)
     return v
 
 
 def _float(v: Any, what: str, bound: float = 1e9) -> float:
     if type(v) not in (int, float) or not math.isfinite(v) or abs(v) > bound:
-        raise ProtocolError(f"{what}: expected a finite number, got {v!r:.40}")
+        raise _bad(what, "not a finite number", v)
     return float(v)
 
 
-def _unpack(data: bytes, mtype: str, arity: int) -> list[Any]:
-    if len(data) > MAX_PAYLOAD:
-        raise ProtocolError(f"payload of {len(data)} bytes exceeds {MAX_PAYLOAD}")
+def _bool(v: Any, what: str) -> bool:
+    if type(v) is not bool:
+        raise _bad(what, "not a boolean", v)
+    return v
+
+
+def _zid(v: Any, what: str) -> str:
+    if not isinstance(v, str) or not valid_zid(v):
+        raise _bad(what, "not a Zenoh id", v)
+    return v
+
+
+def _text(v: Any, what: str, limit: int) -> str:
+    if not isinstance(v, str) or len(v) > limit:
+        raise _bad(what, f"not a string of at most {limit} characters", v)
+    return v
+
+
+def _unpack(data: bytes, mtype: str, arity: int, max_bytes: int = MAX_PAYLOAD) -> list[Any]:
+    if len(data) > max_bytes:
+        raise ProtocolError(f"{mtype}: payload of {len(data)} bytes exceeds {max_bytes}", f"{mtype}: oversized")
     try:
         body = msgpack.unpackb(data, raw=False, use_list=True, strict_map_key=True,
-                               max_bin_len=MAX_DELTA, max_array_len=MAX_BEACONS * 10)
-    except Exception as exc:  # msgpack raises many types; all mean malformed
-        raise ProtocolError(f"not msgpack: {type(exc).__name__}") from None
+                               max_bin_len=MAX_DELTA, max_str_len=64 * 1024, max_array_len=MAX_BEACONS * 10,
+                               max_map_len=1024, max_ext_len=0)
+    except Exception as exc:  # msgpack raises many types (and RecursionError when nested deeply): all malformed
+        raise ProtocolError(f"{mtype}: not msgpack ({type(exc).__name__})", f"{mtype}: not msgpack") from None
     if not isinstance(body, list) or len(body) < 2:
-        raise ProtocolError("not an antiflock message")
+        raise ProtocolError(f"{mtype}: not an antiflock message", f"{mtype}: not an antiflock message")
     if body[0] != SCHEMA_VERSION:
-        raise ProtocolError(f"schema version {body[0]!r:.20}, expected {SCHEMA_VERSION}")
+        raise ProtocolError(f"{mtype}: schema version {body[0]!r:.20}, expected {SCHEMA_VERSION}",
+                            f"{mtype}: wrong schema version")
     if body[1] != mtype:
-        raise ProtocolError(f"message type {body[1]!r:.20}, expected {mtype!r}")
+        raise ProtocolError(f"message type {body[1]!r:.20}, expected {mtype!r}", f"{mtype}: wrong message type")
     if len(body) != arity:
-        raise ProtocolError(f"{mtype}: {len(body)} fields, expected {arity}")
+        raise ProtocolError(f"{mtype}: {len(body)} fields, expected {arity}", f"{mtype}: wrong number of fields")
     return body
 
 
-def _beacon(v: Any, what: str) -> Beacon:
+def _beacon(v: Any, what: str, max_uav: int = MAX_UAV) -> Beacon:
     if not isinstance(v, list) or len(v) != 11:
-        raise ProtocolError(f"{what}: expected an 11-field beacon")
-    sender = _int(v[0], f"{what}.sender", 0, MAX_UAV)
+        raise _bad(what, "not an 11-field beacon")
+    sender = _int(v[0], f"{what}.sender", 0, max_uav)
     resync = v[7]
-    if not isinstance(resync, list) or len(resync) > MAX_UAV:
-        raise ProtocolError(f"{what}.resync: expected a list of UAV ids")
+    if not isinstance(resync, list) or len(resync) > min(max_uav + 1, MAX_UAV):
+        raise _bad(f"{what}.resync", "not a list of UAV ids")
     if type(v[6]) is not bool:
-        raise ProtocolError(f"{what}.keyframe: expected a boolean")
+        raise _bad(f"{what}.keyframe", "not a boolean")
     if not isinstance(v[8], bytes) or len(v[8]) > MAX_DELTA:
-        raise ProtocolError(f"{what}.delta: expected bytes")
+        raise _bad(f"{what}.delta", "not bytes")
     return Beacon(sender, _int(v[1], f"{what}.tick"), _float(v[2], f"{what}.x"), _float(v[3], f"{what}.y"),
-                  _float(v[4], f"{what}.phi", 100.0), _int(v[5], f"{what}.seq", 1),
-                  v[6], tuple(_int(r, f"{what}.resync", 0, MAX_UAV) for r in resync), v[8],
+                  _float(v[4], f"{what}.phi", 100.0), _int(v[5], f"{what}.seq", 1, MAX_TICK),
+                  v[6], tuple(_int(r, f"{what}.resync", 0, max_uav) for r in resync), v[8],
                   _float(v[9], f"{what}.w", 100.0), _int(v[10], f"{what}.side", -1, 1))
 
 
-def decode_tick(data: bytes, key_uav: int | None = None) -> TickMsg:
-    b = _unpack(data, T_TICK, 8)
-    uav = _int(b[2], "uav", 0, MAX_UAV)
+def _key_uav(uav: int, key_uav: int | None, mtype: str) -> None:
     if key_uav is not None and uav != key_uav:
-        raise ProtocolError(f"uav {uav} in a payload on the key of uav {key_uav}")
+        raise ProtocolError(f"{mtype}: uav {uav} in a payload on the key of uav {key_uav} (spoofed sender)",
+                            f"{mtype}: uav differs from its key")
+
+
+def decode_tick(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV) -> TickMsg:
+    b = _unpack(data, T_TICK, 11)
+    uav = _int(b[2], "tick.uav", 0, max_uav)
+    _key_uav(uav, key_uav, T_TICK)
     if not isinstance(b[7], list) or len(b[7]) > MAX_BEACONS:
-        raise ProtocolError("beacons: expected a list")
-    beacons = tuple(_beacon(v, f"beacons[{i}]") for i, v in enumerate(b[7]))
-    return TickMsg(uav, _int(b[3], "tick"), _float(b[4], "x"), _float(b[5], "y"), _float(b[6], "phi", 100.0),
-                   beacons)
+        raise _bad("tick.beacons", "not a list of beacons")
+    beacons = tuple(_beacon(v, "tick.beacon", max_uav) for v in b[7])
+    return TickMsg(uav, _int(b[3], "tick.tick"), _float(b[4], "tick.x"), _float(b[5], "tick.y"),
+                   _float(b[6], "tick.phi", 100.0), beacons, _zid(b[8], "tick.world"), _zid(b[9], "tick.agent"),
+                   _bool(b[10], "tick.realtime"))
 
 
-def decode_command(data: bytes, key_uav: int | None = None) -> CommandMsg:
-    b = _unpack(data, T_COMMAND, 9)
-    uav = _int(b[2], "uav", 0, MAX_UAV)
-    if key_uav is not None and uav != key_uav:
-        raise ProtocolError(f"uav {uav} in a payload on the key of uav {key_uav} (spoofed sender)")
-    beacon = _beacon(b[8], "beacon")
+def decode_command(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV,
+                   max_bytes: int = MAX_PAYLOAD) -> CommandMsg:
+    b = _unpack(data, T_COMMAND, 10, max_bytes)
+    uav = _int(b[2], "cmd.uav", 0, max_uav)
+    _key_uav(uav, key_uav, T_COMMAND)
+    beacon = _beacon(b[8], "cmd.beacon", max_uav)
     if beacon.sender != uav:
-        raise ProtocolError(f"beacon sender {beacon.sender} differs from uav {uav} (spoofed sender)")
-    return CommandMsg(uav, _int(b[3], "tick"), _float(b[4], "w", 100.0), _float(b[5], "target_x"),
-                      _float(b[6], "target_y"), _int(b[7], "known", 0, 2**40), beacon)
+        raise ProtocolError(f"cmd: beacon sender {beacon.sender} differs from uav {uav} (spoofed sender)",
+                            "cmd: beacon sender differs from uav")
+    return CommandMsg(uav, _int(b[3], "cmd.tick"), _float(b[4], "cmd.w", 100.0), _float(b[5], "cmd.target_x"),
+                      _float(b[6], "cmd.target_y"), _int(b[7], "cmd.known", 0, 2**40), beacon,
+                      _zid(b[9], "cmd.agent"))
 
 
 def decode_status(data: bytes) -> StatusMsg:
-    b = _unpack(data, T_STATUS, 5)
-    if b[2] not in ("ready", "ended") or not isinstance(b[4], str):
-        raise ProtocolError(f"status: unknown state {b[2]!r:.20}")
-    return StatusMsg(b[2], _int(b[3], "tick"), b[4])
+    b = _unpack(data, T_STATUS, 6, 4096)
+    if b[2] not in STATES:
+        raise _bad("status.state", "unknown state", b[2])
+    return StatusMsg(b[2], _int(b[3], "status.tick"), _text(b[4], "status.reason", 200), _zid(b[5], "status.world"))
 
 
-def decode_report(data: bytes, key_uav: int | None = None) -> ReportMsg:
-    b = _unpack(data, T_REPORT, 6)
-    uav = _int(b[2], "uav", 0, MAX_UAV)
-    if key_uav is not None and uav != key_uav:
-        raise ProtocolError(f"uav {uav} in a payload on the key of uav {key_uav} (spoofed sender)")
-    if not isinstance(b[4], str) or len(b[4]) > 64 or not isinstance(b[5], bytes):
-        raise ProtocolError("report: expected a digest string and map bytes")
-    return ReportMsg(uav, _int(b[3], "tick"), b[4], b[5])
+def decode_report(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV,
+                  max_bytes: int = MAX_PAYLOAD) -> ReportMsg:
+    b = _unpack(data, T_REPORT, 7, max_bytes)
+    uav = _int(b[2], "report.uav", 0, max_uav)
+    _key_uav(uav, key_uav, T_REPORT)
+    if not isinstance(b[5], bytes):
+        raise _bad("report.map", "not bytes")
+    return ReportMsg(uav, _int(b[3], "report.tick"), _text(b[4], "report.digest", 64), b[5],
+                     _zid(b[6], "report.agent"))
 
 
-def decode_radio(data: bytes, key_uav: int | None = None) -> RadioMsg:
-    b = _unpack(data, T_RADIO, 4)
-    uav = _int(b[2], "uav", 0, MAX_UAV)
-    if key_uav is not None and uav != key_uav:
-        raise ProtocolError(f"uav {uav} in a payload on the key of uav {key_uav}")
-    return RadioMsg(uav, _beacon(b[3], "beacon"))
+def decode_radio(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV) -> RadioMsg:
+    b = _unpack(data, T_RADIO, 5)
+    uav = _int(b[2], "radio.uav", 0, max_uav)
+    _key_uav(uav, key_uav, T_RADIO)
+    return RadioMsg(uav, _beacon(b[3], "radio.beacon", max_uav), _zid(b[4], "radio.world"))
 
 
-def decode_supervisor_request(data: bytes) -> SupervisorRequest:
-    b = _unpack(data, "sup", 5)
+def decode_supervisor_request(data: bytes, max_uav: int = MAX_UAV) -> SupervisorRequest:
+    b = _unpack(data, T_SUP, 7, 4096)
     if b[3] not in SUPERVISOR_ACTIONS:
-        raise ProtocolError(f"supervisor: unknown action {b[3]!r:.20}")
-    return SupervisorRequest(_int(b[2], "req"), b[3], _int(b[4], "uav", 0, MAX_UAV))
+        raise _bad("sup.action", "unknown action", b[3])
+    return SupervisorRequest(_int(b[2], "sup.req", 1), b[3], _int(b[4], "sup.uav", 0, max_uav),
+                             _int(b[5], "sup.event", 0, 1_000_000), _zid(b[6], "sup.world"))
 
 
 def decode_supervisor_reply(data: bytes) -> SupervisorReply:
-    b = _unpack(data, "supr", 5)
-    if type(b[3]) is not bool or not isinstance(b[4], str):
-        raise ProtocolError("supervisor reply: expected ok (bool) and detail (str)")
-    return SupervisorReply(_int(b[2], "req"), b[3], b[4][:500])
+    b = _unpack(data, T_SUP_REPLY, 7, 4096)
+    if type(b[3]) is not bool:
+        raise _bad("supr.ok", "not a boolean")
+    host = _text(b[5], "supr.host", 32)
+    if not valid_host(host):
+        raise _bad("supr.host", "not a host name", host)
+    return SupervisorReply(_int(b[2], "supr.req", 1), b[3], _text(b[4], "supr.detail", 500), host,
+                           _zid(b[6], "supr.supervisor"))
+
+
+# --- JSON ---------------------------------------------------------------------------
+
+
+def _no_constants(name: str) -> Any:
+    raise ValueError(f"{name} is not a number")
+
+
+def decode_json(data: bytes, what: str, max_bytes: int) -> Any:
+    """Parse a JSON payload of at most ``max_bytes``: strict UTF-8, no ``NaN``/``Infinity``,
+    nesting that cannot exhaust the stack (the parser's RecursionError is a rejection)."""
+    if len(data) > max_bytes:
+        raise ProtocolError(f"{what}: {len(data)} bytes exceed {max_bytes}", f"{what}: oversized")
+    try:
+        return json.loads(data.decode("utf-8"), parse_constant=_no_constants)
+    except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
+        raise ProtocolError(f"{what}: not JSON ({type(exc).__name__}: {str(exc)[:60]})",
+                            f"{what}: not JSON") from None
+
+
+_TELEMETRY_COUNTS = ("beacons_heard", "beacons_rejected", "messages_rejected", "keyframes_sent", "keyframes_heard",
+                     "resync_requests", "bytes_sent", "queue_dropped", "steps")
+
+
+def decode_agent_telemetry(data: bytes, key_uav: int | None, max_uav: int = MAX_UAV) -> dict[str, Any]:
+    """An agent's JSON telemetry (docs/protocol.md), checked field by field. Returns a
+    fresh dict of exactly the known fields; anything unknown, missing, mistyped, out of
+    range or non-finite is a :class:`ProtocolError`."""
+    d = decode_json(data, "telemetry", MAX_TELEMETRY)
+    if not isinstance(d, dict):
+        raise _bad("telemetry", "not a JSON object")
+    known_fields = {"uav", "zid", "tick", "neighbours", "known", "digest", "rejected_reasons", "integrity",
+                    "step_ms_mean", *_TELEMETRY_COUNTS}
+    extra = set(d) - known_fields
+    if extra:
+        raise _bad("telemetry", "unknown field", sorted(extra)[0])
+    missing = known_fields - set(d)
+    if missing:
+        raise _bad("telemetry", "missing field", sorted(missing)[0])
+    uav = _int(d["uav"], "telemetry.uav", 0, max_uav)
+    _key_uav(uav, key_uav, "telemetry")
+    out: dict[str, Any] = {"uav": uav, "zid": _zid(d["zid"], "telemetry.zid"),
+                           "tick": _int(d["tick"], "telemetry.tick", -1)}
+    nb = d["neighbours"]
+    if not isinstance(nb, list) or len(nb) > min(max_uav + 1, 10_000):
+        raise _bad("telemetry.neighbours", "not a list of UAV ids")
+    out["neighbours"] = [_int(j, "telemetry.neighbours", 0, max_uav) for j in nb]
+    known = _float(d["known"], "telemetry.known", 1.0)
+    if known < 0:
+        raise _bad("telemetry.known", "not a fraction in [0, 1]", known)
+    out["known"] = known
+    out["digest"] = _text(d["digest"], "telemetry.digest", 64)
+    for name in _TELEMETRY_COUNTS:
+        out[name] = _int(d[name], f"telemetry.{name}", 0, 2**53)
+    step = _float(d["step_ms_mean"], "telemetry.step_ms_mean", 1e7)
+    if step < 0:
+        raise _bad("telemetry.step_ms_mean", "negative", step)
+    out["step_ms_mean"] = step
+    for name in ("rejected_reasons", "integrity"):
+        table = d[name]
+        if not isinstance(table, dict) or len(table) > MAX_REASONS:
+            raise _bad(f"telemetry.{name}", f"not an object of at most {MAX_REASONS} counts")
+        clean: dict[str, int] = {}
+        for k, v in table.items():
+            clean[_text(k, f"telemetry.{name}", 120)] = _int(v, f"telemetry.{name}", 0, 2**53)
+        out[name] = clean
+    return out

@@ -18,12 +18,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
 
+from antiflock_agents.mission import Event, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
 from bench._common import machine, table
 from sim_world.engine import InprocEngine
-from sim_world.events import Event
-from sim_world.mission import MissionSpec
-from sim_world.radio import RadioConfig
 
 STOP_S, END_S, BOUND = 30.0, 45.0, 4
 

@@ -8,9 +8,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from antiflock_agents.coverage import encode_delta
+from antiflock_agents.mission import MissionSpec
 from bench._common import machine, table
 from sim_world.engine import InprocEngine
-from sim_world.mission import MissionSpec
 
 
 def main() -> None:

@@ -9,14 +9,13 @@ is the share of the vCPUs' time the hypervisor gave to other guests during each
 distributed run (from /proc/stat): on a shared VM it explains most of the spread.
 
 ``--layouts fixed,random`` measures every N twice: with the children's address-space
-layout fixed (antiflock's default, ``deploy.procs.fixed_layout``) and randomised
-(``ANTIFLOCK_ASLR=keep``), trials of the two interleaved.
+layout randomised (the default) and fixed (``--fixed-layout``, the benchmarking switch
+``deploy.procs.fixed_layout``), trials of the two interleaved.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import tempfile
 import time
@@ -24,11 +23,10 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from antiflock_agents.mission import MissionSpec
 from bench._common import machine, table
 from deploy.launcher import run_distributed
-from deploy.procs import ASLR_ENV
 from sim_world.engine import InprocEngine
-from sim_world.mission import MissionSpec
 
 
 def _cpu_times() -> list[int]:
@@ -55,10 +53,11 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3,
                     help="alternate the two engines this many times per N and report the median ratio "
                          "(this shared VM's speed drifts by ±30 %% within minutes)")
-    ap.add_argument("--layouts", default="fixed", help="fixed, random, or both (fixed,random)")
+    ap.add_argument("--layouts", default="random",
+                    help="random (the default: address-space randomisation on), fixed (the benchmarking "
+                         "switch --fixed-layout), or both (random,fixed)")
     args = ap.parse_args()
     layouts = args.layouts.split(",")
-    saved_layout = os.environ.get(ASLR_ENV)
     rows: list[list[object]] = []
     brk: list[list[object]] = []
     cpus: list[list[object]] = []
@@ -68,16 +67,14 @@ def main() -> None:
         per_layout: dict[str, list[tuple[float, float, dict, dict]]] = {lay: [] for lay in layouts}
         for _ in range(max(1, args.repeat)):
             for layout in layouts:
-                os.environ[ASLR_ENV] = "keep" if layout == "random" else "fixed"
                 with tempfile.TemporaryDirectory() as tmp:
                     t0 = time.perf_counter()
                     inproc = InprocEngine(spec, out=Path(tmp) / "inproc").run().summary
                     inproc_tps = inproc["ticks"] / (time.perf_counter() - t0)
                     c0 = _cpu_times()
-                    s = run_distributed(spec, Path(tmp) / "zenoh")
+                    s = run_distributed(spec, Path(tmp) / "zenoh", fixed_layout=layout == "fixed")
                     s["steal_pct"] = _steal_pct(c0, _cpu_times())
                 per_layout[layout].append((s["ticks"] / s["wall_s"] / inproc_tps, inproc_tps, inproc, s))
-        os.environ.pop(ASLR_ENV, None) if saved_layout is None else os.environ.update({ASLR_ENV: saved_layout})
         medians = {}
         for layout in layouts:
             trials = sorted(per_layout[layout], key=lambda t: t[0])

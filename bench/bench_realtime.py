@@ -10,9 +10,9 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from antiflock_agents.mission import MissionSpec
 from bench._common import machine, table
 from deploy.launcher import run_distributed
-from sim_world.mission import MissionSpec
 
 
 def main() -> None:

@@ -12,8 +12,8 @@ Each echo can spend a fixed amount of work per answer (``--work-us``), calibrate
 to take that long back to back before the processes start: ``python`` is an interpreter
 loop, ``numpy`` arithmetic over six 80×80 grids. The thread CPU time the same work takes
 during the rounds is printed beside it. ``--layouts fixed,random`` runs every case with
-the children's address-space layout fixed (the default, ``deploy.procs.fixed_layout``)
-and randomised (``ANTIFLOCK_ASLR=keep``).
+the children's address-space layout randomised (the default) and fixed (the
+benchmarking switch, ``deploy.procs.fixed_layout``).
 """
 
 from __future__ import annotations
@@ -98,7 +98,7 @@ async def _echo(args: argparse.Namespace) -> None:
         q: BoundedQueue[Received] = BoundedQueue(256)
         bus.subscribe(keys.tick(args.uav), q)
         pub = bus.publisher(keys.command(args.uav), "application/msgpack")
-        bus.token(keys.agent_alive(args.uav))
+        bus.token(keys.agent_alive(args.uav, bus.zid))
         reply = bytes(COMMAND_BYTES)
 
         async def serve() -> None:
@@ -149,36 +149,28 @@ async def _hub(args: argparse.Namespace) -> None:
 
 def _measure(n: int, rounds: int, work_us: float, kind: str, layout: str) -> dict[str, float]:
     from deploy.launcher import make_run_id, start_router
-    from deploy.procs import ASLR_ENV, ProcessGroup, cpu_seconds
+    from deploy.procs import ProcessGroup, cpu_seconds
 
     iterations = _calibrate(work_us, kind)
     run_id = make_run_id()
     me = [sys.executable, __file__, "--endpoint"]
-    saved = os.environ.get(ASLR_ENV)
-    os.environ[ASLR_ENV] = "keep" if layout == "random" else "fixed"
-    try:
-        with tempfile.TemporaryDirectory() as tmp, ProcessGroup(Path(tmp)) as pg:
-            ep = start_router(pg)
-            echoes = [pg.start(f"echo-{i}", [*me, ep, "--role", "echo", "--run-id", run_id, "--uav", str(i),
-                                             "--kind", kind, "--iterations", str(iterations)], pipe_stdout=True)
-                      for i in range(n)]
-            hub = pg.start("hub", [*me, ep, "--role", "hub", "--run-id", run_id, "--n", str(n),
-                                   "--rounds", str(rounds)], pipe_stdout=True)
-            others = [pg.children[0], *echoes]
-            # CPU of router and echoes over the measured rounds: from the end of the
-            # warm-up (start-up not counted) to the hub's result
-            hub.wait_line(lambda s: s == "GO", 120)
-            before = [cpu_seconds(c.pid) or 0.0 for c in others]
-            _, wall_s, hub_cpu_s = hub.wait_line(lambda s: s.startswith("RESULT"), 300).split()
-            after = [cpu_seconds(c.pid) or 0.0 for c in others]
-            for c in echoes:
-                c.popen.send_signal(signal.SIGTERM)
-            work = [float(c.wait_line(lambda s: s.startswith("WORK"), 10).split()[1]) for c in echoes]
-    finally:
-        if saved is None:
-            os.environ.pop(ASLR_ENV, None)
-        else:
-            os.environ[ASLR_ENV] = saved
+    with tempfile.TemporaryDirectory() as tmp, ProcessGroup(Path(tmp), fixed_layout=layout == "fixed") as pg:
+        ep = start_router(pg)
+        echoes = [pg.start(f"echo-{i}", [*me, ep, "--role", "echo", "--run-id", run_id, "--uav", str(i),
+                                         "--kind", kind, "--iterations", str(iterations)], pipe_stdout=True)
+                  for i in range(n)]
+        hub = pg.start("hub", [*me, ep, "--role", "hub", "--run-id", run_id, "--n", str(n),
+                               "--rounds", str(rounds)], pipe_stdout=True)
+        others = [pg.children[0], *echoes]
+        # CPU of router and echoes over the measured rounds: from the end of the
+        # warm-up (start-up not counted) to the hub's result
+        hub.wait_line(lambda s: s == "GO", 120)
+        before = [cpu_seconds(c.pid) or 0.0 for c in others]
+        _, wall_s, hub_cpu_s = hub.wait_line(lambda s: s.startswith("RESULT"), 300).split()
+        after = [cpu_seconds(c.pid) or 0.0 for c in others]
+        for c in echoes:
+            c.popen.send_signal(signal.SIGTERM)
+        work = [float(c.wait_line(lambda s: s.startswith("WORK"), 10).split()[1]) for c in echoes]
     wall = float(wall_s)
     used = [a - b for a, b in zip(after, before, strict=True)]
     return {"rounds_s": rounds / wall, "ms_round": 1000 * wall / rounds, "hub_ms": 1000 * float(hub_cpu_s) / rounds,
@@ -200,7 +192,7 @@ def main() -> None:
     ap.add_argument("--work-us", default="0,127", help="comma-separated work per answer in µs (127: an agent's "
                                                        "decision step inside the single-process engine)")
     ap.add_argument("--work-kind", default="python,numpy")
-    ap.add_argument("--layouts", default="fixed,random")
+    ap.add_argument("--layouts", default="random,fixed")
     args = ap.parse_args()
     from deploy.cli import ZENOH_RUNTIME
 

@@ -8,6 +8,7 @@ import contextlib
 import datetime as _dt
 import json
 import logging
+import math
 import os
 import signal
 import sys
@@ -15,19 +16,22 @@ import time
 from collections.abc import Callable, Coroutine, Sequence
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any, NoReturn, TypeVar
 
-from antiflock_agents.errors import ConfigError
+from antiflock_agents.errors import AntiflockError, ConfigError, ScenarioError
+from antiflock_agents.mission import LIMITS, PAPER_OBSTACLES, MissionSpec
 from antiflock_agents.params import Params
 from antiflock_agents.policy import POLICIES
 from sim_world.metrics import TickMetrics
-from sim_world.mission import PAPER_OBSTACLES, MissionSpec
 from sim_world.recording import write_json_atomic
 
+from .environment import Environment, zenoh_runtime
 from .procs import die_with_parent
-from .scenario import Scenario, ScenarioError, load_scenario, parse_latency
+from .scenario import MAX_SPEED, Scenario, load_scenario, parse_latency
 
-__all__ = ["main"]
+__all__ = ["main", "run_async"]
+
+ENV = Environment()
 
 
 def _kv(text: str) -> tuple[str, str]:
@@ -114,22 +118,25 @@ def _scenario_from_args(a: argparse.Namespace) -> Scenario:
 def cmd_run(a: argparse.Namespace) -> int:
     from sim_world.engine import InprocEngine
 
-    from .launcher import DistributedRunError, run_distributed
+    from .launcher import run_distributed
     from .plots import plot_run
+    from .scenario import preflight
 
-    try:
-        sc = _scenario_from_args(a)
-        if sc.engine == "inproc" and (sc.clock != "lockstep" or a.connect):
-            raise ConfigError("engine", "--clock realtime and --connect need --engine zenoh")
-    except ScenarioError as exc:
-        print(f"antiflock: {exc}\nantiflock: nothing was started", file=sys.stderr)
-        return 2
-    except ConfigError as exc:
-        print(f"antiflock: error: {exc}", file=sys.stderr)
-        return 2
+    sc = _scenario_from_args(a)
+    if sc.engine == "inproc" and (sc.clock != "lockstep" or a.connect):
+        raise ConfigError("engine", "--clock realtime and --connect need --engine zenoh")
     spec = sc.spec
-    out = Path(a.out) if a.out else Path("runs") / (
-        _dt.datetime.now().strftime("%Y%m%d-%H%M%S") + f"-{spec.name}-n{spec.uavs}-s{spec.seed}-{sc.engine}")
+    preflight(spec)
+    if sc.engine == "zenoh":
+        from .launcher import MAX_PROCESSES
+
+        _check_speed(sc.speed)
+        if spec.max_uavs > MAX_PROCESSES:
+            raise ConfigError("--uavs", f"{spec.max_uavs} agent processes exceed the limit of {MAX_PROCESSES} on "
+                                        f"one machine (use --engine inproc, or hosts on several machines)")
+    out = _writable_dir(a.out if a.out else Path("runs") / (
+        _dt.datetime.now().strftime("%Y%m%d-%H%M%S") + f"-{spec.name}-n{spec.uavs}-s{spec.seed}-{sc.engine}"),
+        "--out")
     print(f"antiflock: {spec.name}: {spec.uavs} UAVs, seed {spec.seed}, engine {sc.engine}"
           f"{f' ({sc.clock})' if sc.engine == 'zenoh' else ''}, writing {out}/", file=sys.stderr)
     prog = Progress(target=spec.stop_coverage or 1.0)
@@ -138,15 +145,12 @@ def cmd_run(a: argparse.Namespace) -> int:
             s = InprocEngine(spec, out=out, progress=None if a.quiet else prog).run().summary
         else:
             s = run_distributed(spec, out, clock=sc.clock, speed=sc.speed, connect=a.connect or (),
-                                progress=None if a.quiet else prog.simple)
+                                progress=None if a.quiet else prog.simple, fixed_layout=a.fixed_layout,
+                                zenoh_args=_zenoh_passthrough(a), child_env=ENV.for_children())
     except KeyboardInterrupt:
         prog.done()
         print(f"antiflock: interrupted; everything up to the last complete tick is in {out}/", file=sys.stderr)
         return 130
-    except DistributedRunError as exc:
-        prog.done()
-        print(f"antiflock: error: {exc}", file=sys.stderr)
-        return 1
     prog.done()
     if not a.no_plots:
         plot_run(out)
@@ -157,7 +161,17 @@ def cmd_run(a: argparse.Namespace) -> int:
           + (f" (closest pair {s['min_separation_m']:.1f} m)" if s.get("min_separation_m") is not None else ""),
           file=sys.stderr)
     print(str(out))
+    if not s.get("complete"):
+        why = "; ".join(s.get("incomplete_because") or [f"ended by {s.get('end_reason')}"])
+        print(f"antiflock: the run is not complete: {why} (summary.json: incomplete_because)", file=sys.stderr)
+        return 3
     return 0
+
+
+def _zenoh_passthrough(a: argparse.Namespace) -> list[str]:
+    """The ``--zenoh-config`` and ``--cfg`` options, for the children of a run or a host."""
+    out = ["--zenoh-config", a.zenoh_config] if getattr(a, "zenoh_config", None) else []
+    return out + [x for kv in getattr(a, "cfg", None) or [] for x in ("--cfg", kv)]
 
 
 def _zenoh_conf(a: argparse.Namespace, mode: str, lease_ms: int | None = None) -> Any:
@@ -179,83 +193,90 @@ def _logging(verbose: bool) -> None:
 
 
 def _load_scenario_json(path: str) -> dict[str, Any]:
+    """A resolved scenario file: bounded, strict JSON (its fields are checked by the reader)."""
+    from antiflock_agents.errors import ProtocolError
+    from antiflock_agents.wire import decode_json
+
+    from .scenario import MAX_FILE_BYTES
+
     try:
-        data = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError("--scenario", f"cannot read {path}: {exc}") from None
+        with open(path, "rb") as f:
+            raw = f.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ConfigError("--scenario", f"cannot read {path}: {exc.strerror}") from None
+    try:
+        data = decode_json(raw, "scenario", MAX_FILE_BYTES)
+    except ProtocolError as exc:
+        raise ConfigError("--scenario", f"{path}: {exc}") from None
     if not isinstance(data, dict):
         raise ConfigError("--scenario", f"{path} is not a JSON object")
     return data
 
 
+def _check_speed(speed: float) -> None:
+    from .scenario import MAX_SPEED
+
+    if not (math.isfinite(speed) and 0 < speed <= MAX_SPEED):
+        raise ConfigError("--speed", f"must be a number in (0, {MAX_SPEED:g}], got {speed!r}")
+
+
+def _writable_dir(path: str | Path, flag: str) -> Path:
+    """``path`` as a directory this process can write, created if missing; else one line."""
+    p = Path(path)
+    try:
+        p.mkdir(parents=True, exist_ok=True)
+        probe = p / ".antiflock-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except FileExistsError:
+        raise ConfigError(flag, f"{p} is not a directory") from None
+    except NotADirectoryError:
+        raise ConfigError(flag, f"{p} lies under a file, not a directory") from None
+    except OSError as exc:
+        raise ConfigError(flag, f"cannot write to {p}: {exc.strerror}") from None
+    return p
+
+
 def cmd_router(a: argparse.Namespace) -> int:
     from .router import serve
 
-    try:
-        conf = _zenoh_conf(a, "router")
-    except ConfigError as exc:
-        print(f"antiflock router: error: {exc}", file=sys.stderr)
-        return 2
-    from antiflock_agents.bus import BusError
-
-    try:
-        return serve(conf, a.listen or [])
-    except BusError as exc:
-        print(f"antiflock router: error: {exc}", file=sys.stderr)
-        return 1
+    return serve(_zenoh_conf(a, "router"), a.listen or [])
 
 
 def cmd_world(a: argparse.Namespace) -> int:
-    from sim_world.world_proc import WorldConfig, run_world
+    from sim_world.world_proc import EXIT_INCOMPLETE, WorldConfig, run_world
+
+    from .scenario import preflight
 
     _logging(a.verbose)
-    try:
-        if a.scenario.endswith(".toml"):  # a scenario file; agents and hosts read its resolved JSON
-            spec = load_scenario(a.scenario).spec
-        else:
-            spec = MissionSpec.from_dict(_load_scenario_json(a.scenario))
-        conf = _zenoh_conf(a, "client")
-    except ScenarioError as exc:
-        print(f"antiflock world: {exc}", file=sys.stderr)
-        return 2
-    except (ConfigError, KeyError, TypeError) as exc:
-        print(f"antiflock world: error: {exc}", file=sys.stderr)
-        return 2
-    cfg = WorldConfig(run_id=a.run_id, out=Path(a.out), clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents,
+    if a.scenario.endswith(".toml"):  # a scenario file; agents and hosts read its resolved JSON
+        spec = load_scenario(a.scenario).spec
+    else:
+        from antiflock_agents.runtime import read_scenario
+
+        spec = read_scenario(_load_scenario_json(a.scenario), a.run_id, f"{a.scenario}")
+    preflight(spec)
+    _check_speed(a.speed)
+    conf = _zenoh_conf(a, "client")
+    out = _writable_dir(a.out, "--out")
+    cfg = WorldConfig(run_id=a.run_id, out=out, clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents,
                       owner_pid=a.owner_pid)
-    try:
-        s = run_async(run_world(spec, cfg, conf), fast_loop=cfg.clock == "lockstep")
-    except (RuntimeError, ConnectionError) as exc:
-        print(f"antiflock world: error: {exc}", file=sys.stderr)
-        return 1
-    print(f"antiflock world: {s['end_reason']} after {s['ticks']} ticks", file=sys.stderr)
-    return 0
+    s = run_async(run_world(spec, cfg, conf), fast_loop=cfg.clock == "lockstep")
+    print(f"antiflock world: {s['end_reason']} after {s['ticks']} ticks"
+          + ("" if s["complete"] else f"; not complete: {'; '.join(s['incomplete_because'])}"), file=sys.stderr)
+    if s["end_reason"] == "interrupted":
+        return 130
+    return 0 if s["complete"] else EXIT_INCOMPLETE
 
 
 def cmd_agent(a: argparse.Namespace) -> int:
-    from antiflock_agents.runtime import AgentConfig, fetch_scenario, run_agent
+    from antiflock_agents.runtime import AgentConfig, run_agent
 
     _logging(a.verbose)
-    try:
-        conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms)
-        scenario = _load_scenario_json(a.scenario) if a.scenario else fetch_scenario(conf, a.run_id, a.world_timeout)
-        n = int(scenario["uavs"]) + sum(1 for e in scenario.get("events", []) if e.get("kind") == "spawn")
-        if not 0 <= a.id < n:
-            raise ConfigError("--id", f"must be in [0, {n}), got {a.id}")
-    except ConnectionError as exc:
-        print(f"antiflock agent {a.id}: error: {exc}", file=sys.stderr)
-        return 1
-    except (ConfigError, KeyError, TypeError, ValueError) as exc:
-        print(f"antiflock agent: error: {exc}", file=sys.stderr)
-        return 2
+    conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms)
+    scenario = _load_scenario_json(a.scenario) if a.scenario else None
     cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout)
-    try:
-        return run_async(run_agent(cfg, conf))
-    except ConnectionError as exc:
-        print(f"antiflock agent {a.id}: error: {exc}", file=sys.stderr)
-        return 1
-    except KeyboardInterrupt:  # a signal before the loop took over signal handling
-        return 0
+    return run_async(run_agent(cfg, conf))
 
 
 def cmd_scenario_check(a: argparse.Namespace) -> int:
@@ -384,36 +405,38 @@ def cmd_scenario_resolve(a: argparse.Namespace) -> int:
 def cmd_host(a: argparse.Namespace) -> int:
     """A per-machine supervisor: starts this machine's agents and acts on them for the world."""
 
-    from antiflock_agents.bus import BusError
-    from antiflock_agents.runtime import fetch_scenario
+    from antiflock_agents.bus import open_session
+    from antiflock_agents.keys import valid_host
+    from antiflock_agents.runtime import fetch_scenario, read_scenario
 
     from .procs import ProcessGroup, python_cmd
     from .supervisor import Supervisor
 
     _logging(a.verbose)
-    log_dir = Path(a.log_dir or f"host-{a.name}-logs")
+    if not valid_host(a.name):
+        raise ConfigError("--name", f"must match [A-Za-z0-9_.-]{{1,32}}, got {a.name!r:.40}")
+    log_dir = _writable_dir(a.log_dir or f"host-{a.name}-logs", "--log-dir")
+    conf = _zenoh_conf(a, "client")
+    if a.scenario:
+        scenario_path = a.scenario
+        scenario = _load_scenario_json(a.scenario)
+    else:  # ask the world once; this host's agents read the copy (also after restarts)
+        session = open_session(conf)
+        try:
+            scenario = fetch_scenario(session, a.run_id, a.world_timeout)
+        finally:
+            session.close()
+        scenario_path = str(log_dir / "scenario.json")
+        write_json_atomic(Path(scenario_path), scenario)
+    spec = read_scenario(scenario, a.run_id, scenario_path)
     try:
-        conf = _zenoh_conf(a, "client")
-        if a.scenario:
-            scenario_path = a.scenario
-            scenario = _load_scenario_json(a.scenario)
-        else:  # ask the world once; this host's agents read the copy (also after restarts)
-            scenario = fetch_scenario(conf, a.run_id, 60.0)
-            log_dir.mkdir(parents=True, exist_ok=True)
-            scenario_path = str(log_dir / "scenario.json")
-            write_json_atomic(Path(scenario_path), scenario)
         uavs = [int(u) for u in a.uavs.split(",")] if a.uavs else []
-        n = int(scenario["uavs"])
-        for u in uavs:
-            if not 0 <= u < n:
-                raise ConfigError("--uavs", f"UAV {u} does not exist in the scenario (ids 0…{n - 1})")
-    except (ConfigError, KeyError, ValueError, ConnectionError) as exc:
-        print(f"antiflock host: error: {exc}", file=sys.stderr)
-        return 2
-    # the agents get this host's Zenoh settings: file, endpoints, overrides
-    conn = [x for ep in a.connect or [] for x in ("--connect", ep)]
-    conn += ["--zenoh-config", a.zenoh_config] if a.zenoh_config else []
-    conn += [x for kv in a.cfg or [] for x in ("--cfg", kv)]
+    except ValueError:
+        raise ConfigError("--uavs", f"must be comma-separated UAV ids, got {a.uavs!r:.60}") from None
+    for u in uavs:
+        if not 0 <= u < spec.uavs:
+            raise ConfigError("--uavs", f"UAV {u} does not exist in the scenario (ids 0…{spec.uavs - 1})")
+    conn = [x for ep in a.connect or [] for x in ("--connect", ep)] + _zenoh_passthrough(a)
 
     def agent_argv(i: int) -> list[str]:
         return python_cmd("agent", "--id", str(i), "--scenario", scenario_path, "--run-id", a.run_id,
@@ -422,12 +445,8 @@ def cmd_host(a: argparse.Namespace) -> int:
     stop = {"now": False}
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.update(now=True))
-    with ProcessGroup(log_dir) as pg:
-        try:
-            sup = Supervisor(pg, a.run_id, conf, agent_argv, uavs=uavs, host=a.name, spawns=a.spawn)
-        except BusError as exc:
-            print(f"antiflock host: error: {exc}", file=sys.stderr)
-            return 1
+    with ProcessGroup(log_dir, fixed_layout=a.fixed_layout, env=ENV.for_children()) as pg:
+        sup = Supervisor(pg, a.run_id, conf, agent_argv, spec.events, uavs=uavs, host=a.name, spawns=a.spawn)
         try:
             for i in uavs:
                 sup.start_agent(i)
@@ -458,9 +477,42 @@ def _zenoh_args(p: argparse.ArgumentParser, connect_required: bool = False) -> N
                    help="Zenoh configuration override, applied last (repeatable)")
 
 
+class _Parser(argparse.ArgumentParser):
+    """Bad command-line input is one line (the option and the problem) and status 2."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def _number(lo: float, hi: float, *, integer: bool = False, lo_open: bool = False) -> Callable[[str], float]:
+    """An argparse type: a finite number in [lo, hi] (or (lo, hi]), an integer if asked."""
+
+    def parse(text: str) -> float:
+        try:
+            v: float = int(text) if integer else float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{'an integer' if integer else 'a number'} expected, "
+                                             f"got {text!r:.40}") from None
+        if not math.isfinite(v) or v > hi or (v <= lo if lo_open else v < lo):
+            raise argparse.ArgumentTypeError(f"must be {'an integer' if integer else 'a number'} in "
+                                             f"{'(' if lo_open else '['}{lo:g}, {hi:g}], got {text!r:.40}")
+        return v
+
+    parse.__name__ = "integer" if integer else "number"
+    return parse
+
+
+def _run_id(text: str) -> str:
+    from antiflock_agents.keys import valid_run_id
+
+    if not valid_run_id(text):
+        raise argparse.ArgumentTypeError(f"must match [A-Za-z0-9_.-]{{1,64}}, got {text!r:.70}")
+    return text
+
+
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="antiflock", description="Distributed anti-flocking UAV coverage.")
-    sub = ap.add_subparsers(dest="command", required=True)
+    ap = _Parser(prog="antiflock", description="Distributed anti-flocking UAV coverage.")
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     r = sub.add_parser("run", help="run a mission (the paper's, or a scenario file) and write a run directory")
     r.add_argument("scenario", nargs="?", help="scenario file (TOML, see docs/scenarios.md); flags override it")
@@ -468,24 +520,33 @@ def build_parser() -> argparse.ArgumentParser:
                    help="zenoh (default): router, world and one process per UAV; inproc: all in this process")
     r.add_argument("--clock", choices=["lockstep", "realtime"], default=None,
                    help="lockstep (default, deterministic) or realtime (wall clock × --speed)")
-    r.add_argument("--speed", type=float, default=None, help="realtime speed factor (default 1)")
-    r.add_argument("--uavs", type=int, default=None, help="swarm size (default 5)")
-    r.add_argument("--seed", type=int, default=None, help="random seed (default 1)")
-    r.add_argument("--duration", type=float, default=None, help="simulated seconds at most (default 1200)")
-    r.add_argument("--target", type=float, default=None,
+    r.add_argument("--speed", type=_number(0, MAX_SPEED, lo_open=True), default=None,
+                   help="realtime speed factor (default 1)")
+    r.add_argument("--uavs", type=_number(1, LIMITS["uavs"], integer=True), default=None, help="swarm size (default 5)")
+    r.add_argument("--seed", type=_number(0, 2**63, integer=True), default=None, help="random seed (default 1)")
+    r.add_argument("--duration", type=_number(0, LIMITS["duration_s"], lo_open=True), default=None,
+                   help="simulated seconds at most (default 1200)")
+    r.add_argument("--target", type=_number(0, 1), default=None,
                    help="stop at this cumulative coverage (default 0.99; 0 runs the whole duration)")
     r.add_argument("--policy", choices=POLICIES, default=None, help="policy of every UAV")
     r.add_argument("--obstacles", choices=["none", "paper"], default=None,
                    help="paper: the three obstacles of §4.3")
     r.add_argument("--radio-latency", metavar="L", help="3t (ticks), 200ms, uniform:100-300ms or exp:150ms")
-    r.add_argument("--radio-loss", type=float, metavar="P", help="Bernoulli loss per reception, 0..1")
-    r.add_argument("--radio-bandwidth", type=float, metavar="BPS", help="per-sender cap, bits per second")
-    r.add_argument("--deadline", type=float, default=None,
+    r.add_argument("--radio-loss", type=_number(0, 1), metavar="P", help="Bernoulli loss per reception, 0..1")
+    r.add_argument("--radio-bandwidth", type=_number(0, 1e12, lo_open=True), metavar="BPS",
+                   help="per-sender cap, bits per second")
+    r.add_argument("--deadline", type=_number(0, 3600, lo_open=True), default=None,
                    help="lockstep: seconds the world waits for an agent's answer (default 5)")
     r.add_argument("--set", action="append", type=_kv, metavar="NAME=VALUE",
                    help="override a parameter (see `antiflock params`) or radio.<field>; repeatable")
     r.add_argument("--connect", action="append", metavar="ENDPOINT",
                    help="use these running routers instead of embedding one")
+    r.add_argument("--zenoh-config", metavar="FILE", help="Zenoh configuration file (json5) for every child")
+    r.add_argument("--cfg", action="append", metavar="KEY:VALUE", help="Zenoh configuration override for every "
+                                                                       "child, applied last (repeatable)")
+    r.add_argument("--fixed-layout", action="store_true",
+                   help="BENCHMARKING ONLY: start the children without address-space randomisation "
+                        "(docs/deploy.md); never on a network you do not trust")
     r.add_argument("--out", help="run directory (default runs/<timestamp>-…)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--quiet", action="store_true", help="no progress line")
@@ -500,22 +561,24 @@ def build_parser() -> argparse.ArgumentParser:
     w = sub.add_parser("world", help="run the world process (physics, radio, recording)")
     w.add_argument("--scenario", required=True,
                    help="scenario file (.toml) or resolved scenario JSON (a run directory's scenario.json)")
-    w.add_argument("--run-id", required=True, help="the run's namespace: antiflock/<run-id>/…")
+    w.add_argument("--run-id", type=_run_id, required=True, help="the run's namespace: antiflock/<run-id>/…")
     w.add_argument("--out", required=True, help="run directory to write")
     w.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
-    w.add_argument("--speed", type=float, default=1.0)
-    w.add_argument("--wait-agents", type=float, default=60.0, help="seconds to wait for every agent (default 60)")
+    w.add_argument("--speed", type=_number(0, MAX_SPEED, lo_open=True), default=1.0)
+    w.add_argument("--wait-agents", type=_number(0, 86400, lo_open=True), default=60.0,
+                   help="seconds to wait for every agent (default 60)")
     w.add_argument("-v", "--verbose", action="store_true")
     _zenoh_args(w, connect_required=False)
     w.set_defaults(func=cmd_world)
 
     ag = sub.add_parser("agent", help="run one UAV's agent process")
-    ag.add_argument("--id", type=int, required=True, help="UAV id, 0 … N−1")
+    ag.add_argument("--id", type=_number(0, LIMITS["uavs"], integer=True), required=True, help="UAV id, 0 … N−1")
     ag.add_argument("--scenario", help="resolved scenario JSON (default: ask the run's world over Zenoh)")
-    ag.add_argument("--run-id", required=True)
-    ag.add_argument("--lease-ms", type=int, default=3000,
+    ag.add_argument("--run-id", type=_run_id, required=True)
+    ag.add_argument("--lease-ms", type=_number(100, 3_600_000, integer=True), default=3000,
                     help="Zenoh link lease: a frozen agent is declared gone after this (default 3000)")
-    ag.add_argument("--world-timeout", type=float, default=60.0, help="exit if no world appears (default 60 s)")
+    ag.add_argument("--world-timeout", type=_number(0, 86400, lo_open=True), default=60.0,
+                    help="exit if no world appears (default 60 s)")
     ag.add_argument("-v", "--verbose", action="store_true")
     _zenoh_args(ag, connect_required=False)
     ag.set_defaults(func=cmd_agent)
@@ -533,30 +596,39 @@ def build_parser() -> argparse.ArgumentParser:
     ex = sub.add_parser("experiment", help="run a grid of scenarios × values × seeds (or: paper, comms)")
     ex.add_argument("spec", help="experiment file (TOML), or 'paper', 'comms' or 'safety' for the built-in studies")
     ex.add_argument("--out", help="output directory (default runs/experiment-<name>); rerun to resume")
-    ex.add_argument("--workers", type=int, help="parallel single-process runs (default 2)")
-    ex.add_argument("--seeds", type=int, help="paper/comms: seeds per point (default 10 / 3)")
-    ex.add_argument("--table1-runs", type=int, default=50, help="paper: runs per Table 1 column (default 50)")
+    ex.add_argument("--workers", type=_number(1, 256, integer=True),
+                    help="parallel single-process runs (default 2)")
+    ex.add_argument("--seeds", type=_number(1, 10_000, integer=True),
+                    help="paper/comms: seeds per point (default 10 / 3)")
+    ex.add_argument("--table1-runs", type=_number(1, 10_000, integer=True), default=50,
+                    help="paper: runs per Table 1 column (default 50)")
     ex.add_argument("--no-distributed", action="store_true", help="paper, safety: skip the distributed runs")
     ex.set_defaults(func=cmd_experiment)
 
     mo = sub.add_parser("monitor", help="live terminal view of a run (or of a finished run directory)")
     mo.add_argument("run", nargs="?", help="run id (default: the first run seen) or a run directory")
-    mo.add_argument("--frames", type=int, help="exit after this many redraws")
+    mo.add_argument("--frames", type=_number(1, 10**9, integer=True), help="exit after this many redraws")
     mo.add_argument("--plain", action="store_true", help="print frames one after another (no screen control)")
-    mo.add_argument("--wait", type=float, default=30.0, help="give up if no run is seen within this (default 30 s)")
+    mo.add_argument("--wait", type=_number(0, 86400, lo_open=True), default=30.0,
+                    help="give up if no run is seen within this (default 30 s)")
     mo.add_argument("--web", action="store_true", help="serve a live web view on localhost instead")
-    mo.add_argument("--port", type=int, default=8765, help="web view port (default 8765; 0: any free port)")
+    mo.add_argument("--port", type=_number(0, 65535, integer=True), default=8765,
+                    help="web view port (default 8765; 0: any free port)")
     _zenoh_args(mo)
     mo.set_defaults(func=cmd_monitor)
 
     h = sub.add_parser("host", help="per-machine supervisor: run this machine's agents, inject their failures")
     h.add_argument("--scenario", help="resolved scenario JSON, the run's scenario.json (default: ask the "
                                       "run's world over Zenoh and keep a copy in the log directory)")
-    h.add_argument("--run-id", required=True)
+    h.add_argument("--run-id", type=_run_id, required=True)
     h.add_argument("--uavs", default="", help="comma-separated ids of the agents this machine runs")
     h.add_argument("--name", default="local", help="this host's name (default local)")
     h.add_argument("--spawn", action="store_true", help="this host starts UAVs of 'spawn' events")
-    h.add_argument("--lease-ms", type=int, default=3000)
+    h.add_argument("--lease-ms", type=_number(100, 3_600_000, integer=True), default=3000)
+    h.add_argument("--world-timeout", type=_number(0, 86400, lo_open=True), default=60.0,
+                   help="without --scenario: how long to wait for the world's answer (default 60 s)")
+    h.add_argument("--fixed-layout", action="store_true",
+                   help="BENCHMARKING ONLY: start the agents without address-space randomisation (docs/deploy.md)")
     h.add_argument("--log-dir", help="agent logs (default host-<name>-logs/)")
     h.add_argument("--exit-with-agents", action="store_true", help="exit once all its agents have exited")
     h.add_argument("-v", "--verbose", action="store_true")
@@ -569,19 +641,19 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-LOOP_ENV = "ANTIFLOCK_LOOP"
 T = TypeVar("T")
 
 
-def run_async(main: Coroutine[Any, Any, T], *, fast_loop: bool = True) -> T:
+def run_async(main: Coroutine[Any, Any, T], *, fast_loop: bool = True, loop: str | None = None) -> T:
     """Run a world's or an agent's coroutine. With ``fast_loop``, on uvloop when it is
     installed (a libuv loop: less Python per wake-up, and every Zenoh sample costs one;
     about 8 % less CPU per distributed lockstep tick at N = 5, docs/benchmarks.md), else on
-    asyncio's own loop. ``ANTIFLOCK_LOOP=asyncio`` picks asyncio's loop regardless. The
-    realtime world asks for asyncio's loop: libuv's clock counts whole milliseconds and is
-    read once per loop iteration, too coarse for radio delays and tick pacing."""
+    asyncio's own loop; ``ANTIFLOCK_LOOP=asyncio`` (read once, by :func:`main`) picks
+    asyncio's loop regardless (``loop`` overrides what was read). The realtime world asks
+    for asyncio's loop: libuv's clock counts whole milliseconds and is read once per loop
+    iteration, too coarse for radio delays and tick pacing."""
     factory: Callable[[], asyncio.AbstractEventLoop] | None = None
-    if fast_loop and os.environ.get(LOOP_ENV, "").lower() != "asyncio":
+    if fast_loop and (ENV.loop if loop is None else loop) != "asyncio":
         try:
             import uvloop
         except ImportError:
@@ -596,29 +668,44 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
-ZENOH_RUNTIME = "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app), " \
-                "app: (worker_threads: 1))"
+#: commands that open Zenoh sessions, and the runtime their processes get (see main)
+SESSION_COMMANDS = {"run", "router", "world", "agent", "host", "monitor", "experiment"}
+#: commands whose long waits end on SIGTERM/SIGHUP as on Ctrl-C (the asyncio ones, the
+#: router and the host handle signals themselves)
+INTERRUPTIBLE = {"run", "monitor", "experiment"}
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Parse, read the environment once, dispatch, and map every deliberate error
+    (:class:`AntiflockError`) to one line on stderr and its exit status. Anything else is
+    a bug and shows its traceback."""
+    global ENV
     args = build_parser().parse_args(argv)
-    # One Zenoh runtime thread per process unless the user says otherwise: seven or more
-    # processes share two cores, and the default five thread pools per process cost more in
-    # wake-ups than they buy (docs/benchmarks.md). Must be set before the first session.
-    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)
-    args.owner_pid = die_with_parent()
-    # SIGTERM (a CI timeout, `kill`, systemd) and SIGHUP (a closed terminal) end a command
-    # the way Ctrl-C does, so the launcher stops its children and keeps the recording; the
-    # asyncio commands (world, agent) install their own handlers over these
-    for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, _interrupt)
+    ENV = Environment.read(os.environ)
+    args.owner_pid = die_with_parent()  # reads and clears ANTIFLOCK_PARENT_PID
+    if args.command in SESSION_COMMANDS:
+        # Zenoh reads its runtime from the environment when the first session opens: set
+        # the role's default unless the user chose one (docs/deploy.md, Environment)
+        os.environ["ZENOH_RUNTIME"] = ENV.zenoh_runtime or zenoh_runtime(args.command)
+    if args.command in INTERRUPTIBLE:
+        # SIGTERM (a CI timeout, `kill`, systemd) and SIGHUP (a closed terminal) end a command
+        # the way Ctrl-C does, so the launcher stops its children and keeps the recording
+        for sig in (signal.SIGTERM, signal.SIGHUP):
+            signal.signal(sig, _interrupt)
     if args.command == "router" and not args.listen:
         args.listen = ["tcp/127.0.0.1:7447"]
+    name = f"antiflock {args.command}" + (f" {args.id}" if args.command == "agent" else "")
     try:
         return int(args.func(args))
     except KeyboardInterrupt:  # Ctrl-C or a signal where a command has no handler of its own
-        print(f"antiflock {args.command}: interrupted", file=sys.stderr)
+        print(f"{name}: interrupted", file=sys.stderr)
         return 130
+    except ScenarioError as exc:
+        print(f"{exc}\n{name}: nothing was started", file=sys.stderr)
+        return exc.exit_code
+    except AntiflockError as exc:
+        print(f"{name}: error: {exc}", file=sys.stderr)
+        return exc.exit_code
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ An experiment file (TOML, docs/scenarios.md#experiments)::
     uavs = [5, 10]
 
 Every run writes its own directory under ``OUT/runs/``; a run whose ``summary.json`` is
-complete is kept and skipped when the experiment is started again, so an interrupted
+finished is kept and skipped when the experiment is started again, so an interrupted
 experiment resumes where it stopped. ``OUT/results.csv`` has one row per run and
 ``OUT/coverage.png`` the mean AC(t) per grid point.
 """
@@ -26,7 +26,6 @@ import itertools
 import json
 import multiprocessing
 import sys
-import tomllib
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -35,10 +34,10 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.errors import ConfigError
-from sim_world.mission import MissionSpec
+from antiflock_agents.mission import MissionSpec
 
 from .plots import read_csv
-from .scenario import ScenarioError, load_scenario
+from .scenario import ScenarioError, load_scenario, read_toml
 
 __all__ = ["ExperimentSpec", "Job", "apply_overrides", "job_row", "load_experiment", "run_jobs"]
 
@@ -133,7 +132,7 @@ def job_row(job: Job, run_dir: Path) -> dict[str, Any]:
 
 def _done(run_dir: Path) -> bool:
     try:
-        return bool(json.loads((run_dir / "summary.json").read_text()).get("complete"))
+        return bool(json.loads((run_dir / "summary.json").read_text()).get("finished"))
     except (OSError, ValueError):
         return False
 
@@ -236,12 +235,7 @@ def mean_curves(root: Path, jobs: Sequence[Job], t_max: float, step: float = 1.0
 
 def load_experiment(path: str | Path) -> ExperimentSpec:
     path = Path(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ScenarioError(str(path), [("(file)", f"cannot read: {exc.strerror}")]) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(str(path), [("(syntax)", str(exc))]) from None
+    raw = read_toml(path)
     problems: list[tuple[str, str]] = []
     allowed = {"name", "engine", "workers", "seeds", "scenarios", "coverage_at", "grid"}
     problems += [(k, f"unknown key (allowed: {', '.join(sorted(allowed))})") for k in raw if k not in allowed]

@@ -1,10 +1,12 @@
 """``antiflock run --engine zenoh``: router, world and N agents as real processes.
 
 The launcher embeds nothing but a process group: it starts a router (unless given
-``connect`` endpoints), the world and the agents, waits for the world to finish the
-mission, and tears everything down — on success, on Ctrl-C, and when a child dies.
-The world waits for every agent's liveliness token before tick 0, so readiness is
-event-driven end to end.
+``connect`` endpoints), the world and the agents, serves the world's failure-injection
+requests as the run's supervisor, and waits for the world to end the mission; then it
+tears everything down — on success, on Ctrl-C (or SIGTERM/SIGHUP), and when the world
+dies. Agents that die are the world's business (their UAVs fail; the run is then not
+complete unless the scenario killed them). The world waits for every agent's liveliness
+token before tick 0, so readiness is event-driven end to end.
 """
 
 from __future__ import annotations
@@ -20,18 +22,21 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from antiflock_agents.bus import BusError, zenoh_config
-from sim_world.mission import MissionSpec
+from antiflock_agents.bus import zenoh_config
+from antiflock_agents.errors import BusError, ConfigError, RunError
+from antiflock_agents.mission import MissionSpec
 from sim_world.recording import write_json_atomic
+from sim_world.world_proc import EXIT_INCOMPLETE
 
 from .procs import ProcessGroup, free_port, python_cmd
 from .supervisor import Supervisor
 
-__all__ = ["DistributedRunError", "make_run_id", "run_distributed"]
+__all__ = ["MAX_PROCESSES", "make_run_id", "run_distributed", "start_router"]
 
 
-class DistributedRunError(RuntimeError):
-    pass
+#: agent processes one launcher starts at most (one machine; larger swarms: --engine inproc,
+#: or hosts on several machines)
+MAX_PROCESSES = 1000
 
 
 def make_run_id() -> str:
@@ -66,22 +71,30 @@ def start_router(pg: ProcessGroup, attempts: int = 5) -> str:
             return ep
         except (TimeoutError, RuntimeError):
             pg.stop([router], grace=1)
-    raise DistributedRunError(f"could not start a router (see {pg.log_dir})")
+    raise RunError(f"could not start a router (see {pg.log_dir})")
 
 
 def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", speed: float = 1.0,
                     connect: Sequence[str] = (), run_id: str | None = None, lease_ms: int = 3000,
-                    progress: Callable[[float, float], None] | None = None,
-                    agent_env: dict[str, str] | None = None) -> dict[str, Any]:
+                    progress: Callable[[float, float], None] | None = None, fixed_layout: bool = False,
+                    zenoh_args: Sequence[str] = (), child_env: dict[str, str] | None = None) -> dict[str, Any]:
+    """Fly ``spec`` with real processes; returns the world's final summary (``complete``
+    says whether the run ended as its scenario says). ``fixed_layout``: children without
+    address-space randomisation (a benchmarking option). ``zenoh_args``: ``--zenoh-config``
+    and ``--cfg`` options every child is started with. Raises :class:`RunError` when the
+    run could not be carried out (the world died, or wrote no summary)."""
+    if spec.max_uavs > MAX_PROCESSES:
+        raise ConfigError("uavs", f"{spec.max_uavs} agent processes exceed the limit of {MAX_PROCESSES} on one "
+                                  f"machine (use --engine inproc, or hosts on several machines)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     run_id = run_id or make_run_id()
     scenario_path = out / "scenario.json"
-    write_json_atomic(scenario_path, spec.to_dict() | {"engine": "zenoh"})
-    with ProcessGroup(out / "logs") as pg:
+    write_json_atomic(scenario_path, spec.to_dict() | {"engine": "zenoh", "clock": clock, "speed": speed})
+    with ProcessGroup(out / "logs", fixed_layout=fixed_layout, env=child_env) as pg:
         endpoints = list(connect) or [start_router(pg)]
         print(f"antiflock: run id {run_id}, router {' '.join(endpoints)}", file=sys.stderr)
-        conn: list[str] = []
+        conn: list[str] = list(zenoh_args)
         for ep in endpoints:
             conn += ["--connect", ep]
 
@@ -90,9 +103,9 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
                               "--lease-ms", str(lease_ms), *conn)
 
         try:  # first: it is also the check that the routers can be reached
-            sup = Supervisor(pg, run_id, zenoh_config(connect=endpoints), agent_argv, agent_env=agent_env)
+            sup = Supervisor(pg, run_id, zenoh_config(connect=endpoints), agent_argv, spec.events)
         except BusError as exc:
-            raise DistributedRunError(f"{exc} — is a router listening there? (nothing was started)") from None
+            raise BusError(f"{exc} — is a router listening there? (nothing was started)") from None
         world = None
         try:
             world = pg.start("world", python_cmd("world", "--scenario", str(scenario_path), "--run-id", run_id,
@@ -126,14 +139,15 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
                 with contextlib.suppress(subprocess.TimeoutExpired):
                     a.popen.wait(timeout=0.2)
         pg.stop_all()
-        if rc != 0:
-            raise DistributedRunError(f"the world exited with status {rc}:\n{world.tail()}")
+        if rc not in (0, EXIT_INCOMPLETE):
+            raise RunError(f"the world exited with status {rc}:\n{world.tail()}")
     summary_path = out / "summary.json"
     if not summary_path.exists():
-        raise DistributedRunError(f"the world wrote no summary (see {out / 'logs'})")
+        raise RunError(f"the world wrote no summary (see {out / 'logs'})")
     summary: dict[str, Any] = json.loads(summary_path.read_text())
     summary["agent_exit_codes"] = {a.name: a.popen.returncode for a in agents}
     summary["supervisor_actions"] = [f"{a} {u}" for a, u in sup.actions]
+    summary["supervisor_rejected"] = sup.rejected.as_dict()
     routers = [c for c in pg.children if c.name.startswith("router")]
     summary["cpu_s"] = {  # sampled every 0.25 s while the world ran (start-up included)
         "world": round(world.cpu_s, 3), "router": round(sum(c.cpu_s for c in routers), 3),

@@ -22,6 +22,9 @@ from typing import Any, TextIO
 import zenoh
 
 from antiflock_agents.bus import open_session
+from antiflock_agents.errors import ProtocolError
+from antiflock_agents.keys import RunKeys, any_run, run_of
+from antiflock_agents.wire import decode_json
 
 __all__ = ["monitor_live", "render", "show_finished"]
 
@@ -77,8 +80,9 @@ def monitor_live(conf: zenoh.Config, run: str | None, *, frames: int | None = No
         inbox.put(("alive", str(s.key_expr), s.kind != zenoh.SampleKind.DELETE))
 
     try:
-        decl.append(session.liveliness().declare_subscriber("antiflock/*/alive/**", on_alive, history=True))
-        decl.append(session.declare_subscriber("antiflock/*/telemetry/**", on_tel))
+        every = any_run(run)
+        decl.append(session.liveliness().declare_subscriber(every.all_alive, on_alive, history=True))
+        decl.append(session.declare_subscriber(every.telemetry_all, on_tel))
         swarm: dict[str, Any] | None = None
         agents: dict[int, dict[str, Any]] = {}
         events: deque[dict[str, Any]] = deque(maxlen=50)
@@ -92,36 +96,44 @@ def monitor_live(conf: zenoh.Config, run: str | None, *, frames: int | None = No
                     kind, key, val = inbox.get(timeout=left)
                 except queue.Empty:
                     break
-                parts = key.split("/")
-                if run is None and kind == "alive" and parts[2:4] == ["alive", "world"] and val:
-                    run = parts[1]  # follow the first run whose world appears
-                if run is None or parts[1] != run:
+                key_run = run_of(key)
+                p = RunKeys(key_run).parse(key) if key_run else None
+                if p is None:
+                    continue  # not a key of antiflock's schema
+                if run is None and p.kind == "alive_world" and val:
+                    run = key_run  # follow the first run whose world appears
+                if run is None or key_run != run:
                     continue
                 if kind == "alive":
                     if val:
                         alive.add(key)
                     else:
                         alive.discard(key)
-                    if parts[3] == "world":
+                    if p.kind == "alive_world":
                         seen_world = seen_world or bool(val)
                         ended = ended or (seen_world and not val)
                     continue
                 try:
-                    data = json.loads(val)  # type: ignore[arg-type]
-                except ValueError:
+                    data = decode_json(val, "telemetry", 4 * 1024 * 1024)  # type: ignore[arg-type]
+                except ProtocolError:
                     continue
-                if parts[3] == "swarm":
+                if p.kind == "telemetry_swarm" and isinstance(data, dict):
                     swarm = data
-                elif parts[3] == "agent" and isinstance(data, dict):
-                    agents[int(parts[4])] = data
-                elif parts[3] == "events":
+                elif p.kind == "telemetry_agent" and isinstance(data, dict) and p.uav is not None:
+                    agents[p.uav] = data
+                elif p.kind == "telemetry_events" and isinstance(data, dict):
                     events.append(data)
             if run is None:
                 if time.monotonic() > deadline:
                     print("antiflock monitor: no run seen", file=sys.stderr)
                     return 1
                 continue
-            frame = render(run, swarm, agents, events, alive, ended)
+            try:
+                frame = render(run, swarm, agents, events, alive, ended)
+            except (KeyError, TypeError, ValueError, AttributeError):  # telemetry of the wrong shape
+                swarm, agents = None, {}
+                events.clear()
+                frame = render(run, None, {}, events, alive, ended) + "\n(malformed telemetry ignored)"
             out.write(frame + "\n\n" if plain else "\x1b[H\x1b[2J" + frame + "\n")
             out.flush()
             drawn += 1

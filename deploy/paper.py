@@ -21,9 +21,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 import numpy as np
 
+from antiflock_agents.mission import PAPER_OBSTACLES, Event, MissionSpec
 from antiflock_agents.params import Params
-from sim_world.events import Event
-from sim_world.mission import PAPER_OBSTACLES, MissionSpec
 
 from .experiment import Job, mean_curves, run_jobs, write_rows
 from .plots import _draw_obstacles, plot_run

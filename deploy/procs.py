@@ -21,32 +21,30 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
-__all__ = ["ASLR_ENV", "PARENT_ENV", "Child", "ProcessGroup", "cpu_seconds", "die_with_parent", "fixed_layout",
+__all__ = ["PARENT_ENV", "Child", "ProcessGroup", "cpu_seconds", "die_with_parent", "fixed_layout",
            "free_port", "python_cmd"]
 
 #: set by :meth:`ProcessGroup.start` to the owner's pid; a child that sees it asks the
 #: kernel for SIGTERM when that owner dies (even by SIGKILL) — see :func:`die_with_parent`
 PARENT_ENV = "ANTIFLOCK_PARENT_PID"
 
-#: ``keep`` leaves address-space randomisation on for the children (see :func:`fixed_layout`)
-ASLR_ENV = "ANTIFLOCK_ASLR"
 _ADDR_NO_RANDOMIZE = 0x0040000  # <linux/personality.h>
 _QUERY = 0xFFFFFFFF  # personality(0xffffffff) reads without changing
 
 
 @contextlib.contextmanager
-def fixed_layout() -> Iterator[bool]:
-    """While inside, processes this thread starts run without address-space randomisation
-    (Linux ``personality(ADDR_NO_RANDOMIZE)``, what ``setarch -R`` does), so that every
-    antiflock process maps the interpreter, numpy and Zenoh at the same addresses. Seven or
-    more Python processes take turns on two cores every tick; with one layout, the
-    address-indexed state one leaves in the CPU (branch targets, predictor history) serves
-    the next instead of being useless to it: distributed lockstep ran 15–30 % faster at
-    N = 5–20 on the 2-core VM (docs/benchmarks.md). The flag is per thread and inherited by
+def fixed_layout(enabled: bool = True) -> Iterator[bool]:
+    """A benchmarking switch, off unless asked for (``antiflock run --fixed-layout``): while
+    inside, processes this thread starts run *without* address-space randomisation (Linux
+    ``personality(ADDR_NO_RANDOMIZE)``, what ``setarch -R`` does), so that every antiflock
+    process maps the interpreter, numpy and Zenoh at the same addresses. Seven or more Python
+    processes taking turns on two cores then keep each other's address-indexed CPU state
+    (branch targets, predictor history) useful: distributed lockstep ran 15–30 % faster at
+    N = 5–20 on the 2-core VM (docs/benchmarks.md). It gives up a hardening of processes that
+    parse network input, so it is never the default. The flag is per thread and inherited by
     children only; this process's own layout is untouched and the old value is restored on
-    exit. ``ANTIFLOCK_ASLR=keep`` in the environment keeps randomisation; a no-op off Linux.
-    Yields whether the children get the fixed layout."""
-    if not sys.platform.startswith("linux") or os.environ.get(ASLR_ENV, "").lower() == "keep":
+    exit; a no-op off Linux. Yields whether the children get the fixed layout."""
+    if not enabled or not sys.platform.startswith("linux"):
         yield False
         return
     import ctypes
@@ -166,8 +164,14 @@ class Child:
 class ProcessGroup:
     """Every child of a run. Leaving the ``with`` block stops and reaps all of them."""
 
-    def __init__(self, log_dir: Path) -> None:
+    def __init__(self, log_dir: Path, *, fixed_layout: bool = False, env: dict[str, str] | None = None) -> None:
+        """``fixed_layout``: start children without address-space randomisation (a
+        benchmarking option, see :func:`fixed_layout`). ``env``: variables every child gets
+        on top of this process's environment — except ``ZENOH_RUNTIME``, which a child gets
+        only from ``env`` (this process's own is its role's default, not the child's)."""
         self.log_dir = Path(log_dir)
+        self.fixed_layout = fixed_layout
+        self.env = dict(env or {})
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.children: list[Child] = []
 
@@ -181,11 +185,12 @@ class ProcessGroup:
               env: dict[str, str] | None = None) -> Child:
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "ab")  # noqa: SIM115 - owned by the Child, closed in stop_all
-        with fixed_layout():
+        with fixed_layout(self.fixed_layout):
             popen = subprocess.Popen(
                 list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if pipe_stdout else log, stderr=log,
                 start_new_session=True,
-                env={**os.environ, **(env or {}), "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())})
+                env={**{k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}, **self.env, **(env or {}),
+                     "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())})
         child = Child(name, popen, log_path, log)
         self.children.append(child)
         return child

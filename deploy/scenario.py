@@ -15,22 +15,37 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
-from antiflock_agents.errors import AntiflockError, ConfigError
-from antiflock_agents.geometry import Circle, Obstacle, Polygon, Rect
+from antiflock_agents.errors import ConfigError, ScenarioError
+from antiflock_agents.geometry import MAX_VERTICES, Circle, Grid, Obstacle, Polygon, Rect
+from antiflock_agents.mission import EVENT_KINDS, LIMITS, Event, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
 from antiflock_agents.policy import POLICIES
-from sim_world.events import EVENT_KINDS, Event
-from sim_world.mission import MissionSpec
-from sim_world.radio import RadioConfig
 
-__all__ = ["Scenario", "ScenarioError", "load_scenario", "parse_latency"]
+__all__ = ["MAX_FILE_BYTES", "MAX_SPEED", "Scenario", "ScenarioError", "load_scenario", "parse_latency", "preflight",
+           "read_toml"]
 
 
-class ScenarioError(AntiflockError, ValueError):
-    def __init__(self, path: str, problems: list[tuple[str, str]]) -> None:
-        self.path = path
-        self.problems = problems
-        super().__init__("\n".join(f"{path}: {key}: {why}" for key, why in problems))
+#: the largest scenario (or experiment) file read: anything bigger is a mistake, not a mission
+MAX_FILE_BYTES = 1024 * 1024
+#: the fastest a realtime run may be asked to go (simulated seconds per wall second)
+MAX_SPEED = 1000.0
+
+
+def preflight(spec: MissionSpec) -> None:
+    """What only flying the mission would otherwise find out, checked before anything
+    starts: a cell is left to cover, and the swarm can be placed (outside obstacles, d_o
+    apart). Raises ``ConfigError`` naming the field."""
+    from sim_world.initial import initial_poses
+    from sim_world.metrics import GroundTruth
+
+    truth = GroundTruth(spec.params, Grid.from_params(spec.params), spec.obstacles, spec.uavs)
+    if not truth.coverable.any():
+        raise ConfigError("obstacles", "cover the whole area: no cell is left to cover")
+    if spec.initial is None:
+        try:
+            initial_poses(spec.params, spec.uavs, spec.seed, spec.obstacles)
+        except ValueError as exc:
+            raise ConfigError("uavs", str(exc)) from None
 
 
 @dataclass(frozen=True, slots=True)
@@ -146,8 +161,8 @@ def _obstacle(c: _Checker, ob: Any, where: str) -> Obstacle | None:
             centre, size = c.point(ob.get("center"), f"{where}.center"), c.point(ob.get("size"), f"{where}.size")
             return Rect.centred(centre[0], centre[1], size[0], size[1]) if centre and size else None
         verts = ob.get("vertices")
-        if not isinstance(verts, list) or len(verts) < 3:
-            c.bad(f"{where}.vertices", "must be a list of at least 3 [x, y] points")
+        if not isinstance(verts, list) or not 3 <= len(verts) <= MAX_VERTICES:
+            c.bad(f"{where}.vertices", f"must be a list of 3 to {MAX_VERTICES} (the limit) [x, y] points")
             return None
         pts = [c.point(v, f"{where}.vertices[{i}]") for i, v in enumerate(verts)]
         return Polygon(tuple(p for p in pts if p)) if all(pts) else None  # type: ignore[misc]
@@ -185,6 +200,9 @@ def _radio(c: _Checker, t: dict[str, Any], where: str, base: RadioConfig,
 def _events(c: _Checker, raw: Any, n0: int, duration: float) -> tuple[Event, ...]:
     if not isinstance(raw, list):
         c.bad("events", "must be an array of tables ([[events]])")
+        return ()
+    if len(raw) > LIMITS["events"]:
+        c.bad("events", f"{len(raw)} events, more than the limit of {LIMITS['events']}")
         return ()
     out: list[Event] = []
     n, last = n0, -math.inf
@@ -269,15 +287,32 @@ def _events(c: _Checker, raw: Any, n0: int, duration: float) -> tuple[Event, ...
     return tuple(out)
 
 
+def read_toml(path: Path) -> dict[str, Any]:
+    """A TOML file as a table: at most :data:`MAX_FILE_BYTES`, UTF-8, valid TOML; anything
+    else is a :class:`ScenarioError` naming the file and the problem."""
+    name = str(path)
+    try:
+        size = path.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(name, [("(file)", f"{size} bytes, more than the limit of {MAX_FILE_BYTES}")])
+        with open(path, "rb") as f:
+            data = f.read(MAX_FILE_BYTES + 1)
+    except OSError as exc:
+        raise ScenarioError(name, [("(file)", f"cannot read: {exc.strerror}")]) from None
+    if len(data) > MAX_FILE_BYTES:
+        raise ScenarioError(name, [("(file)", f"more than the limit of {MAX_FILE_BYTES} bytes")])
+    try:
+        return tomllib.loads(data.decode("utf-8"))
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(name, [("(file)", f"not UTF-8 text (byte {exc.start}): is it a TOML file?")]) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(name, [("(syntax)", str(exc))]) from None
+
+
 def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
     name = str(path)
-    try:
-        raw = tomllib.loads(path.read_text())
-    except OSError as exc:
-        raise ScenarioError(name, [("(file)", f"cannot read: {exc.strerror}")]) from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(name, [("(syntax)", str(exc))]) from None
+    raw = read_toml(path)
     c = _Checker()
     c.keys(raw, _TOP, "")
     mission = c.keys(raw.get("mission", {}), _MISSION, "mission")
@@ -323,10 +358,10 @@ def load_scenario(path: str | Path) -> Scenario:
     on_failure = c.choice(mission, "on_failure", "mission", "remove", ("remove", "fly_on"))
     engine = c.choice(run, "engine", "run", "zenoh", ("zenoh", "inproc"))
     clock = c.choice(run, "clock", "run", "lockstep", ("lockstep", "realtime"))
-    speed = c.number(run, "speed", "run", 1.0, lo=0.0, lo_open=True)
+    speed = c.number(run, "speed", "run", 1.0, lo=0.0, lo_open=True, hi=MAX_SPEED)
     deadline = c.number(run, "deadline", "run", 5.0, lo=0.0, lo_open=True)
 
-    count = c.number(uavs, "count", "uavs", 5, lo=1, hi=1000, integer=True)
+    count = c.number(uavs, "count", "uavs", 5, lo=1, hi=LIMITS["uavs"], integer=True)
     default_policy = c.choice(uavs, "policy", "uavs", "antiflock", POLICIES)
     policies = [default_policy] * count
     per = uavs.get("policies", {})
@@ -355,6 +390,9 @@ def load_scenario(path: str | Path) -> Scenario:
     if not isinstance(obs_raw, list):
         c.bad("obstacles", "must be an array of tables ([[obstacles]])")
         obs_raw = []
+    elif len(obs_raw) > LIMITS["obstacles"]:
+        c.bad("obstacles", f"{len(obs_raw)} obstacles, more than the limit of {LIMITS['obstacles']}")
+        obs_raw = []
     for i, ob in enumerate(obs_raw):
         o = _obstacle(c, ob, f"obstacles[{i}]")
         if o is not None:
@@ -371,6 +409,7 @@ def load_scenario(path: str | Path) -> Scenario:
                            policies=tuple(policies) if len(set(policies)) > 1 else (default_policy,),
                            initial=initial, name=str(raw.get("name", path.stem)), radio=radio,
                            on_failure=on_failure, deadline_s=float(deadline), events=events)
+        preflight(spec)
     except ConfigError as exc:
         raise ScenarioError(name, [(exc.field, exc.reason)]) from None
     return Scenario(spec, engine, clock, float(speed), str(raw.get("description", "")), name)

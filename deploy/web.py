@@ -23,6 +23,9 @@ import numpy as np
 import zenoh
 
 from antiflock_agents.bus import open_session
+from antiflock_agents.errors import ProtocolError
+from antiflock_agents.keys import RunKeys, any_run, run_of
+from antiflock_agents.wire import decode_json
 
 __all__ = ["WebMonitor"]
 
@@ -140,29 +143,33 @@ class WebMonitor:
     def _live(self) -> None:
         assert self.session is not None
         inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        every = any_run(self.run)
         self._decl.append(self.session.declare_subscriber(
-            f"antiflock/{self.run or '*'}/telemetry/**", lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))))
+            every.telemetry_all, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))))
         self._decl.append(self.session.liveliness().declare_subscriber(
-            f"antiflock/{self.run or '*'}/alive/world",
+            every.all_worlds_alive,
             lambda s: inbox.put((str(s.key_expr), b"" if s.kind == zenoh.SampleKind.DELETE else b"+")), history=True))
         while not self.stop.is_set():
             try:
                 key, payload = inbox.get(timeout=0.2)
             except queue.Empty:
                 continue
-            parts = key.split("/")
+            key_run = run_of(key)
+            p = RunKeys(key_run).parse(key) if key_run else None
+            if p is None:
+                continue  # not a key of antiflock's schema
             if self.run is None:
-                self.run = parts[1]
-            if parts[1] != self.run:
+                self.run = key_run
+            if key_run != self.run:
                 continue
-            if parts[2] == "alive":
+            if p.kind == "alive_world":
                 if payload == b"":
                     self.hub.publish("end", {})
                 continue
-            kind = parts[3]
+            kind = p.kind.removeprefix("telemetry_")
             try:
-                data = json.loads(payload)
-            except ValueError:
+                data = decode_json(payload, "telemetry", 4 * 1024 * 1024)
+            except ProtocolError:
                 continue
             if kind == "swarm":
                 self.hub.publish("swarm", data)

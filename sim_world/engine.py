@@ -17,10 +17,9 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.core import AgentCore
+from antiflock_agents.mission import Event, MissionSpec
 
-from .events import Event
 from .metrics import GroundTruth, TickMetrics
-from .mission import MissionSpec
 from .world import Answer, WorldSim
 
 __all__ = ["InprocEngine", "RunResult"]

@@ -24,71 +24,16 @@ from __future__ import annotations
 import math
 from collections import Counter, defaultdict
 from collections.abc import Iterable
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any, Generic, TypeVar
 
 import numpy as np
 
-from antiflock_agents.errors import ConfigError
+from antiflock_agents.mission import RadioConfig
 
 __all__ = ["LatencyHistogram", "LinkStats", "RadioConfig", "RadioMedium"]
 
 M = TypeVar("M")
-LATENCY_KINDS = ("ticks", "constant", "uniform", "exponential")
-
-
-@dataclass(frozen=True, slots=True)
-class RadioConfig:
-    latency: str = "ticks"
-    latency_ticks: int = 1
-    latency_ms: float = 0.0
-    latency_ms_max: float = 0.0
-    loss: float = 0.0
-    loss_edge: float = 0.0
-    bandwidth_bps: float | None = None
-    queue_s: float = 1.0
-    range_m: float | None = None  # None: the mission's Rc
-
-    def __post_init__(self) -> None:
-        if self.latency not in LATENCY_KINDS:
-            raise ConfigError("radio.latency", f"must be one of {', '.join(LATENCY_KINDS)}, got {self.latency!r}")
-        if not isinstance(self.latency_ticks, int) or self.latency_ticks < 1:
-            raise ConfigError("radio.latency_ticks", f"must be an integer >= 1, got {self.latency_ticks!r}")
-        for name in ("latency_ms", "latency_ms_max", "queue_s"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ConfigError(f"radio.{name}", f"must be a finite number >= 0, got {v!r}")
-        if self.latency == "uniform" and self.latency_ms_max < self.latency_ms:
-            raise ConfigError("radio.latency_ms_max", "must be >= radio.latency_ms for a uniform latency")
-        for name in ("loss", "loss_edge"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
-                raise ConfigError(f"radio.{name}", f"must be in [0, 1], got {v!r}")
-        if self.bandwidth_bps is not None and not self.bandwidth_bps > 0:
-            raise ConfigError("radio.bandwidth_bps", f"must be > 0, got {self.bandwidth_bps!r}")
-        if self.range_m is not None and not self.range_m > 0:
-            raise ConfigError("radio.range_m", f"must be > 0, got {self.range_m!r}")
-
-    @property
-    def ideal(self) -> bool:
-        return (self.latency == "ticks" and self.latency_ticks == 1 and self.loss == 0 and self.loss_edge == 0
-                and self.bandwidth_bps is None)
-
-    def with_overrides(self, overrides: dict[str, str]) -> RadioConfig:
-        kinds = {"latency": str, "latency_ticks": int, "latency_ms": float, "latency_ms_max": float,
-                 "loss": float, "loss_edge": float, "bandwidth_bps": float, "queue_s": float, "range_m": float}
-        parsed: dict[str, Any] = {}
-        for k, text in overrides.items():
-            if k not in kinds:
-                raise ConfigError(f"radio.{k}", f"unknown radio setting (known: {', '.join(kinds)})")
-            try:
-                parsed[k] = kinds[k](text)
-            except ValueError:
-                raise ConfigError(f"radio.{k}", f"cannot read {text!r} as {kinds[k].__name__}") from None
-        return replace(self, **parsed)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {f: getattr(self, f) for f in self.__dataclass_fields__}
 
 
 @dataclass(slots=True)

@@ -10,6 +10,7 @@ Every CSV/JSONL line is flushed at the end of its tick.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
@@ -21,7 +22,7 @@ import numpy as np
 
 from .metrics import GroundTruth, TickMetrics
 
-__all__ = ["RunRecorder"]
+__all__ = ["RunRecorder", "finite", "write_json_atomic"]
 
 METRICS_HEADER = "tick,t,coverage,instantaneous,alive,min_separation,out_of_area\n"
 TRAJ_HEADER = "tick,t,uav,x,y,phi,w,alive,target_x,target_y\n"
@@ -31,12 +32,33 @@ def _num(v: float) -> str:
     return repr(float(v)) if math.isfinite(v) else ""
 
 
+def finite(data: Any, depth: int = 0) -> Any:
+    """``data`` with every non-finite float replaced by None (JSON has no NaN), nesting
+    beyond 32 levels cut: whatever reached a summary, it stays writable."""
+    if isinstance(data, float):
+        return data if math.isfinite(data) else None
+    if depth > 32:
+        return None
+    if isinstance(data, dict):
+        return {str(k): finite(v, depth + 1) for k, v in data.items()}
+    if isinstance(data, (list, tuple)):
+        return [finite(v, depth + 1) for v in data]
+    return data
+
+
 def write_json_atomic(path: Path, data: Any) -> None:
+    """Write ``data`` as JSON through a temporary file renamed over ``path``: a reader (or a
+    crash) sees the old file or the new one, never half of one; no ``.tmp`` is left behind."""
     tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "w") as f:
-        json.dump(data, f, indent=2, sort_keys=False, allow_nan=False)
-        f.write("\n")
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=2, sort_keys=False, allow_nan=False)
+            f.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
 
 
 class RunRecorder:
@@ -73,7 +95,7 @@ class RunRecorder:
         self._events.flush()
 
     def summary(self, data: Mapping[str, Any]) -> None:
-        write_json_atomic(self.out / "summary.json", dict(data))
+        write_json_atomic(self.out / "summary.json", finite(dict(data)))
 
     def maps(self, truth: GroundTruth, agent_maps: Mapping[int, np.ndarray]) -> None:
         g = truth.grid

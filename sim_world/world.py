@@ -23,12 +23,11 @@ import numpy as np
 from antiflock_agents.beacon import Beacon
 from antiflock_agents.core import Pose
 from antiflock_agents.geometry import Grid
+from antiflock_agents.mission import Event, MissionSpec
 
-from .events import Event
 from .initial import initial_poses, world_rng
 from .kinematics import step_unicycle
 from .metrics import GroundTruth, TickMetrics
-from .mission import MissionSpec
 from .radio import RadioMedium
 from .recording import RunRecorder
 
@@ -49,6 +48,11 @@ class Answer:
     target_y: float
     beacon: Beacon | None
     known: int = -1  # cells the agent's map knows; -1: not reported
+
+
+#: how a run may end by its own end condition; anything else (``interrupted``, a lost
+#: router, a failed injection, an error) leaves it incomplete
+OWN_END_REASONS = ("coverage_target", "duration", "no_uav_left")
 
 
 def build_summary(spec: MissionSpec, truth: GroundTruth, *, engine: str, ticks: int, wall_s: float,
@@ -117,6 +121,8 @@ class WorldSim:
         self._unwritten_row: tuple[Any, ...] | None = None
         self._unwritten_summary: dict[str, Any] | None = None
         self.restarts = 0
+        self.unscripted_losses: list[dict[str, Any]] = []  # UAVs lost to something the scenario did not do
+        self.incidents: dict[str, int] = {}  # other reasons the run is not what its scenario and seed say
         self.event_counts: dict[str, int] = {}
         self.on_event: Callable[[dict[str, Any]], None] | None = None
         # realtime worlds deliver radio by timers: (receiver, beacon, delay s) per reception
@@ -126,16 +132,25 @@ class WorldSim:
     def pose(self, i: int) -> Pose:
         return Pose(float(self.x[i]), float(self.y[i]), float(self.phi[i]))
 
+    def sent_pose(self, i: int) -> tuple[float, float, float]:
+        """UAV i's pose as the tick being answered carried it (poses move only in end_tick)."""
+        return float(self.x[i]), float(self.y[i]), float(self.phi[i])
+
     def live(self) -> list[int]:
         return np.flatnonzero(self.alive).tolist()
 
     def due_events(self, k: int) -> list[Event]:
         """The timeline's events for tick k, in order. Medium changes (radio, partition,
         heal) are applied here; process events are returned for the engine to carry out."""
+        return [ev for _, ev in self.due_events_indexed(k)]
+
+    def due_events_indexed(self, k: int) -> list[tuple[int, Event]]:
+        """As :meth:`due_events`, with each process event's index in the timeline (a
+        supervisor checks that what it is asked to do is that event of the scenario)."""
         T = self.spec.params.T
         out = []
         while self._next_event < len(self.spec.events) and self.spec.events[self._next_event].tick(T) <= k:
-            ev = self.spec.events[self._next_event]
+            index, ev = self._next_event, self.spec.events[self._next_event]
             self._next_event += 1
             if ev.kind == "radio":
                 self.radio.config = replace(self.radio.config, **ev.radio)
@@ -148,7 +163,7 @@ class WorldSim:
                 self.event(k, "healed")
             else:
                 self.event(k, f"inject_{ev.kind}", uav=ev.uav)
-                out.append(ev)
+                out.append((index, ev))
         return out
 
     def deliver(self, k: int) -> dict[int, list[Beacon]]:
@@ -225,10 +240,14 @@ class WorldSim:
         if self.on_event:
             self.on_event({"tick": k, "t": round(t, 6), "event": kind, **fields})
 
-    def fail(self, k: int, i: int, reason: str, **fields: Any) -> None:
-        """A UAV is lost (its agent died). ``remove``: it stops; ``fly_on``: it keeps its last command."""
+    def fail(self, k: int, i: int, reason: str, *, scripted: bool = True, **fields: Any) -> None:
+        """A UAV is lost (its agent died). ``remove``: it stops; ``fly_on``: it keeps its last
+        command. ``scripted``: the scenario caused it (a kill); an unscripted loss leaves the
+        run incomplete."""
         if self.failed[i]:
             return
+        if not scripted:
+            self.unscripted_losses.append({"tick": k, "uav": i, "reason": reason})
         self.failed[i] = True
         if self.spec.on_failure == "remove":
             self.alive[i] = False
@@ -317,11 +336,32 @@ class WorldSim:
             if summary is not None:
                 self.rec.summary(summary)
 
-    def summary(self, complete: bool, reason: str | None = None) -> dict[str, Any]:
+    def incident(self, what: str, n: int = 1) -> None:
+        """Something happened that makes this run not the pure outcome of its scenario and
+        seed (a lockstep deadline missed, two answers for one tick, a failed injection):
+        counted by ``what``; any incident leaves the run incomplete."""
+        if len(self.incidents) < 32 or what in self.incidents:
+            self.incidents[what] = self.incidents.get(what, 0) + n
+
+    def shortfalls(self, reason: str) -> list[str]:
+        """Why a run that ended for ``reason`` is not complete (empty: it is)."""
+        out = [] if reason in OWN_END_REASONS else [f"ended by {reason}, not by its own end condition"]
+        if self.unscripted_losses:
+            lost = sorted({e["uav"] for e in self.unscripted_losses})
+            out.append(f"{len(lost)} UAV(s) lost to something the scenario did not do: {lost[:20]}")
+        out += [f"{what} ({n}×)" for what, n in self.incidents.items()]
+        return out
+
+    def summary(self, final: bool, reason: str | None = None) -> dict[str, Any]:
         sim = max(self.ticks - 1, 1) * self.spec.params.T
+        short = self.shortfalls(reason or "unknown") if final else []
         s = build_summary(self.spec, self.truth, engine=self.engine, ticks=self.ticks,
-                          wall_s=time.perf_counter() - self.start, complete=complete,
+                          wall_s=time.perf_counter() - self.start, complete=final and not short,
                           **self.radio.stats(self.spec.uavs, sim), **self.extra)
+        s["finished"] = final
+        s["incomplete_because"] = short if final else []
+        s["unscripted_losses"] = self.unscripted_losses[:100]
+        s["incidents"] = dict(self.incidents)
         s["uavs_failed"] = int(self.failed.sum())
         s["uavs_total"] = int(self.x.size)
         s["restarts"] = self.restarts

@@ -1,12 +1,26 @@
 """The world process: physics, radio and recording for agents that live elsewhere.
 
+Shape: a thin I/O shell around two pure pieces — :class:`~sim_world.world.WorldSim` (one
+tick of the world) and :class:`~sim_world.roster.Roster` (the world's view of each agent
+process, a state machine with a transition table). The shell is one ``asyncio.TaskGroup``:
+the mission (waiting for agents, the clock loop, collecting reports), a telemetry reader,
+and a stopper that ends the group on SIGTERM/SIGINT, so that a signal reaches every wait,
+whatever the phase. Inbound traffic comes on separate bounded queues: control (commands and
+liveliness, in arrival order), agent telemetry, reports and supervisor replies, so that
+control traffic never waits behind telemetry.
+
+Every input is checked where it arrives (docs/protocol.md, Validation): the key must name a
+UAV of this run, the payload must decode, the sender must be the process bound to that UAV
+(its Zenoh id), a command must answer the tick asked and carry the pose the world sent. What
+fails is counted by reason and ignored; what only a forger or a second sender could cause
+(two answers for one tick) is an *incident* that leaves the run incomplete.
+
 Lockstep (``clock = "lockstep"``), per tick k:
-  1. apply liveliness changes: a vanished token fails the UAV (DESIGN.md failure
-     semantics); a token that comes back makes the UAV eligible to rejoin;
-  2. send every live UAV a ``TickMsg`` with its pose and the beacons delivered at k;
-  3. wait until every *responsive* live agent has answered for k or ``deadline_s`` passes;
-     an agent that misses is marked unresponsive (its last command is held, misses are
-     counted, the world stops waiting for it) and rejoins when it answers a tick again;
+  1. carry out the scenario's process events of tick k (the supervisors act, the world
+     waits for the outcome on liveliness);
+  2. send every recipient a ``TickMsg`` with its pose and the beacons delivered at k;
+  3. wait until every waited-for agent has answered for k or ``deadline_s`` passes; an
+     agent that misses is unresponsive (its last command is held) until it answers again;
   4. ``WorldSim.end_tick``: metrics, recording, radio routing, kinematics.
 
 Realtime (``clock = "realtime"``): tick k starts at wall time k·T/speed; the world
@@ -26,7 +40,7 @@ import os
 import signal
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,30 +49,34 @@ import zenoh
 
 from antiflock_agents.beacon import Beacon
 from antiflock_agents.bus import BoundedQueue, LivelinessChange, Received, TelemetryPublisher, ZenohBus
-from antiflock_agents.coverage import decode_delta
-from antiflock_agents.errors import ProtocolError
+from antiflock_agents.coverage import decode_delta, max_encoded_delta
+from antiflock_agents.errors import ClaimError, ProtocolError
 from antiflock_agents.keys import RunKeys
+from antiflock_agents.mission import PROCESS_KINDS, Event, MissionSpec
+from antiflock_agents.rejections import Rejections
 from antiflock_agents.wire import (
     JSON,
+    MAX_TELEMETRY,
     MSGPACK,
     RadioMsg,
     StatusMsg,
     SupervisorRequest,
     TickMsg,
+    decode_agent_telemetry,
     decode_command,
     decode_report,
     decode_supervisor_reply,
     encode,
 )
 
-from .events import PROCESS_KINDS, Event
 from .metrics import TickMetrics
-from .mission import MissionSpec
+from .roster import Effect, Roster
 from .world import Answer, WorldSim
 
-__all__ = ["WorldConfig", "run_world"]
+__all__ = ["EXIT_INCOMPLETE", "WorldConfig", "run_world"]
 
 log = logging.getLogger("antiflock.world")
+EXIT_INCOMPLETE = 3  # the run ended, but not by its own end condition or not as its scenario says
 
 
 @dataclass(frozen=True, slots=True)
@@ -71,59 +89,66 @@ class WorldConfig:
     report_grace_s: float = 3.0
     telemetry_every: int = 5
     owner_pid: int | None = None  # the launcher that started this world, if one did
+    supervisor_timeout_s: float = 30.0
 
 
-@dataclass(slots=True)
-class _AgentState:
-    token: bool = False  # liveliness token present
-    responsive: bool = True
-    misses: int = 0
-    late: int = 0
-    last_answer_tick: int = -1
-    rejoin_pending: bool = False
-    generation: int = 0  # liveliness tokens seen (a restarted process brings a new one)
-    thawed: bool = False  # just thawed on purpose: wait for its answer (lockstep stays exact)
-    answer_ms: list[float] = field(default_factory=list)  # lockstep: tick sent → command received
+class _Stop(Exception):
+    """Ends the world's task group: ``reason`` becomes the run's ``end_reason``."""
 
-
-@dataclass(slots=True)
-class _Counters:
-    rejected: dict[str, int] = field(default_factory=dict)
-
-    def reject(self, reason: str) -> None:
-        n = self.rejected[reason] = self.rejected.get(reason, 0) + 1
-        if n == 1 or n % 100 == 0:
-            log.warning("dropped a malformed message (%s), %d so far", reason, n)
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(detail or reason)
+        self.reason = reason
+        self.detail = detail
 
 
 class _World:
     def __init__(self, spec: MissionSpec, cfg: WorldConfig, bus: ZenohBus) -> None:
         self.spec, self.cfg, self.bus = spec, cfg, bus
         self.keys = RunKeys(cfg.run_id)
-        self.sim = WorldSim(spec, cfg.out, "zenoh")
-        self.sim.on_event = self._publish_event
-        self.inq: BoundedQueue[Received | LivelinessChange] = BoundedQueue(65536)
-        self.reports: BoundedQueue[Received] = BoundedQueue(4096)
-        self.agents = {i: _AgentState() for i in range(spec.max_uavs)}
-        self.replies: BoundedQueue[Received] = BoundedQueue(1024)
-        self.supervisors: set[str] = set()  # hosts whose supervisor is present
-        self.expect_gone: dict[int, str] = {}  # uav → reason, for injected kills and restarts
+        self.zid = bus.zid
+        self.sim: WorldSim | None = None
+        self.roster = Roster(spec.max_uavs)
+        g = spec.params
+        self.max_command = max_encoded_delta(g.nx, g.ny) + 4096
+        # control traffic in arrival order (a command after the token it depends on), apart
+        # from telemetry, reports and supervisor replies
+        self.control: BoundedQueue[Received | LivelinessChange] = BoundedQueue(
+            65536, max_bytes=max(64 * 1024 * 1024, 4 * spec.max_uavs * self.max_command))
+        self.telemetry_in: BoundedQueue[Received] = BoundedQueue(4096, "drop_oldest", max_bytes=8 * 1024 * 1024)
+        self.reports: BoundedQueue[Received] = BoundedQueue(4096, max_bytes=max(64 * 1024 * 1024,
+                                                                                2 * spec.max_uavs * self.max_command))
+        self.replies: BoundedQueue[Received] = BoundedQueue(1024, max_bytes=1024 * 1024)
+        self.supervisors: dict[str, set[str]] = {}  # host → Zenoh ids of its live supervisor(s)
         self._req = 0
         self._pubs: dict[tuple[str, int], zenoh.Publisher] = {}
         self._tick_sent_at: float | None = None
+        self.answer_ms: dict[int, list[float]] = {}
         self.agent_telemetry: dict[int, dict[str, Any]] = {}
-        self.counters = _Counters()
-        self.stop = asyncio.Event()
+        self.rejected = Rejections(log)
+        self.duplicate_worlds: set[str] = set()
         self.wait_s = 0.0  # wall time spent waiting for agents (lockstep)
+        self.k = 0  # the tick being worked on
+        self.answered: dict[int, int] = {}  # uav → tick of its last command taken (duplicates are incidents)
+
+    # -- set-up ----------------------------------------------------------------------------
+
+    def claim(self) -> None:
+        """This run's world token; refuse if another world of the run is live (before
+        anything is written: a refused world leaves the run directory alone)."""
+        others = self.bus.claim(self.keys.world_alive(self.zid), self.keys.all_worlds_alive)
+        if others:
+            raise ClaimError(f"run {self.cfg.run_id} already has a live world ({others[0].rsplit('/', 1)[1]}): "
+                             f"refusing to start a second one")
 
     def declare(self) -> None:
         k = self.keys
-        self.bus.subscribe(k.all_commands, self.inq)  # type: ignore[arg-type]
-        self.bus.watch_liveliness(k.all_agents_alive, self.inq)  # type: ignore[arg-type]
-        self.bus.watch_liveliness(k.all_supervisors_alive, self.inq)  # type: ignore[arg-type]
-        self.bus.subscribe(k.all_reports, self.reports)
-        self.bus.subscribe(k.supervisor_reply, self.replies)
-        self.bus.subscribe(k.all_agent_telemetry, self.inq)  # type: ignore[arg-type]
+        self.sim = WorldSim(self.spec, self.cfg.out, "zenoh")
+        self.sim.on_event = self._publish_event
+        self.bus.subscribe(k.all_commands, self.control, max_payload=self.max_command)  # type: ignore[arg-type]
+        self.bus.watch_liveliness(k.all_alive, self.control)  # type: ignore[arg-type]
+        self.bus.subscribe(k.all_reports, self.reports, max_payload=self.max_command)
+        self.bus.subscribe(k.supervisor_reply, self.replies, max_payload=4096)
+        self.bus.subscribe(k.all_agent_telemetry, self.telemetry_in, max_payload=MAX_TELEMETRY)
         self.status_pub = self.bus.publisher(k.world_status, MSGPACK)
         self.sup_pub = self.bus.publisher(k.supervisor_request, MSGPACK)
         self.swarm_pub = self.bus.telemetry_publisher(k.telemetry_swarm)
@@ -131,11 +156,12 @@ class _World:
         self.coverage_pub = self.bus.telemetry_publisher(k.telemetry_coverage)
         self.scenario_pub = self.bus.telemetry_publisher(k.telemetry_scenario)
         self._uav_pubs: dict[int, TelemetryPublisher] = {}
-        self._scenario_json = json.dumps(self.spec.to_dict() | {"run_id": self.cfg.run_id}).encode()
+        resolved = self.spec.to_dict() | {"run_id": self.cfg.run_id, "engine": "zenoh", "clock": self.cfg.clock,
+                                          "speed": self.cfg.speed}
+        self._scenario_json = json.dumps(resolved).encode()
         self.bus.serve(k.world_scenario, self._scenario_json, JSON)  # agents without a scenario file ask
         for i in range(self.spec.uavs):
             self._pub("tick", i)
-        self.bus.token(k.world_alive)
 
     def _pub(self, kind: str, i: int) -> zenoh.Publisher:
         """Per-UAV publishers, declared on first use (spawned UAVs get theirs late)."""
@@ -151,101 +177,136 @@ class _World:
             pub = self._uav_pubs[i] = self.bus.telemetry_publisher(self.keys.telemetry_uav(i))
         return pub
 
+    @property
+    def world(self) -> WorldSim:
+        assert self.sim is not None
+        return self.sim
+
     # -- inbound -----------------------------------------------------------------------
 
     def _publish_event(self, rec: dict[str, Any]) -> None:
         self.event_pub.put(json.dumps(rec).encode())
 
+    def _effects(self, k: int, fx: list[Effect]) -> None:
+        sim = self.world
+        for e in fx:
+            if e.kind == "fail":
+                fields = dict(e.fields)
+                scripted = bool(fields.pop("scripted", False))
+                if e.uav < sim.x.size:
+                    sim.fail(k, e.uav, e.name, scripted=scripted, **fields)
+            elif e.kind == "rejoin":
+                sim.rejoin(k, e.uav)
+            elif e.kind == "event":
+                sim.event(k, e.name, uav=e.uav, **e.fields)
+            # "bound" is handled where a process event waits for it
+
     def _on_liveliness(self, k: int, ch: LivelinessChange) -> None:
-        if ch.key.startswith(self.keys.base + "/alive/supervisor/"):
-            host = ch.key.rsplit("/", 1)[1]
-            (self.supervisors.add if ch.alive else self.supervisors.discard)(host)
+        p = self.keys.parse(ch.key)
+        if p is None:
+            self.rejected.add("liveliness: not a token of this run's schema", ch.key[:80])
             return
-        uav = RunKeys.uav_of(ch.key, "alive")
-        if uav is None or uav not in self.agents:
-            self.counters.reject(f"liveliness: unknown key {ch.key[:80]}")
+        if p.kind == "alive_supervisor":
+            assert p.host is not None and p.zid is not None
+            zids = self.supervisors.setdefault(p.host, set())
+            (zids.add if ch.alive else zids.discard)(p.zid)
+            if not zids:
+                del self.supervisors[p.host]
             return
-        st = self.agents[uav]
-        st.token = ch.alive
-        if ch.alive:
-            st.generation += 1
-            if uav < self.sim.x.size and self.sim.failed[uav] and uav not in self.expect_gone:
-                st.rejoin_pending = True
-                self.sim.event(k, "agent_returned", uav=uav)
+        if p.kind == "alive_world":
+            if p.zid is not None and p.zid != self.zid and ch.alive and p.zid not in self.duplicate_worlds:
+                self.duplicate_worlds.add(p.zid)
+                if len(self.duplicate_worlds) <= 100:
+                    self.world.event(k, "duplicate_world_refused", zid=p.zid)
             return
-        if uav in self.expect_gone:
-            if self.expect_gone[uav] == "killed":
-                del self.expect_gone[uav]
-                self.sim.fail(k, uav, "killed", last_answer_tick=st.last_answer_tick)
-            return  # a restart: the new process is on its way
-        if uav in self.sim.frozen:
-            self.sim.event(k, "lost_contact_while_frozen", uav=uav)
+        if p.kind != "alive_agent" or p.uav not in self.roster:
+            self.rejected.add("liveliness: a token for a UAV id this run does not have")
             return
-        if uav < self.sim.x.size:
-            self.sim.fail(k, uav, "liveliness lost", last_answer_tick=st.last_answer_tick)
+        assert p.uav is not None and p.zid is not None
+        self._effects(k, self.roster.token(p.uav, p.zid, ch.alive, k))
 
     def _on_command(self, k: int, r: Received, answers: dict[int, Answer]) -> int | None:
         """Handle one command; returns the UAV id if it answered tick ``k``."""
-        uav = RunKeys.uav_of(r.key, "command")
-        if uav is None or uav not in self.agents:
-            self.counters.reject(f"command on unknown key {r.key[:80]}")
+        p = self.keys.parse(r.key)
+        if p is None or p.kind != "command" or p.uav not in self.roster:
+            self.rejected.add("command: on a key of no UAV of this run", r.key[:80])
             return None
+        assert p.uav is not None
+        sim, uav = self.world, p.uav
         try:
-            msg = decode_command(r.payload, uav)
+            msg = decode_command(r.payload, uav, self.spec.max_uavs - 1, self.max_command)
         except ProtocolError as exc:
-            self.counters.reject(f"command: {exc}")
+            self.rejected.add(exc.reason, str(exc))
             return None
-        if uav >= self.sim.x.size:
-            self.counters.reject(f"command from UAV {uav}, which does not fly (yet)")
+        if uav >= sim.x.size:
+            self.rejected.add("command: from a UAV that does not fly (yet)")
             return None
-        st = self.agents[uav]
+        view = self.roster[uav]
+        if msg.agent != view.zid:
+            self.rejected.add("command: not from the process that flies this UAV")
+            return None
+        if not self.roster.accepts(uav, msg.agent):
+            return None  # failed, frozen, being replaced: its answer does not count
+        if self.answered.get(uav, -1) >= msg.tick:
+            sim.incident("two answers from one agent for one tick (a forged or duplicated sender?)")
+            self.rejected.add("command: a second answer for an answered tick")
+            return None
         if self.cfg.clock == "lockstep" and msg.tick != k:
-            st.late += 1
+            view.late += 1
             return None
-        if self.sim.failed[uav] and not st.rejoin_pending:
+        b = msg.beacon
+        if self.cfg.clock == "lockstep" and (b.tick != k or (b.x, b.y, b.phi) != sim.sent_pose(uav)):
+            self.rejected.add("command: its beacon does not carry the pose the world sent")
             return None
-        st.last_answer_tick = msg.tick
-        if self._tick_sent_at is not None and len(st.answer_ms) < 100_000:
-            st.answer_ms.append(1000.0 * (time.perf_counter() - self._tick_sent_at))
+        self.answered[uav] = msg.tick
+        if self._tick_sent_at is not None:
+            ms = self.answer_ms.setdefault(uav, [])
+            if len(ms) < 100_000:
+                ms.append(1000.0 * (time.perf_counter() - self._tick_sent_at))
         answers[uav] = Answer(msg.w, msg.target_x, msg.target_y, msg.beacon, msg.known)
         return uav
-
-    def _on_agent_telemetry(self, r: Received) -> None:
-        uav = RunKeys.uav_of(r.key, "telemetry")
-        try:
-            data = json.loads(r.payload)
-            if uav is None or not isinstance(data, dict) or data.get("uav") != uav:
-                raise ValueError("not this agent's telemetry")
-        except ValueError as exc:
-            self.counters.reject(f"agent telemetry: {exc}")
-            return
-        self.agent_telemetry[uav] = data
 
     def _dispatch(self, k: int, item: Received | LivelinessChange, answers: dict[int, Answer]) -> int | None:
         if isinstance(item, LivelinessChange):
             self._on_liveliness(k, item)
             return None
-        if "/telemetry/" in item.key:
-            self._on_agent_telemetry(item)
-            return None
         return self._on_command(k, item, answers)
 
     def _drain(self, k: int, answers: dict[int, Answer]) -> None:
-        while not self.inq.empty():
-            self._dispatch(k, self.inq.get_nowait(), answers)
+        while not self.control.empty():
+            self._dispatch(k, self.control.get_nowait(), answers)
+
+    async def telemetry_reader(self) -> None:
+        """Agent telemetry (JSON), checked field by field; kept only from the bound process."""
+        while True:
+            r = await self.telemetry_in.get()
+            p = self.keys.parse(r.key)
+            if p is None or p.kind != "telemetry_agent" or p.uav not in self.roster:
+                self.rejected.add("agent telemetry: on a key of no UAV of this run")
+                continue
+            assert p.uav is not None
+            try:
+                data = decode_agent_telemetry(r.payload, p.uav, self.spec.max_uavs - 1)
+            except ProtocolError as exc:
+                self.rejected.add(f"agent {exc.reason}", str(exc))
+                continue
+            if data["zid"] != self.roster[p.uav].zid:
+                self.rejected.add("agent telemetry: not from the process that flies this UAV")
+                continue
+            self.agent_telemetry[p.uav] = data
 
     # -- outbound ----------------------------------------------------------------------
 
-    def _recipients(self) -> list[int]:
-        sim = self.sim
-        return [i for i in range(sim.x.size)
-                if (sim.alive[i] and not sim.failed[i] and i not in sim.frozen) or self.agents[i].rejoin_pending]
-
     def _send_ticks(self, k: int, deliveries: dict[int, list[Beacon]]) -> list[int]:
-        rec = self._recipients()
+        sim = self.world
+        rec = self.roster.recipients(range(sim.x.size))
+        realtime = self.cfg.clock == "realtime"
         for i in rec:
-            pose = self.sim.pose(i)
-            self._pub("tick", i).put(encode(TickMsg(i, k, pose.x, pose.y, pose.phi, tuple(deliveries.get(i, ())))))
+            pose = sim.pose(i)
+            zid = self.roster[i].zid
+            assert zid is not None
+            self._pub("tick", i).put(encode(TickMsg(i, k, pose.x, pose.y, pose.phi, tuple(deliveries.get(i, ())),
+                                                    self.zid, zid, realtime)))
         return rec
 
     # -- failure injection -------------------------------------------------------------
@@ -259,58 +320,62 @@ class _World:
         with contextlib.suppress(TimeoutError):
             async with asyncio.timeout(timeout):
                 while not done():
-                    self._dispatch(k, await self.inq.get(), scratch)
+                    self._dispatch(k, await self.control.get(), scratch)
         return done()
 
-    async def _ask(self, action: str, uav: int, timeout: float = 30.0) -> None:
+    async def _ask(self, action: str, uav: int, event: int) -> None:
+        """Ask the supervisors to act, as scenario event ``event`` says; the answer must come
+        from a live supervisor. No answer (or a refusal) ends the run honestly."""
         self._req += 1
         req = self._req
-        self.sup_pub.put(encode(SupervisorRequest(req, action, uav)))
+        self.sup_pub.put(encode(SupervisorRequest(req, action, uav, event, self.zid)))
         try:
-            async with asyncio.timeout(timeout):
+            async with asyncio.timeout(self.cfg.supervisor_timeout_s):
                 while True:
                     r = await self.replies.get()
                     try:
                         rep = decode_supervisor_reply(r.payload)
                     except ProtocolError as exc:
-                        self.counters.reject(f"supervisor reply: {exc}")
+                        self.rejected.add(exc.reason, str(exc))
+                        continue
+                    if rep.supervisor not in self.supervisors.get(rep.host, set()):
+                        self.rejected.add("supervisor reply: not from a live supervisor of this run")
                         continue
                     if rep.req == req:
                         break
         except TimeoutError:
-            raise RuntimeError(f"no supervisor answered '{action} {uav}' within {timeout:g} s") from None
+            raise _Stop("injection_failed", f"no supervisor answered '{action} {uav}' "
+                                            f"within {self.cfg.supervisor_timeout_s:g} s") from None
         if not rep.ok:
-            log.warning("supervisor: %s", rep.detail)
+            self.world.incident(f"a supervisor could not {action} an agent")
+            log.warning("supervisor %s: %s", rep.host, rep.detail)
 
-    async def _inject(self, k: int, ev: Event) -> None:
+    async def _inject(self, k: int, ev: Event, index: int) -> None:
         """Carry out a process event at tick k, before tick k is sent (so it is exact)."""
-        sim, i = self.sim, ev.uav
+        sim, roster, i = self.world, self.roster, ev.uav
         assert i is not None
-        st = self.agents[i]
+        view = roster[i]
         if ev.kind == "kill":
-            self.expect_gone[i] = "killed"
-            await self._ask("kill", i)
+            self._effects(k, roster.apply(i, "kill", k))
+            await self._ask("kill", i, index)
             if not await self._until(k, lambda: bool(sim.failed[i]), 15.0):
-                self.expect_gone.pop(i, None)
-                sim.fail(k, i, "killed (liveliness token still present)")
+                self._effects(k, roster.apply(i, "vanish", k, reason="killed (liveliness token still present)"))
         elif ev.kind == "freeze":
-            await self._ask("freeze", i)
+            await self._ask("freeze", i, index)
+            self._effects(k, roster.apply(i, "freeze", k))
             sim.freeze(k, i)
         elif ev.kind == "thaw":
-            await self._ask("thaw", i)
+            await self._ask("thaw", i, index)
+            self._effects(k, roster.apply(i, "thaw", k))
             sim.thaw(k, i)
-            st.thawed = True
-            if not st.token:  # the lease expired while it was frozen: wait for it to reconnect
-                await self._until(k, lambda: st.token, 15.0)
+            if not view.token:  # the lease expired while it was frozen: wait for it to reconnect
+                await self._until(k, lambda: view.token, 15.0)
         elif ev.kind in ("restart", "spawn"):
-            gen = st.generation
-            self.expect_gone[i] = "restart"
-            await self._ask(ev.kind, i)
-            ok = await self._until(k, lambda: st.generation > gen and st.token, 60.0)
-            self.expect_gone.pop(i, None)
-            if not ok:
-                raise RuntimeError(f"agent {i} did not come up within 60 s after {ev.kind}")
-            st.responsive, st.rejoin_pending = True, False
+            gen = view.generation
+            self._effects(k, roster.apply(i, "replace", k))
+            await self._ask(ev.kind, i, index)
+            if not await self._until(k, lambda: view.generation > gen and view.token, 60.0):
+                raise _Stop("injection_failed", f"agent {i} did not come up within 60 s after {ev.kind}")
             if ev.kind == "spawn":
                 sim.add_uav(k, ev)
             else:
@@ -318,7 +383,7 @@ class _World:
 
     def _telemetry(self, k: int, m: TickMetrics) -> None:
         """Telemetry of tick ``k`` (its poses and commands, as recorded), for whoever listens."""
-        sim = self.sim
+        sim = self.world
         every = k % self.cfg.telemetry_every == 0
         uav_wanted = every and any(self._uav_pub(i).wanted for i in range(sim.x.size))
         if not (self.swarm_pub.wanted or uav_wanted or (every and (self.coverage_pub.wanted
@@ -326,7 +391,7 @@ class _World:
             return
         pose, w = sim.trajectory[-1], sim.commands[-1]
         n = pose.shape[0]
-        status = ["failed" if sim.failed[i] else ("active" if self.agents[i].responsive else "unresponsive")
+        status = ["failed" if sim.failed[i] else ("active" if self.roster[i].responsive else "unresponsive")
                   for i in range(n)]
         uavs = [{"id": i, "x": round(float(pose[i, 0]), 3), "y": round(float(pose[i, 1]), 3),
                  "phi": round(float(pose[i, 2]), 5), "w": round(float(w[i]), 5), "status": status[i]}
@@ -351,38 +416,40 @@ class _World:
             pub = self._uav_pub(i)
             if pub.wanted:
                 tel = self.agent_telemetry.get(i, {})
-                pub.put(json.dumps(u | {"tick": k, "misses": self.agents[i].misses,
+                pub.put(json.dumps(u | {"tick": k, "misses": self.roster[i].misses,
                                         "neighbours": tel.get("neighbours"), "known": tel.get("known")}).encode())
 
     # -- phases --------------------------------------------------------------------------
+
+    def _present(self) -> list[int]:
+        return [i for i in range(self.spec.uavs) if self.roster[i].state == "active" and self.roster[i].token]
 
     async def wait_for_agents(self) -> None:
         answers: dict[int, Answer] = {}
         need_sup = any(ev.kind in PROCESS_KINDS for ev in self.spec.events)
         try:
             async with asyncio.timeout(self.cfg.wait_agents_s):
-                while not (all(self.agents[i].token for i in range(self.spec.uavs))
-                           and (self.supervisors or not need_sup)):
-                    self._dispatch(0, await self.inq.get(), answers)
+                while not (len(self._present()) == self.spec.uavs and (self.supervisors or not need_sup)):
+                    self._dispatch(0, await self.control.get(), answers)
         except TimeoutError:
-            missing = [i for i in range(self.spec.uavs) if not self.agents[i].token]
+            present = set(self._present())
+            missing = [i for i in range(self.spec.uavs) if i not in present]
             what = f"agents {missing}" if missing else "a supervisor (the scenario injects process events)"
-            raise RuntimeError(f"{what} did not appear within {self.cfg.wait_agents_s:g} s") from None
-        self.status_pub.put(encode(StatusMsg("ready", 0, "all agents present")))
-        self.sim.start = time.perf_counter()  # wall_s counts the mission, not the start-up
+            raise _Stop("agents_missing", f"{what} did not appear within {self.cfg.wait_agents_s:g} s") from None
+        self.status_pub.put(encode(StatusMsg("ready", 0, "all agents present", self.zid)))
+        self.world.start = time.perf_counter()  # wall_s counts the mission, not the start-up
         log.info("all %d agents present; starting %s run %s", self.spec.uavs, self.cfg.clock, self.cfg.run_id)
 
     async def lockstep(self) -> str:
-        sim, spec = self.sim, self.spec
+        sim, spec = self.world, self.spec
         last: tuple[int, TickMetrics] | None = None
         for k in range(spec.max_ticks + 1):
-            if self.stop.is_set():
-                return "interrupted"
-            events = sim.due_events(k)
+            self.k = k
+            events = sim.due_events_indexed(k)
             if events:  # injecting can take a while (a supervisor's answer): write first
                 sim.write_tick()
-            for ev in events:
-                await self._inject(k, ev)
+            for index, ev in events:
+                await self._inject(k, ev, index)
             answers: dict[int, Answer] = {}
             self._drain(k, answers)
             answers.clear()  # nothing can answer k before k is sent
@@ -395,18 +462,19 @@ class _World:
             if last is not None:
                 self._telemetry(*last)
                 last = None
-            waiting = {i for i in rec if self.agents[i].responsive or self.agents[i].thawed}
+            waiting = self.roster.waited(rec)
             # one timer per tick, not per message: the wait is the hot path of lockstep
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(spec.deadline_s):
                     while waiting:
-                        uav = self._dispatch(k, await self.inq.get(), answers)
-                        waiting.discard(uav)
+                        uav = self._dispatch(k, await self.control.get(), answers)
+                        if uav is not None:
+                            waiting.discard(uav)
                         if sim.failed.any():
-                            waiting = {i for i in waiting if not sim.failed[i] or self.agents[i].rejoin_pending}
+                            waiting = {i for i in waiting if not sim.failed[i] or self.roster[i].state == "returning"}
             self._drain(k, answers)
             self.wait_s += time.perf_counter() - t0
-            self._account(k, rec, answers)
+            self._effects(k, self.roster.account(k, rec, answers, sorted(sim.frozen)))
             m, end = sim.end_tick(k, answers, write_later=True)
             last = (k, m)
             if end:
@@ -418,38 +486,15 @@ class _World:
         """When the launcher dies, all its children get SIGTERM at once and the agents' exits
         may reach the world before its own signal: that run was interrupted, not emptied."""
         owner_gone = self.cfg.owner_pid is not None and os.getppid() != self.cfg.owner_pid
-        return "interrupted" if reason == "no_uav_left" and (self.stop.is_set() or owner_gone) else reason
-
-    def _account(self, k: int, recipients: list[int], answers: dict[int, Answer]) -> None:
-        for i in self.sim.frozen:  # frozen on purpose: not waited for, but its misses count
-            st = self.agents[i]
-            st.misses += 1
-            if st.responsive:
-                st.responsive = False
-                self.sim.event(k, "deadline_missed", uav=i)
-        for i in recipients:
-            st = self.agents[i]
-            st.thawed = False
-            if i in answers:
-                if st.rejoin_pending:
-                    st.rejoin_pending = False
-                    self.sim.rejoin(k, i)
-                if not st.responsive:
-                    st.responsive = True
-                    self.sim.event(k, "agent_rejoined", uav=i, misses=st.misses)
-            elif not self.sim.failed[i]:
-                st.misses += 1
-                if st.responsive:
-                    st.responsive = False
-                    self.sim.event(k, "deadline_missed", uav=i)
+        return "interrupted" if reason == "no_uav_left" and owner_gone else reason
 
     async def realtime(self) -> str:
-        sim, spec, loop = self.sim, self.spec, asyncio.get_running_loop()
+        sim, spec, loop = self.world, self.spec, asyncio.get_running_loop()
         period = spec.params.T / self.cfg.speed
         sim.radio.realtime = True
 
         def route(j: int, b: Beacon, delay_s: float) -> None:
-            payload = encode(RadioMsg(j, b))
+            payload = encode(RadioMsg(j, b, self.zid))
             loop.call_later(delay_s / self.cfg.speed, self._pub("radio", j).put, payload)
 
         sim.on_route = route
@@ -457,26 +502,25 @@ class _World:
         jitter: list[float] = []
         latest: dict[int, Answer] = {}
         for k in range(spec.max_ticks + 1):
-            if self.stop.is_set():
-                return "interrupted"
+            self.k = k
             due = t_start + k * period
             await asyncio.sleep(max(0.0, due - loop.time()))
             jitter.append((loop.time() - due) * 1000.0)
-            for ev in sim.due_events(k):
-                await self._inject(k, ev)
+            for index, ev in sim.due_events_indexed(k):
+                await self._inject(k, ev, index)
             sim.deliver(k)  # nothing is queued in realtime: beacons go out by timers
             rec = self._send_ticks(k, {})
             fresh: dict[int, Answer] = {}
             while loop.time() < due + period:
                 try:
                     async with asyncio.timeout(max(0.0, due + period - loop.time())):
-                        item = await self.inq.get()
+                        item = await self.control.get()
                 except TimeoutError:
                     break
                 self._dispatch(k, item, fresh)
             self._drain(k, fresh)
-            latest.update({i: a for i, a in fresh.items()})
-            self._account(k, rec, fresh)
+            latest.update(fresh)
+            self._effects(k, self.roster.account(k, rec, fresh, sorted(sim.frozen)))
             # the last command of each agent holds; a beacon is sent once
             answers = {i: (fresh[i] if i in fresh else Answer(a.w, a.target_x, a.target_y, None))
                        for i, a in latest.items()}
@@ -488,21 +532,36 @@ class _World:
                 return self._ending(end)
         return "duration"
 
+    def announce_end(self, reason: str) -> None:
+        with contextlib.suppress(Exception):  # the router may be gone
+            self.status_pub.put(encode(StatusMsg("ended", max(self.world.ticks - 1, 0), reason[:200], self.zid)))
+
     async def collect_reports(self, reason: str) -> dict[int, np.ndarray]:
-        self.status_pub.put(encode(StatusMsg("ended", max(self.sim.ticks - 1, 0), reason)))
+        """Ask every agent for its final map ("ended") and take one report per bound process."""
+        self.reports.clear()  # nothing sent before "ended" is a final report
+        self.announce_end(reason)
         maps: dict[int, np.ndarray] = {}
-        expect = {i for i, s in self.agents.items() if s.token and i not in self.sim.frozen}
-        g = self.sim.grid
+        sim = self.world
+        expect = {i for i, v in self.roster.views.items() if v.token and i not in sim.frozen and i < sim.x.size}
+        g = sim.grid
         try:
             async with asyncio.timeout(self.cfg.report_grace_s):
                 while not expect <= maps.keys():
                     r = await self.reports.get()
-                    uav = RunKeys.uav_of(r.key, "report")
+                    p = self.keys.parse(r.key)
+                    if p is None or p.kind != "report" or p.uav not in self.roster:
+                        self.rejected.add("report: on a key of no UAV of this run")
+                        continue
+                    assert p.uav is not None
                     try:
-                        rep = decode_report(r.payload, uav)
+                        rep = decode_report(r.payload, p.uav, self.spec.max_uavs - 1, self.max_command)
+                        if rep.agent != self.roster[p.uav].zid:
+                            raise ProtocolError("report: not from the process that flies this UAV")
+                        if rep.uav in maps:
+                            raise ProtocolError("report: a second report from one agent")
                         d = decode_delta(rep.map, g.nx, g.ny)
                     except ProtocolError as exc:
-                        self.counters.reject(f"report: {exc}")
+                        self.rejected.add(exc.reason, str(exc))
                         continue
                     full = np.zeros(g.size, dtype=np.uint32)
                     full[d.indices] = d.stamps
@@ -512,39 +571,89 @@ class _World:
         return maps
 
     def extra(self) -> dict[str, Any]:
+        roster = self.roster
         return {
             "clock": self.cfg.clock,
-            "deadline_misses": {str(i): s.misses for i, s in self.agents.items()},
-            "late_commands": sum(s.late for s in self.agents.values()),
-            "messages_rejected": sum(self.counters.rejected.values()),
-            "rejected_reasons": self.counters.rejected,
+            "world_zid": self.zid,
+            "deadline_misses": {str(i): v.misses for i, v in roster.views.items()},
+            "late_commands": sum(v.late for v in roster.views.values()),
+            "messages_rejected": self.rejected.total + sum(q.oversized for q in (self.control, self.telemetry_in,
+                                                                                self.reports, self.replies)),
+            "rejected_reasons": self.rejected.as_dict() | {
+                f"{name}: larger than its key allows": q.oversized
+                for name, q in (("control", self.control), ("telemetry", self.telemetry_in),
+                                ("report", self.reports), ("supervisor reply", self.replies)) if q.oversized},
+            "queue_dropped": {name: q.dropped for name, q in (("control", self.control),
+                                                              ("telemetry", self.telemetry_in),
+                                                              ("report", self.reports),
+                                                              ("supervisor reply", self.replies))},
             "world_wait_s": round(self.wait_s, 3),
-            "answer_ms_p50": {str(i): round(float(np.percentile(s.answer_ms, 50)), 3)
-                              for i, s in self.agents.items() if s.answer_ms},
+            "answer_ms_p50": {str(i): round(float(np.percentile(ms, 50)), 3)
+                              for i, ms in sorted(self.answer_ms.items()) if ms},
             "agents": {str(i): t for i, t in sorted(self.agent_telemetry.items())},
+            "agent_states": {str(i): s for i, s in roster.states().items()},
         }
+
+    def account_integrity(self) -> None:
+        """Fold what the agents saw that only a forger could cause, and the lockstep
+        deadlines missed by agents not frozen on purpose, into the run's incidents."""
+        sim = self.world
+        for i, tel in sorted(self.agent_telemetry.items()):
+            for what, n in tel.get("integrity", {}).items():
+                sim.incident(f"agent {i}: {what}", n)
+        if self.cfg.clock == "lockstep" and self.roster.unscripted_misses:
+            sim.incident("lockstep ticks missed by agents not frozen on purpose (the trajectory is not "
+                         "the seed's)", self.roster.unscripted_misses)
+
+    async def mission(self) -> None:
+        await self.wait_for_agents()
+        reason = await (self.lockstep() if self.cfg.clock == "lockstep" else self.realtime())
+        raise _Stop(reason)
+
+
+async def _stopper(stop: asyncio.Event) -> None:
+    await stop.wait()
+    raise _Stop("interrupted", "stopped by signal")
 
 
 async def run_world(spec: MissionSpec, cfg: WorldConfig, zconf: zenoh.Config) -> dict[str, Any]:
+    """Fly the mission for the run's agents; returns the final summary. Raises
+    :class:`ClaimError` (nothing written) when the run already has a live world."""
     loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, stop.set)
     bus = ZenohBus(zconf)
-    world: _World | None = None
-    reason = "interrupted"
+    w = _World(spec, cfg, bus)
+    reason, detail = "error", ""
     try:
-        world = _World(spec, cfg, bus)
-        w = world
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.add_signal_handler(sig, w.stop.set)
+        await asyncio.to_thread(w.claim)
         w.declare()
-        await w.wait_for_agents()
-        reason = await (w.lockstep() if cfg.clock == "lockstep" else w.realtime())
-        maps = await w.collect_reports(reason)
-        w.sim.extra.update(w.extra())
-        return w.sim.finish(reason, maps)
+        try:
+            async with asyncio.TaskGroup() as tg:
+                tg.create_task(_stopper(stop))
+                tg.create_task(w.telemetry_reader())
+                tg.create_task(w.mission())
+        except* _Stop as group:
+            first = group.exceptions[0]
+            assert isinstance(first, _Stop)
+            reason, detail = first.reason, first.detail
+        if detail and reason != "interrupted":
+            log.error("%s: %s", reason, detail)
+        w.world.extra["end_detail"] = detail
+        if reason == "interrupted":
+            w.announce_end(reason)  # the agents leave; their maps are not waited for
+            maps: dict[int, np.ndarray] = {}
+        else:
+            maps = await w.collect_reports(reason)
+        w.account_integrity()
+        w.world.extra.update(w.extra())
+        return w.world.finish(reason, maps)
     finally:
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.remove_signal_handler(sig)
-        if world is not None and not world.sim.finished:
-            world.sim.extra.update(world.extra())
-            world.sim.finish(reason)
+        if w.sim is not None and not w.sim.finished:  # an error: keep what was recorded
+            with contextlib.suppress(Exception):
+                w.sim.extra.update(w.extra())
+            w.sim.finish(reason)
         bus.close()

@@ -4,11 +4,11 @@ import json
 import numpy as np
 import pytest
 
+from antiflock_agents.mission import PAPER_OBSTACLES, MissionSpec
 from antiflock_agents.params import Params
 from deploy.cli import main
 from sim_world.engine import InprocEngine
 from sim_world.initial import initial_poses
-from sim_world.mission import PAPER_OBSTACLES, MissionSpec
 
 SHORT = dict(duration_s=40.0, stop_coverage=None)
 

@@ -23,14 +23,13 @@ import numpy as np
 import pytest
 
 from antiflock_agents.beacon import Beacon
+from antiflock_agents.mission import Event, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
 from antiflock_agents.wire import SCHEMA_VERSION, CommandMsg, encode
 from deploy.launcher import start_router
 from deploy.procs import python_cmd
 from sim_world.engine import InprocEngine
-from sim_world.events import Event
-from sim_world.mission import MissionSpec
-from sim_world.radio import RadioConfig
+from sim_world.world_proc import EXIT_INCOMPLETE
 
 from .zharness import Observer, Run, kill_leftovers, leftover_pids, leftovers, wait_gone
 
@@ -113,9 +112,11 @@ async def test_sigkill_marks_uav_failed_and_the_rest_go_on(tmp_path, pg):
             assert failed["uav"] == 2 and failed["reason"] == "liveliness lost"
             # the world had not advanced beyond the tick after agent 2's last answer
             assert failed["tick"] - failed["last_answer_tick"] <= 1
-            assert await run.wait_world(120) == 0
+            assert await run.wait_world(120) == EXIT_INCOMPLETE  # a UAV lost to no scripted event
     s = run.summary()
     assert s["uavs_failed"] == 1 and s["end_reason"] == "duration" and s["ticks"] == 301
+    assert s["finished"] and not s["complete"] and [e["uav"] for e in s["unscripted_losses"]] == [2]
+    assert "lost to something the scenario did not do: [2]" in s["incomplete_because"][0]
     assert s["deadline_misses"]["2"] == 0  # seen through liveliness, not a missed deadline
     import csv
     rows = list(csv.DictReader(trajectory(run.out).splitlines()))
@@ -143,9 +144,10 @@ async def test_sigstop_then_sigcont_counts_misses_and_rejoins(tmp_path, pg):
                 os.kill(agent.pid, signal.SIGCONT)
             back = await obs.until_event(lambda e: e["event"] == "agent_rejoined")
             assert back["uav"] == 1 and back["misses"] >= 20
-            assert await run.wait_world(120) == 0
+            assert await run.wait_world(120) == EXIT_INCOMPLETE  # lockstep ticks missed, not scripted
     s = run.summary()
-    assert s["uavs_failed"] == 0 and s["deadline_misses"]["1"] >= 20
+    assert s["uavs_failed"] == 0 and s["deadline_misses"]["1"] >= 20 and not s["complete"]
+    assert any("lockstep ticks missed" in why for why in s["incomplete_because"])
     assert all(v == 0 for k, v in s["deadline_misses"].items() if k != "1")
 
 
@@ -185,7 +187,7 @@ async def test_agent_interrupted_while_asking_for_the_scenario_exits_cleanly(tmp
             proc.send_signal(signal.SIGTERM)
             rest = await asyncio.to_thread(proc.stderr.read)
             assert await asyncio.to_thread(proc.wait) == 130
-        assert "antiflock agent: interrupted" in rest and "Traceback" not in rest
+        assert "antiflock agent 0: interrupted" in rest and "Traceback" not in rest
 
 
 async def test_freeze_longer_than_the_lease_fails_the_uav_and_it_rejoins_after_reconnecting(tmp_path, pg):
@@ -212,9 +214,10 @@ async def test_freeze_longer_than_the_lease_fails_the_uav_and_it_rejoins_after_r
                 os.kill(agent.pid, signal.SIGCONT)
             back = await obs.until_event(lambda e: e["event"] == "uav_rejoined")
             assert back["uav"] == 1 and back["tick"] > failed["tick"]
-            assert await run.wait_world(120) == 0
+            assert await run.wait_world(120) == EXIT_INCOMPLETE  # it was lost (for a while) unscripted
     s = run.summary()
     assert s["end_reason"] == "duration" and s["uavs_failed"] == 0 and s["deadline_misses"]["1"] >= 1
+    assert not s["complete"] and [e["uav"] for e in s["unscripted_losses"]] == [1]
     rows = [r for r in csv.DictReader(trajectory(run.out).splitlines()) if r["uav"] == "1"]
     assert rows[-1]["alive"] == "1"
     moving_after = {(r["x"], r["y"]) for r in rows if int(r["tick"]) > back["tick"]}
@@ -228,27 +231,30 @@ async def test_malformed_payloads_are_counted_and_ignored(tmp_path, pg):
         run = Run(tmp_path, spec, pg, ep)
         keys = __import__("antiflock_agents.keys", fromlist=["RunKeys"]).RunKeys(run.run_id)
         b = Beacon(1, 0, 1.0, 2.0, 0.0, 1, True, (), b"\x01\x90")
-        good = encode(CommandMsg(0, 10**6, 0.0, 0.0, 0.0, 0, Beacon(0, 0, 1.0, 2.0, 0.0, 1, True, (), b"\x01\x90")))
+        zid = "0123456789abcdef"
+        good = encode(CommandMsg(0, 10**6, 0.0, 0.0, 0.0, 0, Beacon(0, 0, 1.0, 2.0, 0.0, 1, True, (), b"\x01\x90"),
+                                 zid))
         bad_commands = [
             b"\xc1garbage",  # not msgpack
             good[: len(good) // 2],  # truncated
             msgpack.packb([SCHEMA_VERSION + 1, *msgpack.unpackb(good)[1:]]),  # wrong version
-            encode(CommandMsg(1, 5, 0.0, 0.0, 0.0, 0, b)),  # spoofed: uav 1's command on uav 0's key
-            msgpack.packb([SCHEMA_VERSION, "cmd", 0, 5, float("nan"), 0.0, 0.0, 0, []]),  # NaN, bad beacon
+            encode(CommandMsg(1, 5, 0.0, 0.0, 0.0, 0, b, zid)),  # spoofed: uav 1's command on uav 0's key
+            msgpack.packb([SCHEMA_VERSION, "cmd", 0, 5, float("nan"), 0.0, 0.0, 0, [], zid]),  # NaN, bad beacon
         ]
         async with Observer(ep, run.run_id) as obs:
             run.start_all()
             await obs.until_tick(20)
             for p in bad_commands:
                 obs.publish(keys.command(0), p)
-            for p in (b"", b"\x93\x01\x02", msgpack.packb([SCHEMA_VERSION, "tick", 2, 25, 0.0, 0.0, 0.0, []])):
+            for p in (b"", b"\x93\x01\x02",
+                      msgpack.packb([SCHEMA_VERSION, "tick", 2, 25, 0.0, 0.0, 0.0, [], zid, zid, False])):
                 obs.publish(keys.tick(1), p)  # garbage, wrong arity, and uav 2's tick on uav 1's key
             await obs.until_tick(60)
             assert await run.wait_world(120) == 0
     s = run.summary()
-    assert s["messages_rejected"] == len(bad_commands), s["rejected_reasons"]
+    assert s["complete"] and s["messages_rejected"] == len(bad_commands), s["rejected_reasons"]
     reasons = " ".join(s["rejected_reasons"])
-    assert "not msgpack" in reasons and "schema version" in reasons and "spoofed" in reasons
+    assert "not msgpack" in reasons and "wrong schema version" in reasons and "uav differs from its key" in reasons
     assert s["agents"]["1"]["messages_rejected"] == 3
     # the run itself was not disturbed: same trajectories as the single-process engine
     assert trajectory(run.out) == inproc_trajectory(spec, tmp_path)
@@ -373,7 +379,8 @@ async def test_ctrl_c_or_sigterm_stops_every_child_and_keeps_the_recording(tmp_p
             rc = await asyncio.to_thread(proc.wait)
         assert rc == 130
         s = json.loads((out / "summary.json").read_text())
-        assert s["complete"] and s["end_reason"] == "interrupted" and s["ticks"] >= 51
+        assert s["finished"] and not s["complete"] and s["end_reason"] == "interrupted" and s["ticks"] >= 51
+        assert s["incomplete_because"] == ["ended by interrupted, not by its own end condition"]
         rows = (out / "metrics.csv").read_text().splitlines()
         assert len(rows) - 1 == s["ticks"]
         assert leftovers(str(out)) == [] and leftovers(ep) == []
@@ -398,7 +405,7 @@ async def test_sigkilled_launcher_leaves_no_process_behind(tmp_path):
                 kill_leftovers(ep)  # the router's command line names only its endpoint
         assert leftovers(str(out)) == [] and leftovers(ep) == []
         s = json.loads((out / "summary.json").read_text())
-        assert s["complete"] and s["end_reason"] == "interrupted" and s["ticks"] >= 31
+        assert s["finished"] and not s["complete"] and s["end_reason"] == "interrupted" and s["ticks"] >= 31
         assert len((out / "metrics.csv").read_text().splitlines()) - 1 == s["ticks"]
 
 
@@ -428,8 +435,8 @@ def test_injected_events_on_real_processes_replay_the_inproc_run(tmp_path):
     """Kill, freeze/thaw, restart (after a kill, and of a live agent), spawn, partition, heal
     and a radio change, carried out on real processes by the launcher's supervisor at
     their exact ticks: the distributed run equals the single-process one, byte for byte."""
+    from antiflock_agents.mission import Event
     from deploy.launcher import run_distributed
-    from sim_world.events import Event
 
     evs = (Event(10.0, "kill", uav=1), Event(15.0, "freeze", uav=2), Event(20.0, "thaw", uav=2),
            Event(25.0, "restart", uav=3), Event(28.0, "restart", uav=1), Event(30.0, "spawn", uav=5),
@@ -461,9 +468,10 @@ async def test_sigterm_stops_an_agent_cleanly_and_the_world_goes_on(tmp_path, pg
             assert await asyncio.to_thread(agent.popen.wait) == 0
             failed = await obs.until_event(lambda e: e["event"] == "uav_failed")
             assert failed["uav"] == 3
-            assert await run.wait_world(120) == 0
+            assert await run.wait_world(120) == EXIT_INCOMPLETE  # its UAV was lost to no scripted event
     assert "stopped by signal" in agent.log_path.read_text()
-    assert run.summary()["uavs_failed"] == 1
+    s = run.summary()
+    assert s["uavs_failed"] == 1 and s["end_reason"] == "duration" and not s["complete"]
 
 
 async def test_pieces_started_by_hand_with_two_host_supervisors(tmp_path, pg):

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import pytest
 
+from antiflock_agents.mission import MissionSpec
 from deploy.launcher import start_router
 from deploy.monitor import show_finished
-from sim_world.mission import MissionSpec
 
 from .zharness import Observer, Run
 
@@ -84,13 +84,16 @@ async def test_monitor_and_zenoh_cli_show_a_live_run(tmp_path, pg):
                                                         f"antiflock/{run.run_id}/alive/**", "-t", "3"],
                                        capture_output=True, text=True, timeout=30)
         keys = {json.loads(x)["key"] for x in live.stdout.splitlines() if x.startswith("{")}
-        assert keys == {f"antiflock/{run.run_id}/alive/world"} | {
+        # one token per process, ending in its Zenoh id: the world's and each agent's
+        shapes = {k.rsplit("/", 1)[0] for k in keys}
+        assert shapes == {f"antiflock/{run.run_id}/alive/world"} | {
             f"antiflock/{run.run_id}/alive/agent/{i}" for i in range(5)}
+        assert len(keys) == 6 and all(re.fullmatch(r"[0-9a-f]{1,32}", k.rsplit("/", 1)[1]) for k in keys)
 
 
 def test_monitor_shows_a_finished_run(tmp_path):
+    from antiflock_agents.mission import Event
     from sim_world.engine import InprocEngine
-    from sim_world.events import Event
     InprocEngine(MissionSpec(seed=2, duration_s=30.0, stop_coverage=None, events=(Event(10.0, "kill", uav=3),)),
                  out=tmp_path / "r").run()
     import io

@@ -1,5 +1,7 @@
-"""How antiflock's processes are set up: one address-space layout for the children a
-ProcessGroup starts, and the event loop the world and the agents run on."""
+"""How antiflock's processes are set up: the address-space layout of the children a
+ProcessGroup starts (randomised, unless the benchmarking switch asks for one fixed
+layout), the environment read once at the command boundary, and the event loop the
+world and the agents run on."""
 
 from __future__ import annotations
 
@@ -9,21 +11,23 @@ from pathlib import Path
 
 import pytest
 
-from deploy.cli import LOOP_ENV, run_async
-from deploy.procs import ASLR_ENV, ProcessGroup, fixed_layout
+from deploy.cli import run_async
+from deploy.environment import Environment, zenoh_runtime
+from deploy.procs import ProcessGroup, fixed_layout
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="personality(2) is Linux-only")
 
-# prints the child's personality flags and where its interpreter binary is mapped
-_PROBE = ("print('LAYOUT', open('/proc/self/personality').read().strip(), "
-          "open('/proc/self/maps').readline().split('-')[0], flush=True)")
+# prints the child's personality flags, where its interpreter binary is mapped, and ZENOH_RUNTIME
+_PROBE = ("import os; print('LAYOUT', open('/proc/self/personality').read().strip(), "
+          "open('/proc/self/maps').readline().split('-')[0], os.environ.get('ZENOH_RUNTIME', '-').replace(' ', ''),"
+          " flush=True)")
 
 
-def _layout(pg: ProcessGroup, name: str) -> tuple[int, str]:
+def _layout(pg: ProcessGroup, name: str) -> tuple[int, str, str]:
     line = pg.start(name, [sys.executable, "-c", _PROBE], pipe_stdout=True).wait_line(
         lambda s: s.startswith("LAYOUT"), timeout=20)
-    _, flags, base = line.split()
-    return int(flags, 16), base
+    _, flags, base, runtime = line.split()
+    return int(flags, 16), base, runtime
 
 
 def _own_personality() -> int:
@@ -31,33 +35,48 @@ def _own_personality() -> int:
 
 
 @linux_only
-def test_children_share_one_layout_and_the_parent_keeps_its_own(pg, monkeypatch):
-    monkeypatch.delenv(ASLR_ENV, raising=False)
+def test_children_keep_address_space_randomisation_by_default(pg):
+    (f1, base1, _), (f2, base2, _) = _layout(pg, "a"), _layout(pg, "b")
+    assert not f1 & 0x0040000 and not f2 & 0x0040000  # no ADDR_NO_RANDOMIZE
+    assert base1 != base2  # two randomised layouts (2^-28 chance to coincide)
+
+
+@linux_only
+def test_the_benchmarking_switch_gives_children_one_layout_and_the_parent_keeps_its_own(tmp_path):
     before = _own_personality()
-    (f1, base1), (f2, base2) = _layout(pg, "a"), _layout(pg, "b")
-    assert f1 & 0x0040000 and f2 & 0x0040000  # ADDR_NO_RANDOMIZE
+    with ProcessGroup(tmp_path / "logs", fixed_layout=True) as pg:
+        (f1, base1, _), (f2, base2, _) = _layout(pg, "a"), _layout(pg, "b")
+    assert f1 & 0x0040000 and f2 & 0x0040000
     assert base1 == base2
     assert _own_personality() == before  # only children get the flag
 
 
 @linux_only
-def test_aslr_keep_leaves_children_randomised(pg, monkeypatch):
-    monkeypatch.setenv(ASLR_ENV, "keep")
-    flags, _ = _layout(pg, "a")
-    assert not flags & 0x0040000
-    with fixed_layout() as applied:
-        assert applied is False
-
-
-@linux_only
-def test_fixed_layout_restores_the_flag_even_when_the_block_raises(monkeypatch):
-    monkeypatch.delenv(ASLR_ENV, raising=False)
+def test_fixed_layout_restores_the_flag_even_when_the_block_raises():
     before = _own_personality()
     with pytest.raises(RuntimeError), fixed_layout() as applied:
         assert applied is True
         assert _own_personality() & 0x0040000
         raise RuntimeError("spawn failed")
     assert _own_personality() == before
+    with fixed_layout(False) as applied:
+        assert applied is False and _own_personality() == before
+
+
+def test_children_get_the_users_zenoh_runtime_never_their_parents_default(tmp_path, monkeypatch):
+    monkeypatch.setenv("ZENOH_RUNTIME", zenoh_runtime("run"))  # what main() sets for its own process
+    with ProcessGroup(tmp_path / "a") as pg:
+        assert _layout(pg, "a")[2] == "-"
+    mine = "(app:(worker_threads:3))"
+    with ProcessGroup(tmp_path / "b", env=Environment(zenoh_runtime=mine).for_children()) as pg:
+        assert _layout(pg, "b")[2] == mine
+
+
+def test_the_environment_is_read_once_into_parameters():
+    env = Environment.read({"ANTIFLOCK_LOOP": " AsyncIO ", "ZENOH_RUNTIME": "(app: (worker_threads: 4))"})
+    assert env.loop == "asyncio" and env.zenoh_runtime == "(app: (worker_threads: 4))"
+    assert Environment.read({}) == Environment()
+    assert "worker_threads: 2" in zenoh_runtime("router") and "worker_threads: 1" in zenoh_runtime("agent")
 
 
 async def _loop_module() -> str:
@@ -65,9 +84,7 @@ async def _loop_module() -> str:
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="uvloop (a dependency elsewhere) does not run on Windows")
-def test_lockstep_worlds_and_agents_run_on_uvloop_unless_told_otherwise(monkeypatch):
-    monkeypatch.delenv(LOOP_ENV, raising=False)
-    assert run_async(_loop_module()).startswith("uvloop")
-    assert run_async(_loop_module(), fast_loop=False).startswith("asyncio")  # the realtime world
-    monkeypatch.setenv(LOOP_ENV, "asyncio")
-    assert run_async(_loop_module()).startswith("asyncio")
+def test_lockstep_worlds_and_agents_run_on_uvloop_unless_told_otherwise():
+    assert run_async(_loop_module(), loop="").startswith("uvloop")
+    assert run_async(_loop_module(), fast_loop=False, loop="").startswith("asyncio")  # the realtime world
+    assert run_async(_loop_module(), loop="asyncio").startswith("asyncio")

@@ -8,7 +8,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from antiflock_agents.errors import ConfigError
-from sim_world.radio import LatencyHistogram, RadioConfig, RadioMedium
+from antiflock_agents.mission import RadioConfig
+from sim_world.radio import LatencyHistogram, RadioMedium
 
 T = 0.2
 
@@ -104,9 +105,8 @@ def test_config_errors_name_the_field(cfg, field):
 
 
 def test_killed_uav_flies_on_when_configured():
+    from antiflock_agents.mission import Event, MissionSpec
     from sim_world.engine import InprocEngine
-    from sim_world.events import Event
-    from sim_world.mission import MissionSpec
     ev = (Event(10.0, "kill", uav=1),)
     fly = InprocEngine(MissionSpec(seed=1, duration_s=20.0, stop_coverage=None, events=ev,
                                    on_failure="fly_on")).run()

@@ -4,9 +4,9 @@ engine with the paper's parameters; about a minute in all on 2 cores."""
 import numpy as np
 import pytest
 
+from antiflock_agents.mission import PAPER_OBSTACLES, MissionSpec
 from antiflock_agents.params import Params
 from sim_world.engine import InprocEngine
-from sim_world.mission import PAPER_OBSTACLES, MissionSpec
 
 pytestmark = pytest.mark.reproduction
 

@@ -14,6 +14,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from antiflock_agents.geometry import Rect
+from antiflock_agents.mission import PAPER_OBSTACLES, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
 from antiflock_agents.policy import NeighbourView
 from antiflock_agents.safety import (
@@ -31,8 +32,6 @@ from antiflock_agents.safety import (
 )
 from sim_world.engine import InprocEngine
 from sim_world.kinematics import step_unicycle
-from sim_world.mission import PAPER_OBSTACLES, MissionSpec
-from sim_world.radio import RadioConfig
 
 SAFE = Params(safe=True)
 
@@ -329,9 +328,9 @@ def test_the_filter_keeps_a_silent_neighbour_for_safe_hold():
     core, other = AgentCore(0, SAFE, grid, ()), AgentCore(1, SAFE, grid, ())
     _, beacon = other.step(0, Pose(1200.0, 1000.0, 0.0))
     assert beacon.side in (-1, 1)
-    core.receive(0, beacon)
+    core.receive(1, beacon)  # sent at tick 0, heard at tick 1 (a radio delay is at least a tick)
     hold, safe_hold = round(SAFE.neighbour_hold / SAFE.T), round(SAFE.safe_hold / SAFE.T)
-    assert [n.uav for n in core.neighbours(hold - 1)] == [1] and core.silent_neighbours(hold - 1) == ()
-    assert core.neighbours(hold) == () and [n.uav for n in core.silent_neighbours(hold)] == [1]
-    assert core.silent_neighbours(safe_hold - 1)[0].age_ticks == safe_hold - 1
-    assert core.silent_neighbours(safe_hold) == ()
+    assert [n.uav for n in core.neighbours(hold)] == [1] and core.silent_neighbours(hold) == ()
+    assert core.neighbours(hold + 1) == () and [n.uav for n in core.silent_neighbours(hold + 1)] == [1]
+    assert core.silent_neighbours(safe_hold)[0].age_ticks == safe_hold  # age counts from the send
+    assert core.silent_neighbours(safe_hold + 1) == ()

@@ -239,9 +239,8 @@ def test_events_fire_at_their_exact_tick_and_replay_identically(tmp_path):
 
 
 def test_partition_blocks_and_heal_restores_the_radio():
+    from antiflock_agents.mission import Event, MissionSpec
     from antiflock_agents.params import Params
-    from sim_world.events import Event
-    from sim_world.mission import MissionSpec
     p = Params(area_w=600, area_h=600, layer=100, Rc=3000)  # everyone in range of everyone
     spec = MissionSpec(params=p, uavs=4, seed=1, duration_s=30.0, stop_coverage=None,
                        events=(Event(10.0, "partition", groups=((0, 1), (2, 3))), Event(20.0, "heal")))
@@ -261,9 +260,8 @@ def test_partition_blocks_and_heal_restores_the_radio():
 
 
 def test_restart_gives_an_empty_map_that_recovers(tmp_path):
+    from antiflock_agents.mission import Event, MissionSpec
     from antiflock_agents.params import Params
-    from sim_world.events import Event
-    from sim_world.mission import MissionSpec
     p = Params(area_w=1000, area_h=1000, layer=100, Rc=2000)
     spec = MissionSpec(params=p, uavs=4, seed=3, duration_s=60.0, stop_coverage=None,
                        events=(Event(30.0, "restart", uav=2),))

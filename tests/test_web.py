@@ -11,9 +11,9 @@ from pathlib import Path
 
 import pytest
 
+from antiflock_agents.mission import PAPER_OBSTACLES, MissionSpec
 from deploy.launcher import start_router
 from deploy.procs import ProcessGroup, free_port
-from sim_world.mission import PAPER_OBSTACLES, MissionSpec
 
 from .zharness import Observer, Run
 
@@ -72,8 +72,8 @@ async def test_web_view_shows_a_live_run(tmp_path, pg):
 async def test_web_view_replays_a_finished_run(tmp_path, pg):
     if CHROMIUM is None:
         pytest.skip("Chromium is not installed (Debian package 'chromium'; .ci/run installs it)")
+    from antiflock_agents.mission import Event
     from sim_world.engine import InprocEngine
-    from sim_world.events import Event
     InprocEngine(MissionSpec(seed=2, duration_s=60.0, stop_coverage=None, events=(Event(30.0, "kill", uav=1),)),
                  out=tmp_path / "done").run()
     url = _start_web(pg, str(tmp_path / "done"))

@@ -19,8 +19,8 @@ from typing import Any
 
 from antiflock_agents.bus import BoundedQueue, Received, ZenohBus, zenoh_config
 from antiflock_agents.keys import RunKeys
+from antiflock_agents.mission import MissionSpec
 from deploy.procs import ProcessGroup, python_cmd
-from sim_world.mission import MissionSpec
 from sim_world.recording import write_json_atomic
 
 

@@ -1,0 +1,49 @@
+"""The environment variables antiflock reads, read once at the command boundary.
+
+:func:`deploy.cli.main` calls :meth:`Environment.read` before dispatching and passes what
+it found down as parameters; nothing else reads ``os.environ`` for antiflock's own
+switches. docs/deploy.md, "Environment", documents each variable.
+
+| variable | read as | effect |
+|---|---|---|
+| ``ANTIFLOCK_LOOP`` | ``asyncio`` or empty | ``asyncio`` runs worlds and agents on asyncio's loop instead of uvloop |
+| ``ZENOH_RUNTIME`` | Zenoh's own syntax | Zenoh's runtime threads; unset, each role gets its default (below) |
+| ``ANTIFLOCK_PARENT_PID`` | a pid | set by a launcher for its children: follow that parent's death |
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+__all__ = ["LOOP_ENV", "RUNTIME_ENV", "Environment", "zenoh_runtime"]
+
+LOOP_ENV = "ANTIFLOCK_LOOP"
+RUNTIME_ENV = "ZENOH_RUNTIME"
+
+# Every pool handed over to "app": one pool of worker threads per process. Seven or more
+# processes share two cores, and Zenoh's default five pools per process cost more in
+# wake-ups than they buy (docs/benchmarks.md). The router gets two workers: with one, a
+# stream of large junk payloads (≈100 KB, 5/s) stalls it and with it every run it serves;
+# with two it keeps routing (tests/test_rogue.py floods it).
+_POOLS = "rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app)"
+
+
+def zenoh_runtime(command: str) -> str:
+    """The default ``ZENOH_RUNTIME`` of a command's process."""
+    workers = 2 if command == "router" else 1
+    return f"({_POOLS}, app: (worker_threads: {workers}))"
+
+
+@dataclass(frozen=True, slots=True)
+class Environment:
+    loop: str = ""  # "asyncio": no uvloop
+    zenoh_runtime: str | None = None  # the user's own ZENOH_RUNTIME, if set
+
+    def for_children(self) -> dict[str, str]:
+        """What children get of it: the user's own runtime choice, never this process's default."""
+        return {RUNTIME_ENV: self.zenoh_runtime} if self.zenoh_runtime else {}
+
+    @classmethod
+    def read(cls, environ: Mapping[str, str]) -> Environment:
+        return cls(loop=environ.get(LOOP_ENV, "").strip().lower(), zenoh_runtime=environ.get(RUNTIME_ENV) or None)
