@@ -8,10 +8,11 @@ checks every one of them where it arrives.
 
 Identity. The agent claims its UAV id with a liveliness token ``alive/agent/<i>/<zid>``
 (its session's Zenoh id) and refuses to start when another live process already holds
-the id (exit 5). It binds to one world, the first whose token ``alive/world/<zid>`` it
-sees, and takes ticks, beacons and status only from that world's messages (they carry
-its Zenoh id); a tick addressed to another process of the same id is not answered, and
-a process the world keeps addressing others for has been replaced (exit 5).
+the id (exit 5). It binds to one world, the one whose first tick is addressed to this
+process (ticks name the world and the agent process they are for), and from then on
+takes ticks, beacons and status only from that world's messages; a tick addressed to
+another process of the same id is not answered (the world flies the UAV with another
+process: this one was replaced and waits for the end).
 
 Ticks: the world sends ``TickMsg`` (pose + delivered beacons). If several are queued
 (the agent was frozen or slow), beacons of all of them are merged and only the newest
@@ -71,7 +72,6 @@ __all__ = ["EXIT_CLAIMED", "EXIT_NO_WORLD", "EXIT_OK", "EXIT_SIGNAL", "EXIT_WORL
 log = logging.getLogger("antiflock.agent")
 EXIT_OK, EXIT_WORLD_GONE, EXIT_NO_WORLD, EXIT_CLAIMED, EXIT_SIGNAL = 0, 3, 4, 5, 130
 MAX_SCENARIO_BYTES = 1024 * 1024
-SUPERSEDED_TICKS = 25  # consecutive ticks addressed to another process of this id: replaced
 
 
 class _Stop(Exception):
@@ -133,8 +133,12 @@ def fetch_scenario(session: zenoh.Session, run_id: str, timeout_s: float) -> dic
         if len(worlds) > 1 and left <= 0:
             raise RunError(f"two processes claim to be the world of run {run_id!r} (Zenoh ids {', '.join(worlds)}): "
                            f"refusing to take a scenario from either")
+        answer: bytes | None = None
         if len(worlds) == 1:
-            for reply in session.get(keys.world_scenario, timeout=max(0.1, min(left, 2.0))):
+            # every queryable's answer, unconsolidated: Zenoh would otherwise keep one answer
+            # per key, and which one is not ours to leave to chance
+            for reply in session.get(keys.world_scenario, target=zenoh.QueryTarget.ALL,
+                                     consolidation=zenoh.ConsolidationMode.NONE, timeout=max(0.1, min(left, 2.0))):
                 if reply.ok is None:
                     continue
                 replier = reply.replier_id
@@ -142,9 +146,11 @@ def fetch_scenario(session: zenoh.Session, run_id: str, timeout_s: float) -> dic
                     ignored += 1
                     log.warning("ignored an answer on %s from %s, which is not the run's world (%s)",
                                 keys.world_scenario, replier.zid if replier else "an unknown process", worlds[0])
-                    continue
+                elif answer is None:
+                    answer = reply.ok.payload.to_bytes()
+            if answer is not None:
                 try:
-                    data = decode_json(reply.ok.payload.to_bytes(), "scenario", MAX_SCENARIO_BYTES)
+                    data = decode_json(answer, "scenario", MAX_SCENARIO_BYTES, nonfinite=True)
                 except ProtocolError as exc:
                     raise ConfigError("scenario", f"the world's answer on {keys.world_scenario} is not valid: "
                                                   f"{exc}") from None
@@ -177,10 +183,9 @@ class _Agent:
         self.step_s = 0.0  # time inside AgentCore.step, for "where does a tick go"
         self.rejected = Rejections(log, who=f"uav {cfg.uav} ")
         self.integrity: dict[str, int] = {}
-        self.world: str | None = None  # the Zenoh id of the world this agent flies for
-        self.world_known = asyncio.Event()
+        self.world: str | None = None  # the Zenoh id of the world this agent flies for (its first tick's)
+        self.worlds: set[str] = set()  # world tokens of the run present now
         self.started = False  # a tick of the world was answered
-        self.not_mine = 0  # consecutive ticks addressed to another process of this id
         self.stop = asyncio.Event()
 
     def reject(self, exc: ProtocolError | str) -> None:
@@ -217,17 +222,15 @@ class _Agent:
         except ProtocolError as exc:
             self.reject(exc)
             return None
-        if m.world != self.world:
+        if m.agent != self.zid:  # another process was admitted (this one was replaced, or never was)
+            self.reject("tick: addressed to another process of this UAV")
+            return None
+        if self.world is None:  # the world this agent flies for: the first to address it
+            self.world = m.world
+            log.info("uav %d flies for world %s", self.cfg.uav, m.world)
+        elif m.world != self.world:
             self.reject("tick: not from this agent's world")
             return None
-        if m.agent != self.zid:
-            self.reject("tick: addressed to another process of this UAV")
-            self.not_mine += 1
-            if self.not_mine >= SUPERSEDED_TICKS:
-                raise _Stop(EXIT_CLAIMED, f"the world flies UAV {self.cfg.uav} with another process ({m.agent}): "
-                                          f"this one was replaced")
-            return None
-        self.not_mine = 0
         if m.tick > self.spec.max_ticks:
             self.reject("tick: beyond the mission's last tick")
             return None
@@ -238,7 +241,6 @@ class _Agent:
         return m
 
     async def tick_loop(self) -> None:
-        await self.world_known.wait()
         while True:
             batch = [await self.ticks.get()]
             while not self.ticks.empty():
@@ -294,35 +296,52 @@ class _Agent:
         return p.zid
 
     async def control_loop(self) -> None:
+        """The run's world tokens and status. Until the first tick binds this agent to its
+        world, it waits up to ``world_timeout`` for one, and leaves when every world token of
+        the run is gone (a world that gave up before it flew, a refused second world)."""
         try:
             async with asyncio.timeout(self.cfg.world_timeout_s):
-                await self._bind_world()
+                while self.world is None:
+                    await self._control(await self.control.get())
         except TimeoutError:
-            raise _Stop(EXIT_NO_WORLD, f"no world appeared on run {self.cfg.run_id!r} "
-                                       f"within {self.cfg.world_timeout_s:g} s") from None
+            if self.world is None:
+                raise _Stop(EXIT_NO_WORLD, f"no world of run {self.cfg.run_id!r} flew this UAV "
+                                           f"within {self.cfg.world_timeout_s:g} s") from None
         while True:
-            item = await self.control.get()
-            if isinstance(item, LivelinessChange):
-                zid = self._world_token(item)
-                if zid is None or zid == self.world:
-                    if zid is not None and not item.alive:
-                        await self._world_lost()
-                elif item.alive:
-                    self.reject("liveliness: a second world token for this run")
-                continue
-            self._status(item)
+            await self._control(await self.control.get())
 
-    async def _bind_world(self) -> None:
-        while self.world is None:
-            item = await self.control.get()
-            if isinstance(item, LivelinessChange):
-                zid = self._world_token(item)
-                if zid is not None and item.alive:
-                    self.world = zid
-                    log.info("uav %d flies for world %s", self.cfg.uav, zid)
-            else:
-                self.reject("status: before any world was seen")
-        self.world_known.set()
+    async def _control(self, item: Received | LivelinessChange) -> None:
+        if not isinstance(item, LivelinessChange):
+            self._status(item)
+            return
+        zid = self._world_token(item)
+        if zid is None:
+            return
+        if item.alive:
+            self.worlds.add(zid)
+            if self.world is not None and zid != self.world:
+                self.reject("liveliness: a second world token for this run")
+            return
+        self.worlds.discard(zid)
+        if zid == self.world:
+            await self._world_lost()
+        elif self.world is None and not self.worlds:
+            await self._no_world_left()
+
+    async def _no_world_left(self) -> None:
+        """Not flying yet and no world token left: wait a grace for one, else leave."""
+        try:
+            async with asyncio.timeout(self.cfg.world_grace_s):
+                while not self.worlds and self.world is None:
+                    item = await self.control.get()
+                    if isinstance(item, LivelinessChange):
+                        zid = self._world_token(item)
+                        if zid is not None and item.alive:
+                            self.worlds.add(zid)
+                    else:
+                        self._status(item)
+        except TimeoutError:
+            raise _Stop(EXIT_NO_WORLD, "the run's world left before it flew this UAV") from None
 
     def _status(self, item: Received) -> None:
         try:
@@ -330,11 +349,15 @@ class _Agent:
         except ProtocolError as exc:
             self.reject(exc)
             return
-        if st.world != self.world:
+        if st.state == "ready":
+            return  # informational: ticks follow
+        if self.world is None:  # which world sent it is known only from the first tick
+            self.reject("status: ended before this agent's first tick")
+        elif st.world != self.world:
             self.reject("status: not from this agent's world")
         elif st.state == "ended":
-            if st.tick < self.last_tick:
-                self.suspect("status: ended at a tick older than one already seen")
+            if st.tick < self.last_tick:  # the world ends at or after the last tick it sent
+                self.reject("status: ended at a tick older than one already seen")
                 return
             raise _Stop(EXIT_OK, f"mission over at tick {st.tick}: {st.reason}")
 
@@ -342,20 +365,7 @@ class _Agent:
         """The world's token vanished. Either the world is gone, or this agent lost its
         router (it was frozen past its lease, or the network broke) and sees every remote
         token vanish: then wait for Zenoh to reconnect and the token to come back. A short
-        grace even when connected covers the race between the two notifications. A world
-        lost before this agent answered any tick (a second world that refused to start, for
-        instance) is simply forgotten: the agent waits for a world again."""
-        if not self.started:
-            log.info("uav %d: world %s left before the first tick; waiting for a world", self.cfg.uav, self.world)
-            self.world = None
-            self.world_known.clear()
-            try:
-                async with asyncio.timeout(self.cfg.world_timeout_s):
-                    await self._bind_world()
-            except TimeoutError:
-                raise _Stop(EXIT_NO_WORLD, f"no world appeared on run {self.cfg.run_id!r} "
-                                           f"within {self.cfg.world_timeout_s:g} s") from None
-            return
+        grace even when connected covers the race between the two notifications."""
         connected = self.bus.connected()
         wait = self.cfg.world_grace_s if connected else self.cfg.world_timeout_s
         if not connected:
@@ -365,9 +375,12 @@ class _Agent:
                 while True:
                     item = await self.control.get()
                     if isinstance(item, LivelinessChange):
-                        if item.alive and self._world_token(item) == self.world:
-                            log.info("uav %d: the world is back", self.cfg.uav)
-                            return
+                        zid = self._world_token(item)
+                        if zid is not None and item.alive:
+                            self.worlds.add(zid)
+                            if zid == self.world:
+                                log.info("uav %d: the world is back", self.cfg.uav)
+                                return
                     else:
                         self._status(item)
         except TimeoutError:

@@ -340,12 +340,16 @@ def _no_constants(name: str) -> Any:
     raise ValueError(f"{name} is not a number")
 
 
-def decode_json(data: bytes, what: str, max_bytes: int) -> Any:
+def decode_json(data: bytes, what: str, max_bytes: int, *, nonfinite: bool = False) -> Any:
     """Parse a JSON payload of at most ``max_bytes``: strict UTF-8, no ``NaN``/``Infinity``,
-    nesting that cannot exhaust the stack (the parser's RecursionError is a rejection)."""
+    nesting that cannot exhaust the stack (the parser's RecursionError is a rejection).
+    ``nonfinite``: read ``NaN``/``Infinity`` as floats, for a document whose every number is
+    checked afterwards by a reader that names the field (a resolved scenario)."""
     if len(data) > max_bytes:
         raise ProtocolError(f"{what}: {len(data)} bytes exceed {max_bytes}", f"{what}: oversized")
     try:
+        if nonfinite:
+            return json.loads(data.decode("utf-8"))
         return json.loads(data.decode("utf-8"), parse_constant=_no_constants)
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
         raise ProtocolError(f"{what}: not JSON ({type(exc).__name__}: {str(exc)[:60]})",

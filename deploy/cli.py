@@ -25,7 +25,7 @@ from antiflock_agents.policy import POLICIES
 from sim_world.metrics import TickMetrics
 from sim_world.recording import write_json_atomic
 
-from .environment import Environment, zenoh_runtime
+from .environment import RUNTIME_ENV, Environment, zenoh_runtime
 from .procs import die_with_parent
 from .scenario import MAX_SPEED, Scenario, load_scenario, parse_latency
 
@@ -128,6 +128,7 @@ def cmd_run(a: argparse.Namespace) -> int:
     spec = sc.spec
     preflight(spec)
     if sc.engine == "zenoh":
+        _zenoh_conf(a, "client")  # the Zenoh options the children get: checked here, before they start
         from .launcher import MAX_PROCESSES
 
         _check_speed(sc.speed)
@@ -205,7 +206,7 @@ def _load_scenario_json(path: str) -> dict[str, Any]:
     except OSError as exc:
         raise ConfigError("--scenario", f"cannot read {path}: {exc.strerror}") from None
     try:
-        data = decode_json(raw, "scenario", MAX_FILE_BYTES)
+        data = decode_json(raw, "scenario", MAX_FILE_BYTES, nonfinite=True)  # fields are checked, named
     except ProtocolError as exc:
         raise ConfigError("--scenario", f"{path}: {exc}") from None
     if not isinstance(data, dict):
@@ -683,18 +684,34 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     ENV = Environment.read(os.environ)
     args.owner_pid = die_with_parent()  # reads and clears ANTIFLOCK_PARENT_PID
+    # process-wide state this command sets, put back on the way out (main() may be called
+    # in-process, by tests or by programs embedding antiflock)
+    saved_runtime = os.environ.get(RUNTIME_ENV)
+    saved_handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGHUP)}
     if args.command in SESSION_COMMANDS:
         # Zenoh reads its runtime from the environment when the first session opens: set
         # the role's default unless the user chose one (docs/deploy.md, Environment)
-        os.environ["ZENOH_RUNTIME"] = ENV.zenoh_runtime or zenoh_runtime(args.command)
+        os.environ[RUNTIME_ENV] = ENV.zenoh_runtime or zenoh_runtime(args.command)
     if args.command in INTERRUPTIBLE:
         # SIGTERM (a CI timeout, `kill`, systemd) and SIGHUP (a closed terminal) end a command
         # the way Ctrl-C does, so the launcher stops its children and keeps the recording
-        for sig in (signal.SIGTERM, signal.SIGHUP):
+        for sig in saved_handlers:
             signal.signal(sig, _interrupt)
     if args.command == "router" and not args.listen:
         args.listen = ["tcp/127.0.0.1:7447"]
     name = f"antiflock {args.command}" + (f" {args.id}" if args.command == "agent" else "")
+    try:
+        return _dispatch(args, name)
+    finally:
+        for sig, handler in saved_handlers.items():
+            signal.signal(sig, handler)
+        if saved_runtime is None:
+            os.environ.pop(RUNTIME_ENV, None)
+        else:
+            os.environ[RUNTIME_ENV] = saved_runtime
+
+
+def _dispatch(args: argparse.Namespace, name: str) -> int:
     try:
         return int(args.func(args))
     except KeyboardInterrupt:  # Ctrl-C or a signal where a command has no handler of its own

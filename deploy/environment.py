@@ -21,18 +21,24 @@ __all__ = ["LOOP_ENV", "RUNTIME_ENV", "Environment", "zenoh_runtime"]
 LOOP_ENV = "ANTIFLOCK_LOOP"
 RUNTIME_ENV = "ZENOH_RUNTIME"
 
-# Every pool handed over to "app": one pool of worker threads per process. Seven or more
-# processes share two cores, and Zenoh's default five pools per process cost more in
-# wake-ups than they buy (docs/benchmarks.md). The router gets two workers: with one, a
-# stream of large junk payloads (≈100 KB, 5/s) stalls it and with it every run it serves;
-# with two it keeps routing (tests/test_rogue.py floods it).
+# Worlds, agents, hosts and monitors: every pool handed over to "app", one worker thread per
+# process. Seven or more processes share two cores, and Zenoh's default five pools per
+# process cost more in wake-ups than they buy (docs/benchmarks.md).
+#
+# The router keeps Zenoh's own pools (rx, tx, acc, net apart) with two app workers. With
+# every pool handed over to one (measured here with 1, 2 and 4 workers alike), large junk
+# payloads on a run's keys (100 KB to 1 MB, 5 to 50 a second) froze the router within
+# seconds: every thread idle, nothing routed, every run on it stalled until leases expired.
+# With its own pools it kept routing 20 MB/s of junk beside a lockstep run that stayed
+# exact (tests/test_rogue.py floods it).
 _POOLS = "rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app)"
 
 
 def zenoh_runtime(command: str) -> str:
     """The default ``ZENOH_RUNTIME`` of a command's process."""
-    workers = 2 if command == "router" else 1
-    return f"({_POOLS}, app: (worker_threads: {workers}))"
+    if command == "router":
+        return "(app: (worker_threads: 2))"
+    return f"({_POOLS}, app: (worker_threads: 1))"
 
 
 @dataclass(frozen=True, slots=True)

@@ -100,6 +100,7 @@ class AgentView:
     misses: int = 0
     late: int = 0
     last_answer_tick: int = -1
+    last_command_tick: int = 0  # the newest tick any command of the bound process answered
 
 
 class Roster:

@@ -34,6 +34,7 @@ from __future__ import annotations
 import asyncio
 import base64
 import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -245,18 +246,23 @@ class _World:
         if msg.agent != view.zid:
             self.rejected.add("command: not from the process that flies this UAV")
             return None
+        view.last_command_tick = max(view.last_command_tick, msg.tick)
         if not self.roster.accepts(uav, msg.agent):
             return None  # failed, frozen, being replaced: its answer does not count
+        b = msg.beacon
+        lockstep = self.cfg.clock == "lockstep"
+        if lockstep and msg.tick == k and (b.tick != k or (b.x, b.y, b.phi) != sim.sent_pose(uav)):
+            # the agent's beacon echoes the pose of the tick it answers: this one was not sent
+            # by the agent (and was not taken), whoever sent it
+            self.rejected.add("command: its beacon does not carry the pose the world sent")
+            return None
         if self.answered.get(uav, -1) >= msg.tick:
-            sim.incident("two answers from one agent for one tick (a forged or duplicated sender?)")
+            # an agent answers a tick once: one of the two (the one taken, perhaps) was forged
+            sim.incident("two answers from one agent's process for one tick (a forged or duplicated sender)")
             self.rejected.add("command: a second answer for an answered tick")
             return None
-        if self.cfg.clock == "lockstep" and msg.tick != k:
+        if lockstep and msg.tick != k:
             view.late += 1
-            return None
-        b = msg.beacon
-        if self.cfg.clock == "lockstep" and (b.tick != k or (b.x, b.y, b.phi) != sim.sent_pose(uav)):
-            self.rejected.add("command: its beacon does not carry the pose the world sent")
             return None
         self.answered[uav] = msg.tick
         if self._tick_sent_at is not None:
@@ -328,6 +334,9 @@ class _World:
         from a live supervisor. No answer (or a refusal) ends the run honestly."""
         self._req += 1
         req = self._req
+        while not self.replies.empty():  # nothing was asked since the last answer
+            self.replies.get_nowait()
+            self.rejected.add("supervisor reply: not asked for")
         self.sup_pub.put(encode(SupervisorRequest(req, action, uav, event, self.zid)))
         try:
             async with asyncio.timeout(self.cfg.supervisor_timeout_s):
@@ -538,7 +547,9 @@ class _World:
 
     async def collect_reports(self, reason: str) -> dict[int, np.ndarray]:
         """Ask every agent for its final map ("ended") and take one report per bound process."""
-        self.reports.clear()  # nothing sent before "ended" is a final report
+        while not self.reports.empty():  # nothing sent before "ended" is a final report
+            self.reports.get_nowait()
+            self.rejected.add("report: sent before the mission ended")
         self.announce_end(reason)
         maps: dict[int, np.ndarray] = {}
         sim = self.world
@@ -553,18 +564,28 @@ class _World:
                         self.rejected.add("report: on a key of no UAV of this run")
                         continue
                     assert p.uav is not None
+                    view = self.roster[p.uav]
                     try:
                         rep = decode_report(r.payload, p.uav, self.spec.max_uavs - 1, self.max_command)
-                        if rep.agent != self.roster[p.uav].zid:
+                        if rep.agent != view.zid:
                             raise ProtocolError("report: not from the process that flies this UAV")
-                        if rep.uav in maps:
-                            raise ProtocolError("report: a second report from one agent")
+                        if rep.tick != view.last_command_tick:  # the agent reports as of its last answer
+                            raise ProtocolError("report: not as of the agent's last answer")
                         d = decode_delta(rep.map, g.nx, g.ny)
+                        if d.stamps.size and int(d.stamps.max()) > rep.tick + 1:
+                            raise ProtocolError("report: a cell seen after the tick it reports")
+                        full = np.zeros(g.size, dtype=np.uint32)
+                        full[d.indices] = d.stamps
+                        if hashlib.blake2b(full.tobytes(), digest_size=8).hexdigest() != rep.digest:
+                            raise ProtocolError("report: its digest is not its map's")
                     except ProtocolError as exc:
                         self.rejected.add(exc.reason, str(exc))
                         continue
-                    full = np.zeros(g.size, dtype=np.uint32)
-                    full[d.indices] = d.stamps
+                    if rep.uav in maps:
+                        if not np.array_equal(maps[rep.uav], full):
+                            sim.incident("two different final maps from one agent's process (a forged sender)")
+                        self.rejected.add("report: a second report from one agent")
+                        continue
                     maps[rep.uav] = full
         except TimeoutError:
             log.warning("no final map from agents %s", sorted(expect - maps.keys()))

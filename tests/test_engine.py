@@ -110,11 +110,21 @@ def test_cli_rejects_bad_parameter(tmp_path, capsys):
     assert not (tmp_path / "x").exists()
 
 
-def test_cli_default_out_dir(tmp_path, monkeypatch, capsys):
-    monkeypatch.chdir(tmp_path)
-    assert main(["run", "--duration", "2", "--quiet", "--no-plots"]) == 0
-    printed = capsys.readouterr().out.strip()
+@pytest.mark.integration
+def test_cli_default_out_dir(tmp_path):
+    """`antiflock run` without --out writes runs/<timestamp>-…/ under the working directory
+    (real processes: a CLI process of its own, so that nothing it sets stays in this one)."""
+    import subprocess
+    import sys
+
+    from .zharness import leftovers
+
+    proc = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--duration", "2", "--quiet", "--no-plots"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    printed = proc.stdout.strip()
     assert printed.startswith("runs/") and (tmp_path / printed / "summary.json").exists()
+    assert leftovers(str(tmp_path)) == []
 
 
 def test_a_kept_back_tick_is_written_later_and_the_files_are_the_same(tmp_path, monkeypatch):

@@ -15,7 +15,6 @@ import os
 import signal
 import subprocess
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import msgpack
@@ -31,7 +30,7 @@ from deploy.procs import python_cmd
 from sim_world.engine import InprocEngine
 from sim_world.world_proc import EXIT_INCOMPLETE
 
-from .zharness import Observer, Run, kill_leftovers, leftover_pids, leftovers, wait_gone
+from .zharness import Observer, Run, cli_child, kill_leftovers, launcher_ready, leftover_pids, leftovers, wait_gone
 
 pytestmark = pytest.mark.integration
 
@@ -176,7 +175,7 @@ def test_agent_without_a_scenario_and_no_world_fails_clearly(tmp_path, pg):
 async def test_agent_interrupted_while_asking_for_the_scenario_exits_cleanly(tmp_path, pg):
     ep = start_router(pg)
     argv = python_cmd("agent", "--id", "0", "--run-id", "t-nobody", "--connect", ep, "--world-timeout", "60")
-    with _child(argv) as proc:
+    with cli_child(argv) as proc:
         async with asyncio.timeout(60):
             assert proc.stderr is not None
             seen: list[str] = []
@@ -325,45 +324,9 @@ async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
     assert sum(a["beacons_heard"] for a in s["agents"].values()) > 0
 
 
-def _launcher_ready(proc: subprocess.Popen[str], timeout: float) -> tuple[str, str]:
-    """Read the launcher's stderr until it names the run id and router (event, not sleep)."""
-    import select
-    import time
-
-    deadline = time.monotonic() + timeout
-    assert proc.stderr is not None
-    while time.monotonic() < deadline:
-        ready, _, _ = select.select([proc.stderr], [], [], deadline - time.monotonic())
-        if ready:
-            line = proc.stderr.readline()
-            if not line:
-                break
-            if line.startswith("antiflock: run id "):
-                parts = line.split()
-                return parts[3].rstrip(","), parts[5]
-    raise TimeoutError("the launcher did not announce its run")
-
-
-@contextlib.contextmanager
-def _child(argv: list[str], leftovers_of: str | None = None) -> Iterator[subprocess.Popen[str]]:
-    """A CLI process of the test with its stderr piped; on the way out it is killed and
-    reaped, and so is anything still alive whose command line names ``leftovers_of``."""
-    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-    try:
-        yield proc
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-        proc.wait()
-        if proc.stderr:
-            proc.stderr.close()
-        if leftovers_of:
-            kill_leftovers(leftovers_of)
-
-
 def _launched_run(out: Path) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
     """`antiflock run` for 600 s of simulated mission; world and agents name ``out``."""
-    return _child([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
+    return cli_child([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
                    "--target", "0", "--out", str(out), "--quiet", "--no-plots"], leftovers_of=str(out))
 
 
@@ -372,7 +335,7 @@ async def test_ctrl_c_or_sigterm_stops_every_child_and_keeps_the_recording(tmp_p
     out = tmp_path / "run"
     with _launched_run(out) as proc:
         async with asyncio.timeout(120):
-            run_id, ep = _launcher_ready(proc, 60)
+            run_id, ep = launcher_ready(proc, 60)
             async with Observer(ep, run_id) as obs:
                 await obs.until_tick(50)
             proc.send_signal(sig)
@@ -392,7 +355,7 @@ async def test_sigkilled_launcher_leaves_no_process_behind(tmp_path):
     out = tmp_path / "run"
     with _launched_run(out) as proc:
         async with asyncio.timeout(120):
-            run_id, ep = _launcher_ready(proc, 60)
+            run_id, ep = launcher_ready(proc, 60)
             async with Observer(ep, run_id) as obs:
                 await obs.until_tick(30)
             children = sorted(set(leftover_pids(str(out)) + leftover_pids(ep)) - {proc.pid})

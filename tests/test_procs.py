@@ -76,7 +76,8 @@ def test_the_environment_is_read_once_into_parameters():
     env = Environment.read({"ANTIFLOCK_LOOP": " AsyncIO ", "ZENOH_RUNTIME": "(app: (worker_threads: 4))"})
     assert env.loop == "asyncio" and env.zenoh_runtime == "(app: (worker_threads: 4))"
     assert Environment.read({}) == Environment()
-    assert "worker_threads: 2" in zenoh_runtime("router") and "worker_threads: 1" in zenoh_runtime("agent")
+    assert zenoh_runtime("router") == "(app: (worker_threads: 2))"  # its own pools: see environment.py
+    assert "handover: app" in zenoh_runtime("agent") and "worker_threads: 1" in zenoh_runtime("agent")
 
 
 async def _loop_module() -> str:

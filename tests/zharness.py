@@ -12,8 +12,11 @@ import contextlib
 import json
 import os
 import secrets
+import select
 import signal
-from collections.abc import Callable
+import subprocess
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -124,17 +127,18 @@ class Run:
         write_json_atomic(self.scenario, spec.to_dict())
         self.name = name
 
-    def start_world(self, clock: str = "lockstep", speed: float = 1.0) -> None:
-        self.pg.start(f"{self.name}-world", python_cmd(
+    def start_world(self, clock: str = "lockstep", speed: float = 1.0, *extra: str, name: str = "world") -> Any:
+        return self.pg.start(f"{self.name}-{name}", python_cmd(
             "world", "--scenario", str(self.scenario), "--run-id", self.run_id, "--out", str(self.out),
-            "--clock", clock, "--speed", str(speed), "--connect", self.endpoint, "--wait-agents", "60"))
+            "--clock", clock, "--speed", str(speed), "--connect", self.endpoint, "--wait-agents", "60", *extra))
 
-    def start_agent(self, i: int, lease_ms: int = 3000, scenario_file: bool = True) -> None:
+    def start_agent(self, i: int, lease_ms: int = 3000, scenario_file: bool = True, *extra: str,
+                    name: str | None = None) -> Any:
         """``scenario_file=False``: the agent asks the world for the scenario over Zenoh."""
         given = ["--scenario", str(self.scenario)] if scenario_file else []
-        self.pg.start(f"{self.name}-agent-{i}", python_cmd(
+        return self.pg.start(f"{self.name}-{name or f'agent-{i}'}", python_cmd(
             "agent", "--id", str(i), *given, "--run-id", self.run_id,
-            "--connect", self.endpoint, "--lease-ms", str(lease_ms)))
+            "--connect", self.endpoint, "--lease-ms", str(lease_ms), *extra))
 
     def start_all(self, clock: str = "lockstep") -> None:
         self.start_world(clock)
@@ -155,3 +159,36 @@ class Run:
 
     def events(self) -> list[dict[str, Any]]:
         return [json.loads(line) for line in (self.out / "events.jsonl").read_text().splitlines()]
+
+
+def launcher_ready(proc: subprocess.Popen[str], timeout: float) -> tuple[str, str]:
+    """Read the launcher's stderr until it names the run id and router (event, not sleep)."""
+    deadline = time.monotonic() + timeout
+    assert proc.stderr is not None
+    while time.monotonic() < deadline:
+        ready, _, _ = select.select([proc.stderr], [], [], deadline - time.monotonic())
+        if ready:
+            line = proc.stderr.readline()
+            if not line:
+                break
+            if line.startswith("antiflock: run id "):
+                parts = line.split()
+                return parts[3].rstrip(","), parts[5]
+    raise TimeoutError("the launcher did not announce its run")
+
+
+@contextlib.contextmanager
+def cli_child(argv: list[str], leftovers_of: str | None = None) -> Iterator[subprocess.Popen[str]]:
+    """A CLI process of the test with its stderr piped; on the way out it is killed and
+    reaped, and so is anything still alive whose command line names ``leftovers_of``."""
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    try:
+        yield proc
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        proc.wait()
+        if proc.stderr:
+            proc.stderr.close()
+        if leftovers_of:
+            kill_leftovers(leftovers_of)

@@ -1,0 +1,301 @@
+"""Bad input to the real command line: refused cleanly, before anything starts.
+
+Every case runs ``python -m deploy.cli …`` as a subprocess in a fresh directory and
+checks that the command
+
+* exits with a non-zero status (and is not killed by a signal),
+* prints no traceback,
+* names the option or field and the problem (a distinctive substring of the message),
+* says so briefly: one line; a scenario file's mistakes one line each, then
+  "… nothing was started",
+* starts nothing: no ``runs/`` directory, no file in ``--out``, and no live process left
+  that mentions the test's directory on its command line or runs in it.
+
+``run`` cases get ``--out <tmp>/out`` (the marker) and a short ``--duration``, so that a
+bad value that slips through ends soon instead of flying a 20-minute mission.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import random
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from antiflock_agents.mission import LIMITS, MissionSpec
+from deploy.launcher import MAX_PROCESSES
+from deploy.scenario import MAX_FILE_BYTES, MAX_SPEED
+
+TIMEOUT_S = 60
+MAX_LINE = 300  # characters in one line of an error message
+NOTHING_STARTED = "nothing was started"
+
+
+# -- helpers ------------------------------------------------------------------------------
+
+
+def _live(tmp_path: Path) -> list[tuple[int, str]]:
+    """(pid, command line) of live processes that mention ``tmp_path`` or run in it."""
+    marker = str(tmp_path)
+    found = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            if (entry / "stat").read_text().rsplit(")", 1)[1].split()[0] == "Z":
+                continue  # a zombie has ended; its parent reaps it
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace").strip()
+            cwd = os.readlink(entry / "cwd")
+        except OSError:  # gone meanwhile, or not ours to read
+            continue
+        if marker in cmd or cwd == marker or cwd.startswith(marker + os.sep):
+            found.append((int(entry.name), cmd))
+    return found
+
+
+def leftovers(tmp_path: Path, grace_s: float = 3.0) -> list[str]:
+    """Command lines of processes still alive ``grace_s`` after the command exited."""
+    deadline = time.monotonic() + grace_s
+    while (live := _live(tmp_path)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return [cmd for _, cmd in live]
+
+
+def cli(tmp_path: Path, *args: str) -> subprocess.CompletedProcess[str]:
+    """Run the CLI in ``tmp_path``; on a timeout, stop what it left behind (by pid) and fail."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("ANTIFLOCK_")}
+    try:
+        return subprocess.run([sys.executable, "-m", "deploy.cli", *args], cwd=tmp_path, env=env,
+                              capture_output=True, text=True, timeout=TIMEOUT_S)
+    except subprocess.TimeoutExpired as exc:
+        left = _live(tmp_path)
+        for pid, _ in left:
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, 9)
+        pytest.fail(f"`antiflock {' '.join(args)}` still running after {TIMEOUT_S} s (bad input accepted?); "
+                    f"stopped {len(left)} leftover processes; stderr so far:\n{exc.stderr}")
+
+
+def run_args(tmp_path: Path, *args: str) -> list[str]:
+    """``run`` with the output marker and, unless the case sets one, a short duration."""
+    extra = [] if "--duration" in args else ["--duration", "10"]
+    return ["run", *args, "--out", str(tmp_path / "out"), *extra, "--no-plots", "--quiet"]
+
+
+def assert_refused(tmp_path: Path, args: list[str], *needles: str, problems: int = 0) -> None:
+    """Run ``antiflock args`` and check the refusal: see the module docstring. ``needles``
+    must all appear in stderr (case-insensitively). ``problems``: a scenario file's error,
+    that many problem lines followed by the "nothing was started" line (0: one line)."""
+    proc = cli(tmp_path, *args)
+    err = proc.stderr
+    lines = err.strip().splitlines()
+    wrong = []
+    if proc.returncode <= 0:
+        wrong.append(f"exit status {proc.returncode}, expected a refusal (> 0; 2 for bad input)")
+    if "Traceback" in err or "Traceback" in proc.stdout:
+        wrong.append("a traceback")
+    missing = [n for n in needles if n.lower() not in err.lower()]
+    if missing:
+        wrong.append(f"the message does not say {missing}")
+    expected_lines = problems + 1 if problems else 1
+    if len(lines) != expected_lines:
+        wrong.append(f"{len(lines)} lines of stderr, expected {expected_lines}")
+    elif problems and NOTHING_STARTED not in lines[-1]:
+        wrong.append(f"the last line does not say {NOTHING_STARTED!r}")
+    if any(len(line) > MAX_LINE for line in lines):
+        wrong.append(f"a line longer than {MAX_LINE} characters")
+    if (tmp_path / "runs").exists():
+        wrong.append("a runs/ directory was created")
+    written = sorted(str(p.relative_to(tmp_path)) for p in (tmp_path / "out").rglob("*") if p.is_file())
+    if written:
+        wrong.append(f"files were written in --out: {written[:8]}")
+    left = leftovers(tmp_path)
+    if left:
+        wrong.append(f"processes were left running: {left}")
+    assert not wrong, (f"`antiflock {' '.join(args)}`: " + "; ".join(wrong)
+                       + f"\n--- exit status {proc.returncode}; stderr:\n{err}--- stdout:\n{proc.stdout}")
+
+
+# -- inputs ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def huge_toml(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A 50 MB scenario: a valid header, then one huge comment (shared: it is slow to write)."""
+    path = tmp_path_factory.mktemp("huge") / "huge.toml"
+    with open(path, "w") as f:
+        f.write('name = "huge"\n[uavs]\ncount = 5\n# ')
+        chunk = "x" * (1024 * 1024)
+        for _ in range(50):
+            f.write(chunk)
+        f.write("\n")
+    assert path.stat().st_size > 50 * 1024 * 1024 > MAX_FILE_BYTES
+    return path
+
+
+def binary_toml(tmp_path: Path) -> Path:
+    path = tmp_path / "x.toml"
+    rng = random.Random(7)
+    path.write_bytes(bytes(rng.randrange(256) for _ in range(512)) + b"\xff\xfe\x00\xff")
+    return path
+
+
+def covered_toml(tmp_path: Path) -> Path:
+    """An obstacle over the whole (default 2000 × 2000 m) area."""
+    path = tmp_path / "covered.toml"
+    path.write_text('name = "covered"\n\n[[obstacles]]\ntype = "rect"\nmin = [-10, -10]\nmax = [3000, 3000]\n')
+    return path
+
+
+def resolved_json(tmp_path: Path, change: str) -> Path:
+    """A resolved scenario (as ``scenario resolve`` writes it) with one thing wrong."""
+    d = MissionSpec(duration_s=10.0).to_dict() | {"engine": "zenoh"}
+    if change == "k_s":
+        d["params"]["k_s"] = "x"
+    elif change == "unknown":
+        d["no_such_field"] = 1
+    text = json.dumps(d, indent=2)
+    if change == "nan":
+        assert '"duration_s": 10.0' in text
+        text = text.replace('"duration_s": 10.0', '"duration_s": NaN')
+    path = tmp_path / f"{change}.json"
+    path.write_text(text)
+    return path
+
+
+# -- the cases ------------------------------------------------------------------------------
+
+SPEED_RANGE = f"(0, {MAX_SPEED:g}]"
+
+
+@pytest.mark.parametrize(("args", "needles"), [
+    pytest.param(["--clock", "realtime", "--speed", "0"], ["--speed", SPEED_RANGE], id="speed-0"),
+    pytest.param(["--clock", "realtime", "--speed", "nan"], ["--speed", SPEED_RANGE, "nan"], id="speed-nan"),
+    pytest.param(["--clock", "realtime", "--speed", "-1"], ["--speed", SPEED_RANGE], id="speed-negative"),
+    pytest.param(["--uavs", "0"], ["--uavs", f"[1, {LIMITS['uavs']}]"], id="uavs-0"),
+    pytest.param(["--duration", "-5"], ["--duration", "(0, "], id="duration-negative"),
+    pytest.param(["--target", "2"], ["--target", "[0, 1]"], id="target-2"),
+    pytest.param(["--radio-loss", "1.5"], ["--radio-loss", "[0, 1]"], id="radio-loss-1.5"),
+    pytest.param(["--deadline", "0"], ["--deadline", "(0, "], id="deadline-0"),
+])
+def test_run_flag_out_of_range(tmp_path, args, needles):
+    assert_refused(tmp_path, run_args(tmp_path, *args), *needles)
+
+
+@pytest.mark.parametrize("engine", ["zenoh", "inproc"])
+def test_run_uavs_over_the_mission_limit(tmp_path, engine):
+    assert_refused(tmp_path, run_args(tmp_path, "--engine", engine, "--uavs", "100000"),
+                   "--uavs", str(LIMITS["uavs"]))
+
+
+def test_run_uavs_over_the_process_limit(tmp_path):
+    """Within LIMITS["uavs"] but more agent processes than one machine's launcher starts."""
+    assert_refused(tmp_path, run_args(tmp_path, "--uavs", str(MAX_PROCESSES + 1)),
+                   "--uavs", f"limit of {MAX_PROCESSES}")
+
+
+def test_run_area_over_the_cells_limit(tmp_path):
+    assert_refused(tmp_path, run_args(tmp_path, "--set", "area_w=1e12"), "cells", f"limit of {LIMITS['cells']}")
+
+
+@pytest.mark.parametrize(("setting", "needles"), [
+    pytest.param("nosuchparam=1", ["nosuchparam", "unknown parameter"], id="unknown-param"),
+    pytest.param("k_s=abc", ["k_s", "must be a number", "abc"], id="k_s-not-a-number"),
+])
+def test_run_bad_set(tmp_path, setting, needles):
+    assert_refused(tmp_path, run_args(tmp_path, "--set", setting), *needles)
+
+
+@pytest.mark.parametrize("command", ["check", "run"])
+@pytest.mark.parametrize("kind", ["binary", "covered", "huge"])
+def test_bad_scenario_file(tmp_path, request, kind, command):
+    if kind == "binary":
+        path, needles = binary_toml(tmp_path), ["x.toml", "(file)", "not UTF-8"]
+    elif kind == "covered":
+        path, needles = covered_toml(tmp_path), ["covered.toml", "obstacles", "cover the whole area"]
+    else:
+        path = request.getfixturevalue("huge_toml")
+        needles = ["huge.toml", "(file)", f"limit of {MAX_FILE_BYTES}"]
+    if command == "check":
+        assert_refused(tmp_path, ["scenario", "check", str(path)], *needles)
+    else:
+        assert_refused(tmp_path, run_args(tmp_path, str(path)), *needles, problems=1)
+
+
+def test_run_out_under_a_file(tmp_path):
+    (tmp_path / "f").write_text("a file\n")
+    args = ["run", "--out", str(tmp_path / "f" / "x"), "--duration", "10", "--no-plots", "--quiet"]
+    assert_refused(tmp_path, args, "--out", "under a file")
+    assert (tmp_path / "f").read_text() == "a file\n"
+
+
+def test_run_out_in_proc(tmp_path):
+    args = ["run", "--out", "/proc/antiflock-test", "--duration", "10", "--no-plots", "--quiet"]
+    assert_refused(tmp_path, args, "--out", "/proc/antiflock-test", "cannot write")
+    assert not Path("/proc/antiflock-test").exists()
+
+
+@pytest.mark.parametrize("command", ["world", "agent"])
+@pytest.mark.parametrize("run_id", ["a/b", "x" * 100], ids=["slash", "too-long"])
+def test_bad_run_id(tmp_path, command, run_id):
+    if command == "world":
+        scenario = resolved_json(tmp_path, "valid")
+        args = ["world", "--scenario", str(scenario), "--run-id", run_id, "--out", str(tmp_path / "out")]
+    else:
+        args = ["agent", "--id", "0", "--run-id", run_id, "--world-timeout", "5"]
+    assert_refused(tmp_path, args, "--run-id", "must match")
+
+
+ZENOH_OPTIONS = [
+    pytest.param(["--cfg", "nonsense"], ["--cfg", "expected KEY:VALUE", "nonsense"], id="cfg-no-colon"),
+    pytest.param(["--cfg", 'transport/link/tx/lease:"abc"'], ["--cfg", "transport/link/tx/lease"],
+                 id="cfg-bad-value"),
+    pytest.param(["--zenoh-config", "/nonexistent.json5"], ["--zenoh-config", "/nonexistent.json5"],
+                 id="zenoh-config-missing"),
+]
+
+
+@pytest.mark.parametrize(("option", "needles"), ZENOH_OPTIONS)
+@pytest.mark.parametrize("command", ["router", "agent", "run"])
+def test_bad_zenoh_option(tmp_path, command, option, needles):
+    if command == "router":  # a free port, in case the option is accepted and it listens
+        args = ["router", "--listen", "tcp/127.0.0.1:0", *option]
+    elif command == "agent":
+        args = ["agent", "--id", "0", "--run-id", "t1", "--world-timeout", "5", *option]
+    else:
+        args = run_args(tmp_path, *option)
+    assert_refused(tmp_path, args, *needles)
+
+
+def test_agent_negative_lease(tmp_path):
+    assert_refused(tmp_path, ["agent", "--id", "0", "--run-id", "t1", "--lease-ms", "-5", "--world-timeout", "5"],
+                   "--lease-ms", "must be an integer in [100,")
+
+
+def test_monitor_port_out_of_range(tmp_path):
+    assert_refused(tmp_path, ["monitor", "--port", "70000", "--wait", "5"], "--port", "[0, 65535]")
+
+
+@pytest.mark.parametrize(("change", "needles"), [
+    pytest.param("k_s", ["params.k_s", "must be a number"], id="k_s-string"),
+    pytest.param("unknown", ["no_such_field", "unknown field"], id="unknown-field"),
+    pytest.param("nan", ["duration_s", "nan"], id="nan"),
+])
+def test_world_bad_resolved_scenario(tmp_path, change, needles):
+    scenario = resolved_json(tmp_path, change)
+    assert_refused(tmp_path, ["world", "--scenario", str(scenario), "--run-id", "t1", "--out", str(tmp_path / "out"),
+                              "--wait-agents", "5"], *needles)
+
+
+def test_valid_resolved_scenario_is_valid():
+    """The JSON the world cases start from is itself accepted (so each case has one mistake)."""
+    from antiflock_agents.runtime import read_scenario
+
+    d = MissionSpec(duration_s=10.0).to_dict() | {"engine": "zenoh"}
+    assert read_scenario(json.loads(json.dumps(d))).duration_s == 10.0
