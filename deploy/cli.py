@@ -123,12 +123,16 @@ def cmd_run(a: argparse.Namespace) -> int:
     from .scenario import preflight
 
     sc = _scenario_from_args(a)
-    if sc.engine == "inproc" and (sc.clock != "lockstep" or a.connect):
-        raise ConfigError("engine", "--clock realtime and --connect need --engine zenoh")
+    if sc.engine == "inproc" and (sc.clock != "lockstep" or a.connect or a.secure):
+        raise ConfigError("engine", "--clock realtime, --connect and --secure need --engine zenoh")
     spec = sc.spec
     preflight(spec)
     if sc.engine == "zenoh":
         _zenoh_conf(a, "client")  # the Zenoh options the children get: checked here, before they start
+        sd = _secure(a)
+        if sd is not None:  # every identity the run needs, checked before anything starts
+            for who in ("router", "world", "host-local", *(f"agent-{i}" for i in range(spec.max_uavs))):
+                sd.check_identity(who)
         from .launcher import MAX_PROCESSES
 
         _check_speed(sc.speed)
@@ -147,7 +151,8 @@ def cmd_run(a: argparse.Namespace) -> int:
         else:
             s = run_distributed(spec, out, clock=sc.clock, speed=sc.speed, connect=a.connect or (),
                                 progress=None if a.quiet else prog.simple, fixed_layout=a.fixed_layout,
-                                zenoh_args=_zenoh_passthrough(a), child_env=ENV.for_children())
+                                zenoh_args=_zenoh_passthrough(a), child_env=ENV.for_children(),
+                                secure=_secure(a))
     except KeyboardInterrupt:
         prog.done()
         print(f"antiflock: interrupted; everything up to the last complete tick is in {out}/", file=sys.stderr)
@@ -175,7 +180,32 @@ def _zenoh_passthrough(a: argparse.Namespace) -> list[str]:
     return out + [x for kv in getattr(a, "cfg", None) or [] for x in ("--cfg", kv)]
 
 
-def _zenoh_conf(a: argparse.Namespace, mode: str, lease_ms: int | None = None) -> Any:
+def cmd_secure_init(a: argparse.Namespace) -> int:
+    from .secure import init
+
+    hosts = [h for h in a.hosts.split(",") if h] if a.hosts else []
+    sd = init(a.dir, uavs=a.uavs, hosts=hosts, monitors=a.monitors,
+              router_addresses=a.router_address or ("localhost", "127.0.0.1"), days=a.days, force=a.force)
+    print(f"antiflock secure: {sd.path}: a CA and {len(sd.identities())} identities ({sd._describe()}), "
+          f"valid {a.days} days; the router's access control is in {sd.path / 'acl.json'}. Keep ca.key off the "
+          f"machines that run processes (docs/security.md)", file=sys.stderr)
+    print(str(sd.path))
+    return 0
+
+
+def _secure(a: argparse.Namespace) -> Any:
+    """The secure directory of ``--secure``, or None."""
+    if not getattr(a, "secure", None):
+        return None
+    from .secure import SecureDir
+
+    return SecureDir.load(a.secure)
+
+
+def _zenoh_conf(a: argparse.Namespace, mode: str, lease_ms: int | None = None, identity: str | None = None) -> Any:
+    """The Zenoh configuration of this command's session: file, flags, then (secure mode)
+    mutual TLS as ``identity`` (the router: its listening certificate and the ACL), then the
+    ``--cfg`` overrides. In secure mode every endpoint is TLS (``tcp/`` is read as ``tls/``)."""
     from antiflock_agents.bus import zenoh_config
 
     overrides = []
@@ -184,8 +214,19 @@ def _zenoh_conf(a: argparse.Namespace, mode: str, lease_ms: int | None = None) -
             raise ConfigError("--cfg", f"expected KEY:VALUE, got {item!r}")
         k, v = item.split(":", 1)
         overrides.append((k, v))
-    return zenoh_config(mode=mode, connect=a.connect or [], listen=getattr(a, "listen", None) or [],
-                        lease_ms=lease_ms, config_file=a.zenoh_config, overrides=overrides)
+    connect, listen = list(a.connect or []), list(getattr(a, "listen", None) or [])
+    sd = _secure(a)
+    if sd is not None:
+        from .secure import tls_endpoint
+
+        try:
+            connect, listen = [tls_endpoint(e) for e in connect], [tls_endpoint(e) for e in listen]
+        except ValueError as exc:
+            raise ConfigError("--connect", str(exc)) from None
+        if identity is not None:
+            overrides = (sd.router_config() if identity == "router" else sd.client_config(identity)) + overrides
+    return zenoh_config(mode=mode, connect=connect, listen=listen, lease_ms=lease_ms, config_file=a.zenoh_config,
+                        overrides=overrides)
 
 
 def _logging(verbose: bool) -> None:
@@ -241,7 +282,13 @@ def _writable_dir(path: str | Path, flag: str) -> Path:
 def cmd_router(a: argparse.Namespace) -> int:
     from .router import serve
 
-    return serve(_zenoh_conf(a, "router"), a.listen or [])
+    conf = _zenoh_conf(a, "router", identity="router")
+    listen = a.listen or []
+    if _secure(a) is not None:
+        from .secure import tls_endpoint
+
+        listen = [tls_endpoint(e) for e in listen]
+    return serve(conf, listen)
 
 
 def cmd_world(a: argparse.Namespace) -> int:
@@ -258,7 +305,7 @@ def cmd_world(a: argparse.Namespace) -> int:
         spec = read_scenario(_load_scenario_json(a.scenario), a.run_id, f"{a.scenario}")
     preflight(spec)
     _check_speed(a.speed)
-    conf = _zenoh_conf(a, "client")
+    conf = _zenoh_conf(a, "client", identity="world")
     out = _writable_dir(a.out, "--out")
     cfg = WorldConfig(run_id=a.run_id, out=out, clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents,
                       owner_pid=a.owner_pid)
@@ -274,7 +321,7 @@ def cmd_agent(a: argparse.Namespace) -> int:
     from antiflock_agents.runtime import AgentConfig, run_agent
 
     _logging(a.verbose)
-    conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms)
+    conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms, identity=f"agent-{a.id}")
     scenario = _load_scenario_json(a.scenario) if a.scenario else None
     cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout)
     return run_async(run_agent(cfg, conf))
@@ -357,7 +404,7 @@ def _web(a: argparse.Namespace) -> int:
 
     replay = Path(a.run) if a.run and Path(a.run).is_dir() else None
     try:
-        conf = None if replay else _zenoh_conf(a, "client")
+        conf = None if replay else _zenoh_conf(a, "client", identity=a.identity)
         web = WebMonitor(a.port, conf=conf, run=None if replay else a.run, replay=replay)
     except (ConfigError, BusError, OSError) as exc:
         print(f"antiflock monitor: error: {exc}", file=sys.stderr)
@@ -380,7 +427,7 @@ def cmd_monitor(a: argparse.Namespace) -> int:
     if a.run and Path(a.run).is_dir():
         return show_finished(Path(a.run))
     try:
-        conf = _zenoh_conf(a, "client")
+        conf = _zenoh_conf(a, "client", identity=a.identity)
         return monitor_live(conf, a.run, frames=a.frames, plain=a.plain or not sys.stdout.isatty(),
                             wait_s=a.wait)
     except (ConfigError, BusError) as exc:
@@ -417,7 +464,7 @@ def cmd_host(a: argparse.Namespace) -> int:
     if not valid_host(a.name):
         raise ConfigError("--name", f"must match [A-Za-z0-9_.-]{{1,32}}, got {a.name!r:.40}")
     log_dir = _writable_dir(a.log_dir or f"host-{a.name}-logs", "--log-dir")
-    conf = _zenoh_conf(a, "client")
+    conf = _zenoh_conf(a, "client", identity=f"host-{a.name}")
     if a.scenario:
         scenario_path = a.scenario
         scenario = _load_scenario_json(a.scenario)
@@ -438,6 +485,11 @@ def cmd_host(a: argparse.Namespace) -> int:
         if not 0 <= u < spec.uavs:
             raise ConfigError("--uavs", f"UAV {u} does not exist in the scenario (ids 0…{spec.uavs - 1})")
     conn = [x for ep in a.connect or [] for x in ("--connect", ep)] + _zenoh_passthrough(a)
+    sd = _secure(a)
+    if sd is not None:  # each agent connects as itself: agent-<i>, checked before it is started
+        for i in uavs:
+            sd.check_identity(f"agent-{i}")
+        conn += ["--secure", str(sd.path)]
 
     def agent_argv(i: int) -> list[str]:
         return python_cmd("agent", "--id", str(i), "--scenario", scenario_path, "--run-id", a.run_id,
@@ -476,6 +528,8 @@ def _zenoh_args(p: argparse.ArgumentParser, connect_required: bool = False) -> N
     p.add_argument("--zenoh-config", metavar="FILE", help="Zenoh configuration file (json5), applied first")
     p.add_argument("--cfg", action="append", metavar="KEY:VALUE",
                    help="Zenoh configuration override, applied last (repeatable)")
+    p.add_argument("--secure", metavar="DIR", help="secure mode: mutual TLS with this process's certificate from "
+                                                   "DIR (antiflock secure init), docs/security.md")
 
 
 class _Parser(argparse.ArgumentParser):
@@ -545,6 +599,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--zenoh-config", metavar="FILE", help="Zenoh configuration file (json5) for every child")
     r.add_argument("--cfg", action="append", metavar="KEY:VALUE", help="Zenoh configuration override for every "
                                                                        "child, applied last (repeatable)")
+    r.add_argument("--secure", metavar="DIR",
+                   help="secure mode: every process with its own certificate from DIR (antiflock secure init), "
+                        "mutual TLS and the router's access control (docs/security.md)")
     r.add_argument("--fixed-layout", action="store_true",
                    help="BENCHMARKING ONLY: start the children without address-space randomisation "
                         "(docs/deploy.md); never on a network you do not trust")
@@ -612,6 +669,7 @@ def build_parser() -> argparse.ArgumentParser:
     mo.add_argument("--plain", action="store_true", help="print frames one after another (no screen control)")
     mo.add_argument("--wait", type=_number(0, 86400, lo_open=True), default=30.0,
                     help="give up if no run is seen within this (default 30 s)")
+    mo.add_argument("--identity", default="monitor-0", help="secure mode: the monitor identity (default monitor-0)")
     mo.add_argument("--web", action="store_true", help="serve a live web view on localhost instead")
     mo.add_argument("--port", type=_number(0, 65535, integer=True), default=8765,
                     help="web view port (default 8765; 0: any free port)")
@@ -635,6 +693,25 @@ def build_parser() -> argparse.ArgumentParser:
     h.add_argument("-v", "--verbose", action="store_true")
     _zenoh_args(h)
     h.set_defaults(func=cmd_host)
+
+    se = sub.add_parser("secure", help="secure mode: certificates and access control")
+    ses = se.add_subparsers(dest="secure_command", required=True, parser_class=_Parser)
+    si = ses.add_parser("init", help="create a CA, one certificate per process identity and the router's ACL")
+    si.add_argument("dir", help="the secure directory to create (mode 0700)")
+    si.add_argument("--uavs", type=_number(1, LIMITS["uavs"], integer=True), default=5,
+                    help="agent identities agent-0 … agent-(N−1) (default 5; count spawned UAVs too)")
+    si.add_argument("--hosts", default="local",
+                    help="comma-separated host names, one supervisor identity host-<name> each "
+                         "(default local: the supervisor of antiflock run)")
+    si.add_argument("--monitors", type=_number(0, 1000, integer=True), default=1,
+                    help="monitor identities monitor-0 … (default 1)")
+    si.add_argument("--router-address", action="append", metavar="ADDRESS",
+                    help="a name or IP address clients reach the router at (repeatable; default localhost, "
+                         "127.0.0.1)")
+    si.add_argument("--days", type=_number(1, 36600, integer=True), default=365,
+                    help="validity of the certificates (default 365)")
+    si.add_argument("--force", action="store_true", help="replace an existing CA and all its certificates")
+    si.set_defaults(func=cmd_secure_init)
 
     p = sub.add_parser("params", help="list the parameters and their defaults")
     p.add_argument("--json", action="store_true")

@@ -20,7 +20,7 @@ import sys
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from antiflock_agents.bus import zenoh_config
 from antiflock_agents.errors import BusError, ConfigError, RunError
@@ -30,6 +30,9 @@ from sim_world.world_proc import EXIT_INCOMPLETE
 
 from .procs import ProcessGroup, free_port, python_cmd
 from .supervisor import Supervisor
+
+if TYPE_CHECKING:
+    from .secure import SecureDir
 
 __all__ = ["MAX_PROCESSES", "make_run_id", "run_distributed", "start_router"]
 
@@ -60,12 +63,14 @@ def _last_metrics(out: Path) -> tuple[float, float] | None:
     return None
 
 
-def start_router(pg: ProcessGroup, attempts: int = 5) -> str:
-    """An embedded router on a free loopback port; returns its endpoint once it is listening."""
+def start_router(pg: ProcessGroup, attempts: int = 5, secure: Path | None = None) -> str:
+    """An embedded router on a free loopback port; returns its endpoint once it is listening.
+    ``secure``: a secure directory (mutual TLS and the access control of docs/security.md)."""
     for attempt in range(attempts):  # a free port can be taken between probe and bind
-        ep = f"tcp/127.0.0.1:{free_port()}"
+        ep = f"{'tls' if secure else 'tcp'}/127.0.0.1:{free_port()}"
+        extra = ["--secure", str(secure)] if secure else []
         router = pg.start("router" if attempt == 0 else f"router-{attempt}",
-                          python_cmd("router", "--listen", ep), pipe_stdout=True)
+                          python_cmd("router", "--listen", ep, *extra), pipe_stdout=True)
         try:
             router.wait_line(lambda s: s.startswith("READY"), timeout=20)
             return ep
@@ -77,12 +82,15 @@ def start_router(pg: ProcessGroup, attempts: int = 5) -> str:
 def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", speed: float = 1.0,
                     connect: Sequence[str] = (), run_id: str | None = None, lease_ms: int = 3000,
                     progress: Callable[[float, float], None] | None = None, fixed_layout: bool = False,
-                    zenoh_args: Sequence[str] = (), child_env: dict[str, str] | None = None) -> dict[str, Any]:
+                    zenoh_args: Sequence[str] = (), child_env: dict[str, str] | None = None,
+                    secure: SecureDir | None = None) -> dict[str, Any]:
     """Fly ``spec`` with real processes; returns the world's final summary (``complete``
     says whether the run ended as its scenario says). ``fixed_layout``: children without
     address-space randomisation (a benchmarking option). ``zenoh_args``: ``--zenoh-config``
     and ``--cfg`` options every child is started with. Raises :class:`RunError` when the
-    run could not be carried out (the world died, or wrote no summary)."""
+    run could not be carried out (the world died, or wrote no summary). ``secure``: every
+    process with its own identity from that secure directory (the launcher's supervisor is
+    ``host-local``), over mutual TLS, the embedded router enforcing the access control."""
     if spec.max_uavs > MAX_PROCESSES:
         raise ConfigError("uavs", f"{spec.max_uavs} agent processes exceed the limit of {MAX_PROCESSES} on one "
                                   f"machine (use --engine inproc, or hosts on several machines)")
@@ -92,9 +100,13 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
     scenario_path = out / "scenario.json"
     write_json_atomic(scenario_path, spec.to_dict() | {"engine": "zenoh", "clock": clock, "speed": speed})
     with ProcessGroup(out / "logs", fixed_layout=fixed_layout, env=child_env) as pg:
-        endpoints = list(connect) or [start_router(pg)]
+        endpoints = list(connect) or [start_router(pg, secure=secure.path if secure else None)]
+        if secure is not None:
+            from .secure import tls_endpoint
+
+            endpoints = [tls_endpoint(ep) for ep in endpoints]
         print(f"antiflock: run id {run_id}, router {' '.join(endpoints)}", file=sys.stderr)
-        conn: list[str] = list(zenoh_args)
+        conn: list[str] = list(zenoh_args) + (["--secure", str(secure.path)] if secure else [])
         for ep in endpoints:
             conn += ["--connect", ep]
 
@@ -103,7 +115,8 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
                               "--lease-ms", str(lease_ms), *conn)
 
         try:  # first: it is also the check that the routers can be reached
-            sup = Supervisor(pg, run_id, zenoh_config(connect=endpoints), agent_argv, spec.events)
+            sup = Supervisor(pg, run_id, zenoh_config(connect=endpoints, overrides=secure.client_config("host-local")
+                                                      if secure else ()), agent_argv, spec.events)
         except BusError as exc:
             raise BusError(f"{exc} — is a router listening there? (nothing was started)") from None
         world = None

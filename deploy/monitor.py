@@ -9,6 +9,7 @@ after ``frames`` redraws. Given a run directory instead, it shows the finished r
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import queue
@@ -27,6 +28,12 @@ from antiflock_agents.keys import RunKeys, any_run, run_of
 from antiflock_agents.wire import decode_json
 
 __all__ = ["monitor_live", "render", "show_finished"]
+
+
+def _offer(inbox: queue.Queue[Any], item: Any) -> None:
+    """From a Zenoh thread: queue ``item`` unless the queue is full (then it is dropped)."""
+    with contextlib.suppress(queue.Full):
+        inbox.put_nowait(item)
 
 
 def _bar(frac: float, width: int = 30) -> str:
@@ -67,17 +74,17 @@ def render(run: str, swarm: dict[str, Any] | None, agents: dict[int, dict[str, A
 def monitor_live(conf: zenoh.Config, run: str | None, *, frames: int | None = None, plain: bool = False,
                  out: TextIO = sys.stdout, refresh_s: float = 0.25, wait_s: float = 30.0) -> int:
     """Follow a run until it ends (0), Ctrl-C (0) or no run is seen within ``wait_s`` (1)."""
-    inbox: queue.SimpleQueue[tuple[str, str, bytes | bool]] = queue.SimpleQueue()
+    inbox: queue.Queue[tuple[str, str, bytes | bool]] = queue.Queue(maxsize=4096)  # bounded: a flood is dropped
     session = open_session(conf)
     decl: list[Any] = []
     stop = {"now": False}
     old = signal.signal(signal.SIGINT, lambda *_: stop.update(now=True))
 
     def on_tel(s: zenoh.Sample) -> None:
-        inbox.put(("tel", str(s.key_expr), s.payload.to_bytes()))
+        _offer(inbox, ("tel", str(s.key_expr), s.payload.to_bytes()))
 
     def on_alive(s: zenoh.Sample) -> None:
-        inbox.put(("alive", str(s.key_expr), s.kind != zenoh.SampleKind.DELETE))
+        _offer(inbox, ("alive", str(s.key_expr), s.kind != zenoh.SampleKind.DELETE))
 
     try:
         every = any_run(run)

@@ -45,13 +45,17 @@ from datetime import UTC, datetime, timedelta
 from pathlib import Path
 from typing import Any
 
-from cryptography import x509
-from cryptography.exceptions import InvalidSignature, UnsupportedAlgorithm
-from cryptography.hazmat.primitives import hashes, serialization
-from cryptography.hazmat.primitives.asymmetric import ec
-from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
-
 from antiflock_agents.errors import SecurityError
+
+try:  # the optional extra antiflock[secure]
+    from cryptography import x509
+    from cryptography.exceptions import InvalidSignature, UnsupportedAlgorithm
+    from cryptography.hazmat.primitives import hashes, serialization
+    from cryptography.hazmat.primitives.asymmetric import ec
+    from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
+except ImportError:  # pragma: no cover - depends on the installation
+    raise SecurityError("--secure", "secure mode needs the 'cryptography' package: "
+                                    "pip install 'antiflock[secure]'") from None
 from antiflock_agents.keys import ROOT, any_run, valid_host
 
 __all__ = ["MANIFEST", "MANIFEST_VERSION", "SecureDir", "acl_config", "init", "tls_endpoint"]

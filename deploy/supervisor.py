@@ -14,7 +14,7 @@ before. Anything else is counted and ignored; a request for an event already car
 is answered with a refusal, so that the world records the incident.
 
 It is synchronous on purpose: the launcher's main loop calls :meth:`serve` between its
-checks of the children; the Zenoh callbacks only hand requests to a ``queue.SimpleQueue``.
+checks of the children; the Zenoh callbacks only hand requests to a bounded ``queue.Queue``.
 """
 
 from __future__ import annotations
@@ -55,19 +55,20 @@ class Supervisor:
         self.host = host
         self.world: str | None = None  # the Zenoh id of the run's world, from its token
         self.rejected = Rejections(log, who="supervisor ")
-        self.inbox: queue.SimpleQueue[tuple[str, str, bytes | bool]] = queue.SimpleQueue()
+        # bounded: a flood of requests is dropped (and counted) here, not queued without end
+        self.inbox: queue.Queue[tuple[str, str, bytes | bool]] = queue.Queue(maxsize=4096)
+        self.dropped = 0
         self.session = open_session(conf)
         self.zid = str(self.session.info.zid())
         self._decl: list[object] = []
         try:
             self._decl.append(self.session.declare_subscriber(
                 self.keys.supervisor_request,
-                lambda s: self.inbox.put(("req", str(s.key_expr), s.payload.to_bytes()))
-                if len(s.payload) <= 4096 else self.inbox.put(("big", "", b""))))
+                lambda s: self._offer(("req", str(s.key_expr), s.payload.to_bytes()) if len(s.payload) <= 4096
+                                      else ("big", "", b""))))
             self._decl.append(self.session.liveliness().declare_subscriber(
                 self.keys.all_worlds_alive,
-                lambda s: self.inbox.put(("world", str(s.key_expr), s.kind != zenoh.SampleKind.DELETE)),
-                history=True))
+                lambda s: self._offer(("world", str(s.key_expr), s.kind != zenoh.SampleKind.DELETE)), history=True))
             own = self.keys.supervisor_alive(host, self.zid)
             self._decl.append(self.session.liveliness().declare_token(own))
             others = [str(r.ok.key_expr) for r in self.session.liveliness().get(
@@ -80,6 +81,12 @@ class Supervisor:
             self.close()
             raise
         self.actions: list[tuple[str, int]] = []
+
+    def _offer(self, item: tuple[str, str, bytes | bool]) -> None:  # on a Zenoh thread
+        try:
+            self.inbox.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
 
     def close(self) -> None:
         for d in reversed(self._decl):

@@ -10,6 +10,7 @@ Stdlib HTTP server in threads; the Zenoh callback only puts on a queue.
 from __future__ import annotations
 
 import base64
+import contextlib
 import json
 import queue
 import re
@@ -30,6 +31,12 @@ from antiflock_agents.wire import decode_json
 __all__ = ["WebMonitor"]
 
 PAGE = Path(__file__).with_name("web") / "index.html"
+
+
+def _offer(inbox: queue.Queue[Any], item: Any) -> None:
+    """From a Zenoh thread: queue ``item`` unless the queue is full (then it is dropped)."""
+    with contextlib.suppress(queue.Full):
+        inbox.put_nowait(item)
 
 
 class _Hub:
@@ -142,13 +149,14 @@ class WebMonitor:
 
     def _live(self) -> None:
         assert self.session is not None
-        inbox: queue.SimpleQueue[tuple[str, bytes]] = queue.SimpleQueue()
+        inbox: queue.Queue[tuple[str, bytes]] = queue.Queue(maxsize=4096)  # bounded: a flood is dropped
         every = any_run(self.run)
         self._decl.append(self.session.declare_subscriber(
-            every.telemetry_all, lambda s: inbox.put((str(s.key_expr), s.payload.to_bytes()))))
+            every.telemetry_all, lambda s: _offer(inbox, (str(s.key_expr), s.payload.to_bytes()))))
         self._decl.append(self.session.liveliness().declare_subscriber(
             every.all_worlds_alive,
-            lambda s: inbox.put((str(s.key_expr), b"" if s.kind == zenoh.SampleKind.DELETE else b"+")), history=True))
+            lambda s: _offer(inbox, (str(s.key_expr), b"" if s.kind == zenoh.SampleKind.DELETE else b"+")),
+            history=True))
         while not self.stop.is_set():
             try:
                 key, payload = inbox.get(timeout=0.2)

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import contextlib
 import json
+import random
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, ClassVar
 
 import msgpack
 import zenoh
@@ -130,7 +131,8 @@ class Rogue:
             self.put(f"telemetry/agent/{1000 + i}", b"{}")
 
     def wait_ticking(self, tick: int = 50, timeout: float = 60.0) -> None:
-        """Until the world has sent tick ``tick`` (the mission is well under way)."""
+        """Until the world has sent tick ``tick`` (the mission is well under way): from the
+        ticks, or (a client that may not read them) from the swarm telemetry."""
         ticked = threading.Event()
 
         def on_tick(s: zenoh.Sample) -> None:
@@ -138,20 +140,37 @@ class Rogue:
                 if msgpack.unpackb(s.payload.to_bytes())[3] >= tick:
                     ticked.set()
 
-        sub = self.session.declare_subscriber(f"{self.base}/world/tick/*", on_tick)
+        def on_swarm(s: zenoh.Sample) -> None:
+            with contextlib.suppress(Exception):
+                if json.loads(s.payload.to_bytes())["tick"] >= tick:
+                    ticked.set()
+
+        # whatever the credentials let it read: all ticks, one UAV's, or the telemetry
+        subs = [self.session.declare_subscriber(f"{self.base}/world/tick/*", on_tick),
+                *(self.session.declare_subscriber(f"{self.base}/world/tick/{i}", on_tick) for i in range(10)),
+                self.session.declare_subscriber(f"{self.base}/telemetry/swarm", on_swarm)]
         try:
             if not ticked.wait(timeout):
                 raise TimeoutError("no tick")
         finally:
-            sub.undeclare()
+            for sub in subs:
+                sub.undeclare()
+
+    def known(self, what: Callable[[], str | None], timeout: float) -> str:
+        """What the bus shows of an id within ``timeout``, else a made-up one (a client
+        whose credentials do not let it see the token)."""
+        try:
+            return str(self.wait(what, timeout))
+        except TimeoutError:
+            return FAKE
 
     def barrage(self, stop: threading.Event, rounds: int | None = None) -> None:
         """Every naive forgery, over and over, from the first tick until ``stop`` (or
         ``rounds`` rounds). (Before the first tick, a client that copies the world's id from
         its token can end the agents with a forged "ended": without authentication nothing
         tells it from the world's own; that is the copycat's business, not the barrage's.)"""
-        world = self.wait(self.world_zid)
-        agent3 = self.wait(lambda: self.agent_zid(3))
+        world = self.known(self.world_zid, 30)
+        agent3 = self.known(lambda: self.agent_zid(3), 5)
         self.wait_ticking()
         self.forge_tokens()
         self.junk_keys(2000)
@@ -171,7 +190,7 @@ class Rogue:
     # -- a copycat: it reads the bus and answers for agent 3 with its real id ---------------
 
     def copycat(self, stop: threading.Event) -> None:
-        agent3 = self.wait(lambda: self.agent_zid(3))
+        agent3 = self.known(lambda: self.agent_zid(3), 10)
         lock = threading.Lock()
 
         def on_tick(s: zenoh.Sample) -> None:
@@ -195,3 +214,41 @@ class Rogue:
         while not stop.wait(1.0 / per_s):
             self.put(keys[i % len(keys)], junk)
             i += 1
+
+    # -- a fuzzer: malformed payloads on every key the world and the agents subscribe to ------
+
+    KEYS = ("world/tick/{i}", "world/radio/{i}", "world/status", "agent/{i}/command", "agent/{i}/report",
+            "supervisor/request", "supervisor/reply", "telemetry/agent/{i}")
+    TYPES: ClassVar[dict[str, str]] = {
+        "world/tick": "tick", "world/radio": "radio", "world/status": "status", "agent/command": "cmd",
+        "agent/report": "report", "supervisor/request": "sup", "supervisor/reply": "supr"}
+
+    def _junk(self, rng: random.Random, kind: str) -> bytes:
+        roll = rng.random()
+        if roll < 0.01:  # large: 100 KB to 1 MB
+            return rng.randbytes(rng.randint(100_000, 1_000_000))
+        if roll < 0.2:
+            return rng.randbytes(rng.randint(0, 300))
+        if roll < 0.3:
+            return (b"[" * rng.randint(1, 20_000)) + (b"]" * rng.randint(0, 20_000))
+        if roll < 0.4:
+            return json.dumps({"uav": rng.randint(-5, 10), "known": rng.choice([0.5, "x", None, [], {}]),
+                               "zid": FAKE, "tick": rng.randint(-2, 2**60)}).encode().replace(b"null", b"NaN")
+        values = [None, True, 2**63, -1, 0.5, float("nan"), float("inf"), "x" * rng.randint(0, 50), b"\x00" * 9,
+                  [], {}, [[[[]]]], FAKE, rng.randint(0, 10**6)]
+        body: list[Any] = [rng.choice([V, V, 2, 4]), kind]
+        body += [rng.choice(values) for _ in range(rng.randint(0, 12))]
+        if rng.random() < 0.3 and len(body) > 8:
+            body[8] = _beacon(rng.randint(0, 9), rng.randint(0, 99))
+        return msgpack.packb(body, use_bin_type=True)
+
+    def fuzz(self, stop: threading.Event, count: int = 10_000, seed: int = 5) -> None:
+        """``count`` malformed payloads, from the first tick on, as fast as they go."""
+        rng = random.Random(seed)
+        self.wait_ticking(tick=20)
+        while self.sent < count and not stop.is_set():
+            pattern = rng.choice(self.KEYS)
+            key = pattern.format(i=rng.choice([0, 1, 2, 3, 4, 5, 77, 999_999]))
+            parts = key.split("/")
+            kind = self.TYPES.get(f"{parts[0]}/{parts[-1]}" if parts[0] == "agent" else "/".join(parts[:2]), "x")
+            self.put(key, self._junk(rng, kind))

@@ -83,7 +83,11 @@ def netns():
             subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
 
 
-def test_router_world_and_two_hosts_in_separate_namespaces(tmp_path, netns):
+@pytest.mark.parametrize("secure", [False, True], ids=["plain", "secure"])
+def test_router_world_and_two_hosts_in_separate_namespaces(tmp_path, netns, secure):
+    """``secure``: every process with its own certificate (antiflock secure init), mutual TLS
+    across the namespaces, the router enforcing the access control; host b reaches it through
+    the delaying relay, TLS end to end."""
     scen = tmp_path / "s.toml"
     scen.write_text('seed = 5\n[mission]\nduration = 16.0\nstop_coverage = false\n'
                     '[[events]]\nat = 8.0\nkind = "kill"\nuav = 4\n')
@@ -93,8 +97,17 @@ def test_router_world_and_two_hosts_in_separate_namespaces(tmp_path, netns):
     run_id = "netns-" + secrets.token_hex(3)
     pg = ProcessGroup(tmp_path / "logs")
 
+    sec: list[str] = []
+    if secure:
+        pki = tmp_path / "pki"
+        routers = ("127.0.0.1", "10.213.1.1", "10.213.2.1", "10.213.3.1")  # where each namespace reaches it
+        addresses = [x for a in routers for x in ("--router-address", a)]
+        subprocess.run(python_cmd("secure", "init", str(pki), "--uavs", "5", "--hosts", "a,b", *addresses), check=True,
+                       timeout=60, capture_output=True)
+        sec = ["--secure", str(pki)]
+
     def in_ns(role: str, *args: str) -> list[str]:
-        return ["ip", "netns", "exec", netns[role], sys.executable, "-m", "deploy.cli", *args]
+        return ["ip", "netns", "exec", netns[role], sys.executable, "-m", "deploy.cli", *args, *sec]
 
     try:
         router = pg.start("router", in_ns("r", "router", "--listen", "tcp/0.0.0.0:7447"), pipe_stdout=True)

@@ -14,6 +14,7 @@ secure run are in tests/test_secure_run.py.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import subprocess
 import sys
@@ -31,7 +32,7 @@ from sim_world.engine import InprocEngine
 from sim_world.world_proc import EXIT_INCOMPLETE
 
 from .rogue import FAKE, Rogue
-from .zharness import Observer, Run, cli_child, launcher_ready, leftovers
+from .zharness import Observer, Run, cli_child, launcher_ready, leftover_pids, leftovers
 
 pytestmark = pytest.mark.integration
 
@@ -77,8 +78,8 @@ async def _launched_with(tmp_path: Path, attack: str) -> tuple[int, dict, Path, 
             rogue = Rogue(zenoh_config(connect=[ep]), run_id)
             stop = threading.Event()
             worker = threading.Thread(target=getattr(rogue, attack), args=(stop,), daemon=True)
-            worker.start()
             try:
+                worker.start()
                 rc = await asyncio.to_thread(proc.wait)
             finally:
                 stop.set()
@@ -240,6 +241,42 @@ async def test_a_flood_of_large_junk_does_not_stall_the_router_or_the_world(tmp_
     assert rc == 0 and s["complete"], s.get("incomplete_because")
     assert sum(s["deadline_misses"].values()) == 0 and s["late_commands"] == 0
     _same_run(out, _inproc(load_scenario(tmp_path / "s.toml").spec, tmp_path / "inproc"))
+
+
+async def test_live_fuzz_of_every_key_changes_nothing_and_the_worlds_memory_stays_bounded(tmp_path):
+    """10,000 malformed payloads (1 % of them 100 KB to 1 MB) on every key the world and the
+    agents subscribe to, for UAV ids that fly and ids that do not, during a run."""
+    scenario = tmp_path / "s.toml"
+    scenario.write_text(SCENARIO)
+    out = tmp_path / "run"
+    rss: list[int] = []
+    with cli_child(_run_argv(scenario, out), leftovers_of=str(out)) as proc:
+        async with asyncio.timeout(240):
+            run_id, ep = launcher_ready(proc, 60)
+            rogue = Rogue(zenoh_config(connect=[ep]), run_id)
+            stop = threading.Event()
+            worker = threading.Thread(target=rogue.fuzz, args=(stop,), daemon=True)
+            try:
+                worker.start()
+                await asyncio.to_thread(rogue.wait, rogue.world_zid)  # the world process is up
+                world = next(p for p in leftover_pids(str(out)) if b" world " in Path(f"/proc/{p}/cmdline").read_bytes()
+                             .replace(b"\0", b" "))
+                while proc.poll() is None:  # the world's resident memory, sampled while the run lasts
+                    with contextlib.suppress(OSError):
+                        status = Path(f"/proc/{world}/status").read_text()
+                        rss.append(int(next(x for x in status.splitlines() if x.startswith("VmRSS")).split()[1]))
+                    await asyncio.sleep(0.2)  # a sampling period, not a readiness wait
+                rc = proc.wait()
+            finally:
+                stop.set()
+                await asyncio.to_thread(worker.join, 30)
+                rogue.close()
+    assert rogue.sent >= 10_000
+    s = json.loads((out / "summary.json").read_text())
+    assert rc == 0 and s["complete"], s.get("incomplete_because")
+    _same_run(out, _inproc(load_scenario(scenario).spec, tmp_path / "inproc"))
+    assert s["messages_rejected"] > 1000 and len(s["rejected_reasons"]) <= 49
+    assert max(rss) - rss[0] < 150_000, (rss[0], max(rss))  # kB: bounded queues, nothing stored
 
 
 def test_rogue_module_has_no_antiflock_imports():
