@@ -40,8 +40,10 @@ class Rogue:
         self._tokens: list[Any] = []
         self._seen: set[str] = set()  # tokens present, as a liveliness subscriber reports them
         self._changed = threading.Condition()
-        self._decl.append(self.session.liveliness().declare_subscriber(f"{self.base}/alive/**", self._on_token,
-                                                                       history=True))
+        # whatever the credentials let it watch: every token, the world's, one agent's
+        for what in ("**", "world/*", *(f"agent/{i}/*" for i in range(10))):
+            self._decl.append(self.session.liveliness().declare_subscriber(f"{self.base}/alive/{what}",
+                                                                           self._on_token, history=True))
 
     def _on_token(self, s: zenoh.Sample) -> None:
         with self._changed:
@@ -170,7 +172,7 @@ class Rogue:
         its token can end the agents with a forged "ended": without authentication nothing
         tells it from the world's own; that is the copycat's business, not the barrage's.)"""
         world = self.known(self.world_zid, 30)
-        agent3 = self.known(lambda: self.agent_zid(3), 5)
+        agent3 = self.known(lambda: self.agent_zid(3), 1)  # present tokens arrive at once, if visible
         self.wait_ticking()
         self.forge_tokens()
         self.junk_keys(2000)
@@ -206,7 +208,7 @@ class Rogue:
         self._decl.append(self.session.declare_subscriber(f"{self.base}/world/tick/3", on_tick))
         stop.wait()
 
-    def flood(self, stop: threading.Event, size: int = 100_000, per_s: float = 5.0) -> None:
+    def flood(self, stop: threading.Event, size: int = 200_000, per_s: float = 20.0) -> None:
         """Large junk on keys the world and the agents subscribe to, ``per_s`` times a second."""
         junk = bytes(range(256)) * (size // 256)
         keys = ["agent/3/command", "world/tick/3", "telemetry/agent/2", "agent/1/report", "supervisor/reply"]

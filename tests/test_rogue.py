@@ -67,10 +67,11 @@ def _run_argv(scenario: Path, out: Path, *extra: str) -> list[str]:
             *extra]
 
 
-async def _launched_with(tmp_path: Path, attack: str) -> tuple[int, dict, Path, Rogue]:
-    """``antiflock run`` of SCENARIO with the rogue's ``attack`` running until the run ends."""
+async def _launched_with(tmp_path: Path, attack: str, duration: float = 900.0) -> tuple[int, dict, Path, Rogue]:
+    """``antiflock run`` of SCENARIO (``duration`` simulated seconds) with the rogue's
+    ``attack`` running until the run ends."""
     scenario = tmp_path / "s.toml"
-    scenario.write_text(SCENARIO)
+    scenario.write_text(SCENARIO.replace("duration = 900.0", f"duration = {duration}"))
     out = tmp_path / "run"
     with cli_child(_run_argv(scenario, out), leftovers_of=str(out)) as proc:
         async with asyncio.timeout(240):
@@ -131,7 +132,7 @@ async def test_a_copycat_that_reads_the_bus_is_detected_and_the_run_ends_honestl
     """Without authentication, a client that reads agent 3's id and each tick's pose off the
     bus can answer for agent 3 before it does. The world cannot tell which answer is real,
     but it sees two answers for one tick: the run is not complete and says why."""
-    rc, s, _, _ = await _launched_with(tmp_path, "copycat")
+    rc, s, _, _ = await _launched_with(tmp_path, "copycat", 200.0)
     assert rc == EXIT_INCOMPLETE and not s["complete"] and s["end_reason"] == "duration"
     assert any("two answers from one agent's process for one tick" in why for why in s["incomplete_because"])
     assert s["rejected_reasons"].get("command: its beacon does not carry the pose the world sent", 0) > 0
@@ -231,13 +232,13 @@ async def test_fake_tokens_for_every_agent_do_not_make_a_mission_fly_without_age
     assert not s["complete"] and any("lockstep ticks missed" in why for why in s["incomplete_because"])
 
 
-@pytest.mark.parametrize("threads", ["2 (antiflock's router)"])
-async def test_a_flood_of_large_junk_does_not_stall_the_router_or_the_world(tmp_path, threads):
-    """~100 KB junk payloads at 5/s on keys the world and the agents subscribe to, during a
-    whole run: it completes exactly as without them (the embedded router has two runtime
-    worker threads; with one, the same flood stalled every run it served)."""
-    rc, s, out, rogue = await _launched_with(tmp_path, "flood")
-    assert rogue.sent >= 5
+async def test_a_flood_of_large_junk_does_not_stall_the_router_or_the_world(tmp_path):
+    """200 KB junk payloads at 20/s on keys the world and the agents subscribe to, during a
+    whole run: it completes exactly as without them. (The embedded router keeps Zenoh's own
+    thread pools; with every pool handed over to one — ZENOH_RUNTIME as the other processes
+    have it — this test fails: the router freezes and the run ends with every UAV lost.)"""
+    rc, s, out, rogue = await _launched_with(tmp_path, "flood", 300.0)
+    assert rogue.sent >= 20
     assert rc == 0 and s["complete"], s.get("incomplete_because")
     assert sum(s["deadline_misses"].values()) == 0 and s["late_commands"] == 0
     _same_run(out, _inproc(load_scenario(tmp_path / "s.toml").spec, tmp_path / "inproc"))

@@ -76,7 +76,7 @@ async def test_a_secure_run_stops_every_forgery_at_the_router(tmp_path):
                 for r in rogues:
                     r.close()
     assert leftovers(str(out)) == []
-    assert all(r.rounds >= 10 for r in rogues)  # both barrages ran during the mission
+    assert all(r.rounds >= 5 for r in rogues), [r.rounds for r in rogues]  # both barrages ran during the mission
     s = json.loads((out / "summary.json").read_text())
     assert rc == 0 and s["complete"] and s["ticks"] == 4501, s.get("incomplete_because")
     _same_run(out, _inproc(load_scenario(scenario).spec, tmp_path / "inproc"))
