@@ -1,4 +1,4 @@
-"""antiflock agents: the pure anti-flocking core and (later) the agent runtime."""
+"""antiflock agents: the pure anti-flocking core, the wire schema, and the agent process over Zenoh."""
 
 from .core import AgentCore, Pose
 from .coverage import CoverageMap, Delta, decode_delta, encode_delta

@@ -1,7 +1,7 @@
 """The sans-I/O agent: one UAV's whole decision cycle as a pure state machine.
 
 ``AgentCore.step(tick, pose, inbox) -> (Command, Beacon)`` is everything an agent
-does per tick (DESIGN.md, tick protocol step 2): merge the delivered beacons (eq. 3),
+does per tick (docs/protocol.md, Lifecycle): merge the delivered beacons (eq. 3),
 update the neighbour table from them, mark its own sensor disk (eq. 2), run the
 policy, and compose its broadcast. The Zenoh agent process and the single-process
 engine both drive this class, which is why they agree tick for tick.

@@ -27,7 +27,7 @@ cannot hear each other) and ``heal``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from typing import Any
 
 from .errors import ConfigError
@@ -36,7 +36,7 @@ from .params import Params
 from .policy import POLICIES
 
 __all__ = ["EVENT_KINDS", "LATENCY_KINDS", "LIMITS", "PAPER_OBSTACLES", "PROCESS_KINDS", "Event", "MissionSpec",
-           "RadioConfig"]
+           "RadioConfig", "timeline_problems"]
 
 LATENCY_KINDS = ("ticks", "constant", "uniform", "exponential")
 
@@ -86,19 +86,6 @@ class RadioConfig:
     def ideal(self) -> bool:
         return (self.latency == "ticks" and self.latency_ticks == 1 and self.loss == 0 and self.loss_edge == 0
                 and self.bandwidth_bps is None)
-
-    def with_overrides(self, overrides: dict[str, str]) -> RadioConfig:
-        kinds = {"latency": str, "latency_ticks": int, "latency_ms": float, "latency_ms_max": float,
-                 "loss": float, "loss_edge": float, "bandwidth_bps": float, "queue_s": float, "range_m": float}
-        parsed: dict[str, Any] = {}
-        for k, text in overrides.items():
-            if k not in kinds:
-                raise ConfigError(f"radio.{k}", f"unknown radio setting (known: {', '.join(kinds)})")
-            try:
-                parsed[k] = kinds[k](text)
-            except ValueError:
-                raise ConfigError(f"radio.{k}", f"cannot read {text!r} as {kinds[k].__name__}") from None
-        return replace(self, **parsed)
 
     def to_dict(self) -> dict[str, Any]:
         return {f: getattr(self, f) for f in self.__dataclass_fields__}
@@ -180,6 +167,66 @@ def _integer(v: Any, where: str, lo: int, hi: int) -> int:
     return v
 
 
+def timeline_problems(events: tuple[Event, ...], uavs: int, duration_s: float | None = None) -> list[tuple[str, str]]:
+    """Every mistake of a timeline, as (``events[i].field``, reason): kinds, order, time
+    after the mission, UAV ids that do not exist when the event fires (spawns add the next
+    id), a thaw of a UAV that is not frozen, partition groups, radio changes. The one check
+    of a timeline: :class:`MissionSpec` raises the first, the scenario loader lists them all
+    (and, with ``duration_s``, also events after the mission: a file's mistake, while a
+    shorter ``--duration`` on the command line just ends the run before them)."""
+    out: list[tuple[str, str]] = []
+    last, n = -math.inf, uavs
+    frozen: set[int] = set()
+    for idx, ev in enumerate(events):
+        where = f"events[{idx}]"
+        if ev.kind not in EVENT_KINDS:
+            out.append((f"{where}.kind", f"must be one of {', '.join(EVENT_KINDS)}, got {ev.kind!r:.40}"))
+            continue
+        if ev.at < last:
+            out.append((f"{where}.at", f"events out of order: {ev.at:g} s comes after {last:g} s"))
+        elif duration_s is not None and ev.at > duration_s:
+            out.append((f"{where}.at", f"{ev.at:g} s is after the mission ends ({duration_s:g} s)"))
+        last = max(last, ev.at)
+        if ev.kind == "spawn":
+            if ev.uav not in (None, n):
+                out.append((f"{where}.uav", f"a spawned UAV gets the next id, {n}, not {ev.uav}"))
+            n += 1
+        elif ev.kind in PROCESS_KINDS:
+            if ev.uav is None or not 0 <= ev.uav < n:
+                out.append((f"{where}.uav", f"UAV {ev.uav} does not exist (ids 0…{n - 1} at {ev.at:g} s)"))
+                continue
+            if ev.kind == "freeze":
+                frozen.add(ev.uav)
+            elif ev.kind == "thaw":
+                if ev.uav not in frozen:
+                    out.append((f"{where}.uav", f"UAV {ev.uav} is not frozen at {ev.at:g} s"))
+                frozen.discard(ev.uav)
+        elif ev.kind == "partition":
+            if len(ev.groups) < 2 or not all(ev.groups):
+                out.append((f"{where}.groups", "must be at least two non-empty lists of UAV ids"))
+            seen: set[int] = set()
+            for g in ev.groups:
+                for u in g:
+                    if not 0 <= u < n:
+                        out.append((f"{where}.groups", f"UAV {u} does not exist (ids 0…{n - 1} at {ev.at:g} s)"))
+                    if u in seen:
+                        out.append((f"{where}.groups", f"UAV {u} is in two groups"))
+                    seen.add(u)
+        elif ev.kind == "radio":
+            unknown = set(ev.radio) - set(RadioConfig.__dataclass_fields__)
+            if unknown:
+                out.append((f"{where}.radio", f"unknown radio setting {sorted(unknown)[0]!r:.40}"))
+            elif not ev.radio:
+                out.append((where, "a radio event must change something (latency, loss, loss_edge, bandwidth, "
+                                   "range)"))
+            else:
+                try:
+                    RadioConfig(**ev.radio)
+                except ConfigError as exc:
+                    out.append((f"{where}.{exc.field.split('.', 1)[-1]}", exc.reason))
+    return out
+
+
 # §4.3: circles r = 90 m at (590, 790) and r = 110 m at (1410, 610); a 200 m square
 # "located at (1600, 1300)", read as its centre.
 PAPER_OBSTACLES: tuple[Obstacle, ...] = (
@@ -236,22 +283,9 @@ class MissionSpec:
             raise ConfigError("on_failure", f"must be remove or fly_on, got {self.on_failure!r}")
         if not self.deadline_s > 0:
             raise ConfigError("deadline", f"must be > 0 s, got {self.deadline_s!r}")
-        last, n = -1.0, self.uavs
-        for idx, ev in enumerate(self.events):
-            where = f"events[{idx}]"
-            if ev.kind not in EVENT_KINDS:
-                raise ConfigError(f"{where}.kind", f"unknown event {ev.kind!r} (known: {', '.join(EVENT_KINDS)})")
-            if ev.at < last:
-                raise ConfigError(f"{where}.at", f"events out of order: {ev.at:g} s after {last:g} s")
-            last = ev.at
-            if ev.kind == "spawn":
-                if ev.uav != n:
-                    raise ConfigError(f"{where}.uav", f"a spawned UAV gets the next id, {n}, not {ev.uav}")
-                n += 1
-            elif ev.kind in PROCESS_KINDS and (ev.uav is None or not 0 <= ev.uav < n):
-                raise ConfigError(f"{where}.uav", f"UAV {ev.uav} does not exist (ids 0…{n - 1} at {ev.at:g} s)")
-            if ev.kind == "radio":
-                replace(self.radio, **ev.radio)  # validates the fields and values
+        problems = timeline_problems(self.events, self.uavs)
+        if problems:
+            raise ConfigError(*problems[0])
         if self.initial is not None and len(self.initial) != self.uavs:
             raise ConfigError("initial", f"needs one pose per UAV ({self.uavs}), got {len(self.initial)}")
 

@@ -1,17 +1,16 @@
 """Mission and algorithm parameters: one typed, frozen, validated record.
 
-Values are the paper's (§4) where it states them and the documented defaults of
-``DESIGN.md`` where it does not (``w_max``, ``k_w``, ``d_o``, ``d_c``, the pre-control
-layer width). Every field carries its constraint; :class:`Params` validates on
-construction and :func:`Params.with_overrides` parses ``NAME=VALUE`` strings by the
-field's type, so a wrong value is reported as ``ConfigError("k_s", "...")``.
+Values are the paper's (§4) where it states them and documented defaults where it does
+not (``w_max``, ``k_w``, ``d_o``, ``d_c``, the pre-control layer width: docs/algorithm.md,
+"Parameters the paper does not state"). Every field carries its constraint; :class:`Params` validates on
+construction, so a wrong value is reported as ``ConfigError("k_s", "...")``; the settings
+schema (deploy/settings.py) reads ``NAME=VALUE`` text and scenario tables into it.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -49,7 +48,7 @@ class Params:
     q_b: float = _f(0.8, 0.0, doc="repulsion from the boundary")
     boundary: bool = field(default=True, metadata={"doc": "boundary processing on (eq. 16) or off (eq. 11)"})
     layer: float = _f(150.0, 0.0, doc="pre-control layer width; Ω is the area shrunk by it, m")
-    # not stated in the paper (DESIGN.md defaults)
+    # not stated in the paper (docs/algorithm.md, "Parameters the paper does not state")
     w_max: float = _f(0.2, 0.0, lo_open=True, doc="turn-rate bound, rad/s")
     k_w: float = _f(1.0, 0.0, lo_open=True, doc="turn-rate gain, 1/s (eq. 6)")
     d_o: float = _f(50.0, 0.0, lo_open=True, doc="safety distance to UAVs and obstacles, m (eq. 7)")
@@ -112,28 +111,6 @@ class Params:
         if unknown:
             raise ConfigError(unknown[0], f"unknown parameter (known: {', '.join(self.names())})")
         return dataclasses.replace(self, **changes)
-
-    def with_overrides(self, overrides: Mapping[str, str]) -> Params:
-        """Apply ``NAME=VALUE`` strings, parsing each by the field's type."""
-        kinds = {f.name: f.type for f in dataclasses.fields(self)}
-        parsed: dict[str, Any] = {}
-        for name, text in overrides.items():
-            if name not in kinds:
-                raise ConfigError(name, f"unknown parameter (known: {', '.join(kinds)})")
-            if kinds[name] in ("bool", bool):
-                low = text.strip().lower()
-                if low in ("1", "true", "yes", "on"):
-                    parsed[name] = True
-                elif low in ("0", "false", "no", "off"):
-                    parsed[name] = False
-                else:
-                    raise ConfigError(name, f"must be true or false, got {text!r}")
-            else:
-                try:
-                    parsed[name] = float(text)
-                except ValueError:
-                    raise ConfigError(name, f"must be a number, got {text!r}") from None
-        return self.replace(**parsed)
 
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)

@@ -194,10 +194,10 @@ def main() -> None:
     ap.add_argument("--work-kind", default="python,numpy")
     ap.add_argument("--layouts", default="random,fixed")
     args = ap.parse_args()
-    from deploy.cli import ZENOH_RUNTIME
+    from deploy.environment import run_async, zenoh_runtime  # as antiflock's own agents and worlds run
 
-    os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME)  # as every antiflock process has it
-    from deploy.cli import run_async  # the event loop antiflock's own processes use
+    if args.role != "bench":  # the hub and the echoes: an agent's runtime (the router gets its own)
+        os.environ.setdefault("ZENOH_RUNTIME", zenoh_runtime("agent"))
 
     if args.role == "echo":
         run_async(_echo(args))

@@ -14,8 +14,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from antiflock_agents.params import Params
+from antiflock_agents.mission import MissionSpec
 from antiflock_agents.safety import escape_radius, first_contact_gap
+from deploy.settings import apply_settings, parse_text
 
 
 def main() -> None:
@@ -24,7 +25,7 @@ def main() -> None:
     ap.add_argument("--headings", type=int, default=48)
     ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE")
     a = ap.parse_args()
-    p = Params().with_overrides(dict(kv.split("=", 1) for kv in a.set))
+    p = apply_settings(MissionSpec(), [tuple(kv.split("=", 1)) for kv in a.set], parse=parse_text).params
     rho = escape_radius(p)
     print(f"Rc = {p.Rc:g} m, ρ = {rho:.2f} m, separation = {p.separation:g} m; Rc − 4ρ = {p.Rc - 4 * rho:.2f} m")
     print("latency L (ticks) | worst disc gap at the first checked decision (m) | holds")

@@ -1,1 +1,2 @@
-"""Launching: the command line, plots, and (later) router, launcher and scenarios."""
+"""Deployment: the command line, router, launcher, supervisor, scenarios and settings,
+secure mode, experiments, reports, plots and monitors."""

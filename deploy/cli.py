@@ -1,37 +1,38 @@
-"""The ``antiflock`` command line."""
+"""The ``antiflock`` command line: it parses, reads the environment once, dispatches to
+:mod:`deploy.commands`, and maps every deliberate error to one line and an exit status."""
 
 from __future__ import annotations
 
 import argparse
-import asyncio
-import contextlib
-import datetime as _dt
-import json
-import logging
 import math
 import os
 import signal
 import sys
-import time
-from collections.abc import Callable, Coroutine, Sequence
-from dataclasses import replace
-from pathlib import Path
-from typing import Any, NoReturn, TypeVar
+from collections.abc import Callable, Sequence
+from typing import NoReturn
 
-from antiflock_agents.errors import AntiflockError, ConfigError, ScenarioError
-from antiflock_agents.mission import LIMITS, PAPER_OBSTACLES, MissionSpec
-from antiflock_agents.params import Params
+from antiflock_agents.errors import AntiflockError, ScenarioError
+from antiflock_agents.mission import LIMITS
 from antiflock_agents.policy import POLICIES
-from sim_world.metrics import TickMetrics
-from sim_world.recording import write_json_atomic
 
-from .environment import RUNTIME_ENV, Environment, zenoh_runtime
+from .commands import (
+    cmd_agent,
+    cmd_experiment,
+    cmd_host,
+    cmd_monitor,
+    cmd_params,
+    cmd_router,
+    cmd_run,
+    cmd_scenario_check,
+    cmd_scenario_resolve,
+    cmd_secure_init,
+    cmd_world,
+)
+from .environment import RUNTIME_ENV, Environment, run_async, zenoh_runtime
 from .procs import die_with_parent
-from .scenario import MAX_SPEED, Scenario, load_scenario, parse_latency
+from .scenario import MAX_SPEED
 
-__all__ = ["main", "run_async"]
-
-ENV = Environment()
+__all__ = ["build_parser", "main", "run_async"]
 
 
 def _kv(text: str) -> tuple[str, str]:
@@ -39,488 +40,6 @@ def _kv(text: str) -> tuple[str, str]:
         raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}")
     k, v = text.split("=", 1)
     return k.strip(), v.strip()
-
-
-class Progress:
-    """One self-overwriting line on a terminal; a line every 10% otherwise."""
-
-    def __init__(self, stream=sys.stderr, target: float = 0.99) -> None:  # type: ignore[no-untyped-def]
-        self.stream = stream
-        self.tty = stream.isatty()
-        self.last = 0.0
-        self.next_mark = 0.1
-        self.target = target
-
-    def __call__(self, m: TickMetrics) -> None:
-        now = time.monotonic()
-        if self.tty:
-            if now - self.last >= 0.2:
-                self.last = now
-                self.stream.write(f"\r  t={m.t:7.1f} s  AC={100 * m.coverage:6.2f}%  inst={100 * m.instantaneous:5.1f}%"
-                                  f"  alive={m.alive}  ")
-                self.stream.flush()
-        elif m.coverage >= self.next_mark:
-            self.stream.write(f"  t={m.t:7.1f} s  AC={100 * m.coverage:6.2f}%\n")
-            self.next_mark = min(self.next_mark + 0.1, self.target)
-            if m.coverage >= self.target:
-                self.next_mark = 2.0
-
-    def simple(self, t: float, coverage: float) -> None:
-        self.stream.write(f"\r  t={t:7.1f} s  AC={100 * coverage:6.2f}%  " if self.tty else "")
-        if not self.tty and coverage >= self.next_mark:
-            self.stream.write(f"  t={t:7.1f} s  AC={100 * coverage:6.2f}%\n")
-            self.next_mark = min(self.next_mark + 0.1, self.target) if coverage < self.target else 2.0
-        self.stream.flush()
-
-    def done(self) -> None:
-        if self.tty:
-            self.stream.write("\n")
-
-
-def _scenario_from_args(a: argparse.Namespace) -> Scenario:
-    """The scenario file (or the paper's defaults), then the command line's overrides."""
-    sc = load_scenario(a.scenario) if a.scenario else Scenario(MissionSpec())
-    spec = sc.spec
-    sets = dict(a.set or [])
-    radio_sets = {k.split(".", 1)[1]: v for k, v in sets.items() if k.startswith("radio.")}
-    params = spec.params.with_overrides({k: v for k, v in sets.items() if not k.startswith("radio.")})
-    radio = spec.radio
-    if a.radio_latency:
-        radio = replace(radio, **parse_latency(a.radio_latency))
-    if a.radio_loss is not None:
-        radio = replace(radio, loss=a.radio_loss)
-    if a.radio_bandwidth is not None:
-        radio = replace(radio, bandwidth_bps=a.radio_bandwidth)
-    radio = radio.with_overrides(radio_sets)
-    changes: dict[str, Any] = {"params": params, "radio": radio}
-    if a.uavs is not None:
-        changes["uavs"] = a.uavs
-        if spec.initial is not None and len(spec.initial) != a.uavs:
-            changes["initial"] = None
-        if len(spec.policies) > 1:
-            changes["policies"] = (spec.policies[0],)
-    for flag, key in (("seed", "seed"), ("duration", "duration_s"), ("deadline", "deadline_s")):
-        if getattr(a, flag) is not None:
-            changes[key] = getattr(a, flag)
-    if a.target is not None:
-        changes["stop_coverage"] = None if a.target <= 0 else a.target
-    if a.policy is not None:
-        changes["policies"] = (a.policy,)
-    if a.obstacles is not None:
-        changes["obstacles"] = PAPER_OBSTACLES if a.obstacles == "paper" else ()
-        if not a.scenario:
-            changes["name"] = "paper-obstacles" if a.obstacles == "paper" else "paper"
-    spec = replace(spec, **changes)
-    return replace(sc, spec=spec, engine=a.engine or sc.engine, clock=a.clock or sc.clock,
-                   speed=a.speed if a.speed is not None else sc.speed)
-
-
-def cmd_run(a: argparse.Namespace) -> int:
-    from sim_world.engine import InprocEngine
-
-    from .launcher import run_distributed
-    from .plots import plot_run
-    from .scenario import preflight
-
-    sc = _scenario_from_args(a)
-    if sc.engine == "inproc" and (sc.clock != "lockstep" or a.connect or a.secure):
-        raise ConfigError("engine", "--clock realtime, --connect and --secure need --engine zenoh")
-    spec = sc.spec
-    preflight(spec)
-    if sc.engine == "zenoh":
-        _zenoh_conf(a, "client")  # the Zenoh options the children get: checked here, before they start
-        sd = _secure(a)
-        if sd is not None:  # every identity the run needs, checked before anything starts
-            for who in ("router", "world", "host-local", *(f"agent-{i}" for i in range(spec.max_uavs))):
-                sd.check_identity(who)
-        from .launcher import MAX_PROCESSES
-
-        _check_speed(sc.speed)
-        if spec.max_uavs > MAX_PROCESSES:
-            raise ConfigError("--uavs", f"{spec.max_uavs} agent processes exceed the limit of {MAX_PROCESSES} on "
-                                        f"one machine (use --engine inproc, or hosts on several machines)")
-    out = _writable_dir(a.out if a.out else Path("runs") / (
-        _dt.datetime.now().strftime("%Y%m%d-%H%M%S") + f"-{spec.name}-n{spec.uavs}-s{spec.seed}-{sc.engine}"),
-        "--out")
-    print(f"antiflock: {spec.name}: {spec.uavs} UAVs, seed {spec.seed}, engine {sc.engine}"
-          f"{f' ({sc.clock})' if sc.engine == 'zenoh' else ''}, writing {out}/", file=sys.stderr)
-    prog = Progress(target=spec.stop_coverage or 1.0)
-    try:
-        if sc.engine == "inproc":
-            s = InprocEngine(spec, out=out, progress=None if a.quiet else prog).run().summary
-        else:
-            s = run_distributed(spec, out, clock=sc.clock, speed=sc.speed, connect=a.connect or (),
-                                progress=None if a.quiet else prog.simple, fixed_layout=a.fixed_layout,
-                                zenoh_args=_zenoh_passthrough(a), child_env=ENV.for_children(),
-                                secure=_secure(a))
-    except KeyboardInterrupt:
-        prog.done()
-        print(f"antiflock: interrupted; everything up to the last complete tick is in {out}/", file=sys.stderr)
-        return 130
-    prog.done()
-    if not a.no_plots:
-        plot_run(out)
-    t99 = f"{s['t99_s']:.1f} s" if s["t99_s"] is not None else "not reached"
-    print(f"antiflock: coverage {100 * s['coverage_final']:.2f}% after {s['sim_time_s']:.1f} s simulated "
-          f"({s['wall_s']:.1f} s wall); t99 {t99}; out of area {s['out_of_area_s']:.1f} s; "
-          f"obstacle intrusions {s['obstacle_intrusions']}; separation violations {s['separation_violations']}"
-          + (f" (closest pair {s['min_separation_m']:.1f} m)" if s.get("min_separation_m") is not None else ""),
-          file=sys.stderr)
-    print(str(out))
-    if not s.get("complete"):
-        why = "; ".join(s.get("incomplete_because") or [f"ended by {s.get('end_reason')}"])
-        print(f"antiflock: the run is not complete: {why} (summary.json: incomplete_because)", file=sys.stderr)
-        return 3
-    return 0
-
-
-def _zenoh_passthrough(a: argparse.Namespace) -> list[str]:
-    """The ``--zenoh-config`` and ``--cfg`` options, for the children of a run or a host."""
-    out = ["--zenoh-config", a.zenoh_config] if getattr(a, "zenoh_config", None) else []
-    return out + [x for kv in getattr(a, "cfg", None) or [] for x in ("--cfg", kv)]
-
-
-def cmd_secure_init(a: argparse.Namespace) -> int:
-    from .secure import init
-
-    hosts = [h for h in a.hosts.split(",") if h] if a.hosts else []
-    sd = init(a.dir, uavs=a.uavs, hosts=hosts, monitors=a.monitors,
-              router_addresses=a.router_address or ("localhost", "127.0.0.1"), days=a.days, force=a.force)
-    print(f"antiflock secure: {sd.path}: a CA and {len(sd.identities())} identities ({sd._describe()}), "
-          f"valid {a.days} days; the router's access control is in {sd.path / 'acl.json'}. Keep ca.key off the "
-          f"machines that run processes (docs/security.md)", file=sys.stderr)
-    print(str(sd.path))
-    return 0
-
-
-def _secure(a: argparse.Namespace) -> Any:
-    """The secure directory of ``--secure``, or None."""
-    if not getattr(a, "secure", None):
-        return None
-    from .secure import SecureDir
-
-    return SecureDir.load(a.secure)
-
-
-def _zenoh_conf(a: argparse.Namespace, mode: str, lease_ms: int | None = None, identity: str | None = None) -> Any:
-    """The Zenoh configuration of this command's session: file, flags, then (secure mode)
-    mutual TLS as ``identity`` (the router: its listening certificate and the ACL), then the
-    ``--cfg`` overrides. In secure mode every endpoint is TLS (``tcp/`` is read as ``tls/``)."""
-    from antiflock_agents.bus import zenoh_config
-
-    overrides = []
-    for item in a.cfg or []:
-        if ":" not in item:
-            raise ConfigError("--cfg", f"expected KEY:VALUE, got {item!r}")
-        k, v = item.split(":", 1)
-        overrides.append((k, v))
-    connect, listen = list(a.connect or []), list(getattr(a, "listen", None) or [])
-    sd = _secure(a)
-    if sd is not None:
-        from .secure import tls_endpoint
-
-        try:
-            connect, listen = [tls_endpoint(e) for e in connect], [tls_endpoint(e) for e in listen]
-        except ValueError as exc:
-            raise ConfigError("--connect", str(exc)) from None
-        if identity is not None:
-            overrides = (sd.router_config() if identity == "router" else sd.client_config(identity)) + overrides
-    return zenoh_config(mode=mode, connect=connect, listen=listen, lease_ms=lease_ms, config_file=a.zenoh_config,
-                        overrides=overrides)
-
-
-def _logging(verbose: bool) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, stream=sys.stderr,
-                        format="%(asctime)s %(name)s %(levelname)s %(message)s")
-
-
-def _load_scenario_json(path: str) -> dict[str, Any]:
-    """A resolved scenario file: bounded, strict JSON (its fields are checked by the reader)."""
-    from antiflock_agents.errors import ProtocolError
-    from antiflock_agents.wire import decode_json
-
-    from .scenario import MAX_FILE_BYTES
-
-    try:
-        with open(path, "rb") as f:
-            raw = f.read(MAX_FILE_BYTES + 1)
-    except OSError as exc:
-        raise ConfigError("--scenario", f"cannot read {path}: {exc.strerror}") from None
-    try:
-        data = decode_json(raw, "scenario", MAX_FILE_BYTES, nonfinite=True)  # fields are checked, named
-    except ProtocolError as exc:
-        raise ConfigError("--scenario", f"{path}: {exc}") from None
-    if not isinstance(data, dict):
-        raise ConfigError("--scenario", f"{path} is not a JSON object")
-    return data
-
-
-def _check_speed(speed: float) -> None:
-    from .scenario import MAX_SPEED
-
-    if not (math.isfinite(speed) and 0 < speed <= MAX_SPEED):
-        raise ConfigError("--speed", f"must be a number in (0, {MAX_SPEED:g}], got {speed!r}")
-
-
-def _writable_dir(path: str | Path, flag: str) -> Path:
-    """``path`` as a directory this process can write, created if missing; else one line."""
-    p = Path(path)
-    try:
-        p.mkdir(parents=True, exist_ok=True)
-        probe = p / ".antiflock-write-test"
-        probe.write_bytes(b"")
-        probe.unlink()
-    except FileExistsError:
-        raise ConfigError(flag, f"{p} is not a directory") from None
-    except NotADirectoryError:
-        raise ConfigError(flag, f"{p} lies under a file, not a directory") from None
-    except OSError as exc:
-        raise ConfigError(flag, f"cannot write to {p}: {exc.strerror}") from None
-    return p
-
-
-def cmd_router(a: argparse.Namespace) -> int:
-    from .router import serve
-
-    conf = _zenoh_conf(a, "router", identity="router")
-    listen = a.listen or []
-    if _secure(a) is not None:
-        from .secure import tls_endpoint
-
-        listen = [tls_endpoint(e) for e in listen]
-    return serve(conf, listen)
-
-
-def cmd_world(a: argparse.Namespace) -> int:
-    from sim_world.world_proc import EXIT_INCOMPLETE, WorldConfig, run_world
-
-    from .scenario import preflight
-
-    _logging(a.verbose)
-    if a.scenario.endswith(".toml"):  # a scenario file; agents and hosts read its resolved JSON
-        spec = load_scenario(a.scenario).spec
-    else:
-        from antiflock_agents.runtime import read_scenario
-
-        spec = read_scenario(_load_scenario_json(a.scenario), a.run_id, f"{a.scenario}")
-    preflight(spec)
-    _check_speed(a.speed)
-    conf = _zenoh_conf(a, "client", identity="world")
-    out = _writable_dir(a.out, "--out")
-    cfg = WorldConfig(run_id=a.run_id, out=out, clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents,
-                      owner_pid=a.owner_pid)
-    s = run_async(run_world(spec, cfg, conf), fast_loop=cfg.clock == "lockstep")
-    print(f"antiflock world: {s['end_reason']} after {s['ticks']} ticks"
-          + ("" if s["complete"] else f"; not complete: {'; '.join(s['incomplete_because'])}"), file=sys.stderr)
-    if s["end_reason"] == "interrupted":
-        return 130
-    return 0 if s["complete"] else EXIT_INCOMPLETE
-
-
-def cmd_agent(a: argparse.Namespace) -> int:
-    from antiflock_agents.runtime import AgentConfig, run_agent
-
-    _logging(a.verbose)
-    conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms, identity=f"agent-{a.id}")
-    scenario = _load_scenario_json(a.scenario) if a.scenario else None
-    cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout)
-    return run_async(run_agent(cfg, conf))
-
-
-def cmd_scenario_check(a: argparse.Namespace) -> int:
-    bad = 0
-    for path in a.files:
-        try:
-            sc = load_scenario(path)
-        except ScenarioError as exc:
-            print(str(exc), file=sys.stderr)
-            bad += 1
-            continue
-        sp = sc.spec
-        print(f"{path}: ok — {sp.name}: {sp.uavs} UAVs, {len(sp.obstacles)} obstacles, {len(sp.events)} events, "
-              f"{sp.duration_s:g} s, engine {sc.engine} ({sc.clock})")
-    return 1 if bad else 0
-
-
-def cmd_experiment(a: argparse.Namespace) -> int:
-    from .experiment import load_experiment, mean_curves, run_jobs, write_rows
-    from .paper import comms_report, paper_report
-
-    if a.spec in ("paper", "comms", "safety"):
-        out = Path(a.out or f"runs/experiment-{a.spec}")
-        if a.spec == "safety":
-            from .paper import safety_report
-
-            report = safety_report(out, seeds=a.seeds or 10, workers=a.workers or 2,
-                                   distributed=not a.no_distributed)
-        elif a.spec == "paper":
-            report = paper_report(out, seeds=a.seeds or 10, workers=a.workers or 2,
-                                  table1_runs=a.table1_runs, distributed=not a.no_distributed)
-        else:
-            report = comms_report(out, seeds=a.seeds or 3)
-        print(str(report))
-        return 0
-    try:
-        exp = load_experiment(a.spec)
-    except ScenarioError as exc:
-        print(f"antiflock: {exc}\nantiflock: nothing was started", file=sys.stderr)
-        return 2
-    out = Path(a.out or f"runs/experiment-{exp.name}")
-    rows = run_jobs(exp.jobs, out, a.workers or exp.workers, label=exp.name)
-    write_rows(rows, out / "results.csv")
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    t_max = max(r["sim_time_s"] for r in rows)
-    curves = mean_curves(out, exp.jobs, t_max)
-    fig, ax = plt.subplots(figsize=(7, 4.2))
-    for g, c in curves.items():
-        if g != "_t":
-            ax.plot(curves["_t"], 100 * c, label=g)
-    ax.set(xlabel="t (s)", ylabel="mean AC(t) (%)", ylim=(0, 101), title=f"{exp.name}: mean cumulative coverage")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / "coverage.png", dpi=110)
-    plt.close(fig)
-    engines = sorted({j.engine for j in exp.jobs})
-    print(f"antiflock: {len(rows)} runs (engine {', '.join(engines)}) → {out}/results.csv, {out}/coverage.png",
-          file=sys.stderr)
-    groups = list(dict.fromkeys(r["group"] for r in rows))
-    for g in groups:
-        sel = [r for r in rows if r["group"] == g]
-        t99 = [r["t99_s"] for r in sel if r["t99_s"] is not None]
-        mean = f"{sum(t99) / len(t99):.1f} s" if t99 else "—"
-        print(f"  {g}: {len(sel)} runs, {len(t99)} reached 99 %, mean t99 {mean}", file=sys.stderr)
-    print(str(out / "results.csv"))
-    return 0
-
-
-def _web(a: argparse.Namespace) -> int:
-    from antiflock_agents.bus import BusError
-
-    from .web import WebMonitor
-
-    replay = Path(a.run) if a.run and Path(a.run).is_dir() else None
-    try:
-        conf = None if replay else _zenoh_conf(a, "client", identity=a.identity)
-        web = WebMonitor(a.port, conf=conf, run=None if replay else a.run, replay=replay)
-    except (ConfigError, BusError, OSError) as exc:
-        print(f"antiflock monitor: error: {exc}", file=sys.stderr)
-        return 1
-    print(f"antiflock monitor: http://127.0.0.1:{web.port}/ ({'replay of ' + str(replay) if replay else 'live'})",
-          file=sys.stderr, flush=True)
-    print(f"READY http://127.0.0.1:{web.port}/", flush=True)
-    with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C (or SIGTERM) ends serving cleanly
-        web.serve_forever()
-    return 0
-
-
-def cmd_monitor(a: argparse.Namespace) -> int:
-    from antiflock_agents.bus import BusError
-
-    from .monitor import monitor_live, show_finished
-
-    if a.web:
-        return _web(a)
-    if a.run and Path(a.run).is_dir():
-        return show_finished(Path(a.run))
-    try:
-        conf = _zenoh_conf(a, "client", identity=a.identity)
-        return monitor_live(conf, a.run, frames=a.frames, plain=a.plain or not sys.stdout.isatty(),
-                            wait_s=a.wait)
-    except (ConfigError, BusError) as exc:
-        print(f"antiflock monitor: error: {exc}", file=sys.stderr)
-        return 1
-
-
-def cmd_scenario_resolve(a: argparse.Namespace) -> int:
-    """Write the resolved scenario JSON that world, agents and hosts read (for manual deployments)."""
-    try:
-        sc = load_scenario(a.file)
-    except ScenarioError as exc:
-        print(str(exc), file=sys.stderr)
-        return 2
-    text = json.dumps(sc.spec.to_dict() | {"engine": "zenoh"}, indent=2) + "\n"
-    if a.out:
-        Path(a.out).write_text(text)
-    else:
-        sys.stdout.write(text)
-    return 0
-
-
-def cmd_host(a: argparse.Namespace) -> int:
-    """A per-machine supervisor: starts this machine's agents and acts on them for the world."""
-
-    from antiflock_agents.bus import open_session
-    from antiflock_agents.keys import valid_host
-    from antiflock_agents.runtime import fetch_scenario, read_scenario
-
-    from .procs import ProcessGroup, python_cmd
-    from .supervisor import Supervisor
-
-    _logging(a.verbose)
-    if not valid_host(a.name):
-        raise ConfigError("--name", f"must match [A-Za-z0-9_.-]{{1,32}}, got {a.name!r:.40}")
-    log_dir = _writable_dir(a.log_dir or f"host-{a.name}-logs", "--log-dir")
-    conf = _zenoh_conf(a, "client", identity=f"host-{a.name}")
-    if a.scenario:
-        scenario_path = a.scenario
-        scenario = _load_scenario_json(a.scenario)
-    else:  # ask the world once; this host's agents read the copy (also after restarts)
-        session = open_session(conf)
-        try:
-            scenario = fetch_scenario(session, a.run_id, a.world_timeout)
-        finally:
-            session.close()
-        scenario_path = str(log_dir / "scenario.json")
-        write_json_atomic(Path(scenario_path), scenario)
-    spec = read_scenario(scenario, a.run_id, scenario_path)
-    try:
-        uavs = [int(u) for u in a.uavs.split(",")] if a.uavs else []
-    except ValueError:
-        raise ConfigError("--uavs", f"must be comma-separated UAV ids, got {a.uavs!r:.60}") from None
-    for u in uavs:
-        if not 0 <= u < spec.uavs:
-            raise ConfigError("--uavs", f"UAV {u} does not exist in the scenario (ids 0…{spec.uavs - 1})")
-    conn = [x for ep in a.connect or [] for x in ("--connect", ep)] + _zenoh_passthrough(a)
-    sd = _secure(a)
-    if sd is not None:  # each agent connects as itself: agent-<i>, checked before it is started
-        for i in uavs:
-            sd.check_identity(f"agent-{i}")
-        conn += ["--secure", str(sd.path)]
-
-    def agent_argv(i: int) -> list[str]:
-        return python_cmd("agent", "--id", str(i), "--scenario", scenario_path, "--run-id", a.run_id,
-                          "--lease-ms", str(a.lease_ms), *conn)
-
-    stop = {"now": False}
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        signal.signal(sig, lambda *_: stop.update(now=True))
-    with ProcessGroup(log_dir, fixed_layout=a.fixed_layout, env=ENV.for_children()) as pg:
-        sup = Supervisor(pg, a.run_id, conf, agent_argv, spec.events, uavs=uavs, host=a.name, spawns=a.spawn)
-        try:
-            for i in uavs:
-                sup.start_agent(i)
-            print(f"antiflock host {a.name}: agents {uavs} of run {a.run_id} (logs in {log_dir}/)", file=sys.stderr)
-            while not stop["now"]:
-                sup.serve(timeout=0.2)
-                if uavs and a.exit_with_agents and all(not c.alive() for c in pg.children):
-                    break
-        finally:
-            sup.close()
-    return 0
-
-
-def cmd_params(a: argparse.Namespace) -> int:
-    if a.json:
-        print(json.dumps(Params().to_dict(), indent=2))
-        return 0
-    for name, (default, doc) in Params.describe().items():
-        print(f"{name:16} {default!s:>8}  {doc}")
-    return 0
-
 
 def _zenoh_args(p: argparse.ArgumentParser, connect_required: bool = False) -> None:
     p.add_argument("--connect", action="append", metavar="ENDPOINT", required=connect_required,
@@ -531,13 +50,11 @@ def _zenoh_args(p: argparse.ArgumentParser, connect_required: bool = False) -> N
     p.add_argument("--secure", metavar="DIR", help="secure mode: mutual TLS with this process's certificate from "
                                                    "DIR (antiflock secure init), docs/security.md")
 
-
 class _Parser(argparse.ArgumentParser):
     """Bad command-line input is one line (the option and the problem) and status 2."""
 
     def error(self, message: str) -> NoReturn:
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
-
 
 def _number(lo: float, hi: float, *, integer: bool = False, lo_open: bool = False) -> Callable[[str], float]:
     """An argparse type: a finite number in [lo, hi] (or (lo, hi]), an integer if asked."""
@@ -556,14 +73,12 @@ def _number(lo: float, hi: float, *, integer: bool = False, lo_open: bool = Fals
     parse.__name__ = "integer" if integer else "number"
     return parse
 
-
 def _run_id(text: str) -> str:
     from antiflock_agents.keys import valid_run_id
 
     if not valid_run_id(text):
         raise argparse.ArgumentTypeError(f"must match [A-Za-z0-9_.-]{{1,64}}, got {text!r:.70}")
     return text
-
 
 def build_parser() -> argparse.ArgumentParser:
     ap = _Parser(prog="antiflock", description="Distributed anti-flocking UAV coverage.")
@@ -718,48 +233,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_params)
     return ap
 
-
-T = TypeVar("T")
-
-
-def run_async(main: Coroutine[Any, Any, T], *, fast_loop: bool = True, loop: str | None = None) -> T:
-    """Run a world's or an agent's coroutine. With ``fast_loop``, on uvloop when it is
-    installed (a libuv loop: less Python per wake-up, and every Zenoh sample costs one;
-    about 8 % less CPU per distributed lockstep tick at N = 5, docs/benchmarks.md), else on
-    asyncio's own loop; ``ANTIFLOCK_LOOP=asyncio`` (read once, by :func:`main`) picks
-    asyncio's loop regardless (``loop`` overrides what was read). The realtime world asks
-    for asyncio's loop: libuv's clock counts whole milliseconds and is read once per loop
-    iteration, too coarse for radio delays and tick pacing."""
-    factory: Callable[[], asyncio.AbstractEventLoop] | None = None
-    if fast_loop and (ENV.loop if loop is None else loop) != "asyncio":
-        try:
-            import uvloop
-        except ImportError:
-            pass
-        else:
-            factory = uvloop.new_event_loop
-    with asyncio.Runner(loop_factory=factory) as runner:
-        return runner.run(main)
-
-
 def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt(signal.Signals(signum).name)
 
 
 #: commands that open Zenoh sessions, and the runtime their processes get (see main)
+
 SESSION_COMMANDS = {"run", "router", "world", "agent", "host", "monitor", "experiment"}
 #: commands whose long waits end on SIGTERM/SIGHUP as on Ctrl-C (the asyncio ones, the
 #: router and the host handle signals themselves)
-INTERRUPTIBLE = {"run", "monitor", "experiment"}
 
+INTERRUPTIBLE = {"run", "monitor", "experiment"}
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse, read the environment once, dispatch, and map every deliberate error
     (:class:`AntiflockError`) to one line on stderr and its exit status. Anything else is
     a bug and shows its traceback."""
-    global ENV
     args = build_parser().parse_args(argv)
-    ENV = Environment.read(os.environ)
+    env = args.env = Environment.read(os.environ)
     args.owner_pid = die_with_parent()  # reads and clears ANTIFLOCK_PARENT_PID
     # process-wide state this command sets, put back on the way out (main() may be called
     # in-process, by tests or by programs embedding antiflock)
@@ -768,7 +259,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command in SESSION_COMMANDS:
         # Zenoh reads its runtime from the environment when the first session opens: set
         # the role's default unless the user chose one (docs/deploy.md, Environment)
-        os.environ[RUNTIME_ENV] = ENV.zenoh_runtime or zenoh_runtime(args.command)
+        os.environ[RUNTIME_ENV] = env.zenoh_runtime or zenoh_runtime(args.command)
     if args.command in INTERRUPTIBLE:
         # SIGTERM (a CI timeout, `kill`, systemd) and SIGHUP (a closed terminal) end a command
         # the way Ctrl-C does, so the launcher stops its children and keeps the recording
@@ -777,6 +268,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.command == "router" and not args.listen:
         args.listen = ["tcp/127.0.0.1:7447"]
     name = f"antiflock {args.command}" + (f" {args.id}" if args.command == "agent" else "")
+    _set_title(args)
     try:
         return _dispatch(args, name)
     finally:
@@ -787,6 +279,21 @@ def main(argv: Sequence[str] | None = None) -> int:
         else:
             os.environ[RUNTIME_ENV] = saved_runtime
 
+def process_title(args: argparse.Namespace) -> str:
+    """What ``ps`` shows for this process: its role and identity first — ``antiflock agent 3
+    run=<id>``, ``antiflock world run=<id>``, ``antiflock host a run=<id>``, ``antiflock router
+    tcp/…`` — then, in brackets, the command line it was started with."""
+    who = {"agent": lambda: f"agent {args.id} run={args.run_id}", "world": lambda: f"world run={args.run_id}",
+           "host": lambda: f"host {args.name} run={args.run_id}", "router": lambda: "router " + " ".join(args.listen),
+           "monitor": lambda: f"monitor {args.run or ''}".rstrip()}.get(args.command, lambda: args.command)()
+    return f"antiflock {who} [{' '.join(sys.argv[1:])}]"
+
+def _set_title(args: argparse.Namespace) -> None:
+    try:
+        import setproctitle
+    except ImportError:  # pragma: no cover - a dependency; a missing one only costs the title
+        return
+    setproctitle.setproctitle(process_title(args))
 
 def _dispatch(args: argparse.Namespace, name: str) -> int:
     try:

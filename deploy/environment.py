@@ -13,10 +13,14 @@ switches. docs/deploy.md, "Environment", documents each variable.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+import asyncio
+from collections.abc import Callable, Coroutine, Mapping
 from dataclasses import dataclass
+from typing import Any, TypeVar
 
-__all__ = ["LOOP_ENV", "RUNTIME_ENV", "Environment", "zenoh_runtime"]
+__all__ = ["LOOP_ENV", "RUNTIME_ENV", "Environment", "run_async", "zenoh_runtime"]
+
+T = TypeVar("T")
 
 LOOP_ENV = "ANTIFLOCK_LOOP"
 RUNTIME_ENV = "ZENOH_RUNTIME"
@@ -53,3 +57,23 @@ class Environment:
     @classmethod
     def read(cls, environ: Mapping[str, str]) -> Environment:
         return cls(loop=environ.get(LOOP_ENV, "").strip().lower(), zenoh_runtime=environ.get(RUNTIME_ENV) or None)
+
+
+def run_async(main: Coroutine[Any, Any, T], *, fast_loop: bool = True, loop: str = "") -> T:
+    """Run a world's or an agent's coroutine. With ``fast_loop``, on uvloop when it is
+    installed (a libuv loop: less Python per wake-up, and every Zenoh sample costs one;
+    about 8 % less CPU per distributed lockstep tick at N = 5, docs/benchmarks.md), else on
+    asyncio's own loop; ``ANTIFLOCK_LOOP=asyncio`` (read once, by :func:`main`) picks
+    asyncio's loop regardless (``loop`` overrides what was read). The realtime world asks
+    for asyncio's loop: libuv's clock counts whole milliseconds and is read once per loop
+    iteration, too coarse for radio delays and tick pacing."""
+    factory: Callable[[], asyncio.AbstractEventLoop] | None = None
+    if fast_loop and loop != "asyncio":
+        try:
+            import uvloop
+        except ImportError:
+            pass
+        else:
+            factory = uvloop.new_event_loop
+    with asyncio.Runner(loop_factory=factory) as runner:
+        return runner.run(main)

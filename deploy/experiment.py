@@ -26,7 +26,7 @@ import itertools
 import json
 import multiprocessing
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -35,13 +35,13 @@ import numpy as np
 
 from antiflock_agents.errors import ConfigError
 from antiflock_agents.mission import MissionSpec
+from sim_world.recording import read_csv
 
-from .plots import read_csv
 from .scenario import ScenarioError, load_scenario, read_toml
+from .settings import apply_settings, canonical
 
-__all__ = ["ExperimentSpec", "Job", "apply_overrides", "job_row", "load_experiment", "run_jobs"]
-
-GRID_KEYS = ("uavs", "duration", "policy", "stop_coverage")
+__all__ = ["ExperimentSpec", "Job", "apply_overrides", "job_row", "load_experiment", "mean_curves", "run_experiment",
+           "run_jobs"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -72,32 +72,9 @@ class ExperimentSpec:
 
 
 def apply_overrides(spec: MissionSpec, overrides: Sequence[tuple[str, Any]]) -> MissionSpec:
-    params, radio = spec.params, spec.radio
-    changes: dict[str, Any] = {}
-    for key, value in overrides:
-        if key.startswith("params."):
-            params = params.replace(**{key[7:]: value})
-        elif key.startswith("radio."):
-            radio = replace(radio, **{key[6:]: value})
-        elif key == "uavs":
-            changes["uavs"] = int(value)
-            if spec.initial is not None:
-                changes["initial"] = None
-        elif key == "duration":
-            changes["duration_s"] = float(value)
-        elif key == "policy":
-            changes["policies"] = (str(value),)
-        elif key == "stop_coverage":
-            changes["stop_coverage"] = None if value in (False, 0, None) else float(value)
-        elif key == "obstacles":
-            changes["obstacles"] = tuple(value)
-        elif key == "events":
-            changes["events"] = tuple(value)
-        elif key == "name":
-            changes["name"] = str(value)
-        else:
-            raise ConfigError(key, f"cannot vary {key!r} (use {', '.join(GRID_KEYS)}, params.<name>, radio.<field>)")
-    return replace(spec, params=params, radio=radio, **changes)
+    """A grid point's values applied through the settings schema (deploy/settings.py): any
+    setting a scenario or ``--set`` takes, by the same names."""
+    return apply_settings(spec, overrides)
 
 
 def job_spec(job: Job) -> MissionSpec:
@@ -181,8 +158,7 @@ class _Bar:
         sys.stderr.flush()
 
 
-def run_jobs(jobs: Sequence[Job], root: Path, workers: int, label: str = "runs",
-             on_done: Callable[[Job, Path], None] | None = None) -> list[dict[str, Any]]:
+def run_jobs(jobs: Sequence[Job], root: Path, workers: int, label: str = "runs") -> list[dict[str, Any]]:
     """Run every job (skipping finished ones) with at most ``workers`` in parallel; returns rows."""
     root.mkdir(parents=True, exist_ok=True)
     todo = [j for j in jobs if not _done(root / "runs" / j.run_id)]
@@ -221,16 +197,33 @@ def write_rows(rows: Sequence[dict[str, Any]], path: Path) -> None:
         w.writerows(rows)
 
 
-def mean_curves(root: Path, jobs: Sequence[Job], t_max: float, step: float = 1.0) -> dict[str, np.ndarray]:
-    """Mean AC(t) per group on a common time grid (a finished run holds its last value)."""
+def mean_curves(root: Path, jobs: Sequence[Job], t_max: float,
+                step: float = 1.0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
+    """The common time grid, and the mean AC(t) per group on it (a finished run holds its last value)."""
     grid = np.arange(0.0, t_max + 1e-9, step)
     curves: dict[str, list[np.ndarray]] = {}
     for j in jobs:
         m = read_csv(root / "runs" / j.run_id / "metrics.csv")
         curves.setdefault(j.group, []).append(np.interp(grid, m["t"], m["coverage"]))
-    out = {g: np.mean(c, axis=0) for g, c in curves.items()}
-    out["_t"] = grid
-    return out
+    return grid, {g: np.mean(c, axis=0) for g, c in curves.items()}
+
+
+def run_experiment(exp: ExperimentSpec, out: Path, workers: int) -> tuple[list[dict[str, Any]], list[str]]:
+    """Run (or resume) an experiment into ``out``: results.csv, coverage.png; returns the rows
+    and a line per grid point (runs, how many reached 99 %, mean t99)."""
+    from .plots import plot_coverage_curves
+
+    rows = run_jobs(exp.jobs, out, workers, label=exp.name)
+    write_rows(rows, out / "results.csv")
+    t, curves = mean_curves(out, exp.jobs, max(r["sim_time_s"] for r in rows))
+    plot_coverage_curves(out / "coverage.png", f"{exp.name}: mean cumulative coverage", t, curves)
+    lines = []
+    for g in dict.fromkeys(r["group"] for r in rows):
+        sel = [r for r in rows if r["group"] == g]
+        t99 = [r["t99_s"] for r in sel if r["t99_s"] is not None]
+        mean = f"{sum(t99) / len(t99):.1f} s" if t99 else "—"
+        lines.append(f"{g}: {len(sel)} runs, {len(t99)} reached 99 %, mean t99 {mean}")
+    return rows, lines
 
 
 def load_experiment(path: str | Path) -> ExperimentSpec:
@@ -268,9 +261,10 @@ def load_experiment(path: str | Path) -> ExperimentSpec:
         problems.append(("grid", "must be a table of key = [values…]"))
         grid = {}
     for k in grid:
-        if not (k in GRID_KEYS or k.startswith("params.") or k.startswith("radio.")):
-            problems.append((f"grid.{k}", f"cannot vary this (use {', '.join(GRID_KEYS)}, params.<name>, "
-                                          "radio.<field>)"))
+        try:
+            canonical(k)
+        except ConfigError as exc:
+            problems.append((f"grid.{k}", exc.reason))
     cov_at = raw.get("coverage_at", [])
     if not isinstance(cov_at, list) or not all(isinstance(t, (int, float)) for t in cov_at):
         problems.append(("coverage_at", "must be a list of times in seconds"))
@@ -288,7 +282,7 @@ def load_experiment(path: str | Path) -> ExperimentSpec:
             label = Path(scen_path).stem + "".join(f"__{k}={v}" for k, v in overrides)
             try:  # validate the combination once, before anything runs
                 apply_overrides(load_scenario(scen_path).spec, overrides)
-            except (ConfigError, TypeError) as exc:
+            except ConfigError as exc:
                 raise ScenarioError(str(path), [(f"grid ({label})", str(exc))]) from None
             for seed in seeds:
                 jobs.append(Job(label, scen_path, overrides, seed, engine, coverage_at=tuple(cov_at)))

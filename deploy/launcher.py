@@ -74,7 +74,7 @@ def start_router(pg: ProcessGroup, attempts: int = 5, secure: Path | None = None
         try:
             router.wait_line(lambda s: s.startswith("READY"), timeout=20)
             return ep
-        except (TimeoutError, RuntimeError):
+        except (TimeoutError, RunError):
             pg.stop([router], grace=1)
     raise RunError(f"could not start a router (see {pg.log_dir})")
 

@@ -156,7 +156,7 @@ def monitor_live(conf: zenoh.Config, run: str | None, *, frames: int | None = No
 
 def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
     """The last state of a finished (or dead) run, from its directory."""
-    from .plots import read_csv
+    from sim_world.recording import read_csv
 
     s = json.loads((run_dir / "summary.json").read_text())
     tr = read_csv(run_dir / "trajectory.csv")

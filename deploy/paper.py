@@ -1,5 +1,5 @@
-"""``antiflock experiment paper`` and ``antiflock experiment comms``: the paper's
-experiments and the communication study, from the same machinery as any experiment.
+"""``antiflock experiment paper``, ``comms`` and ``safety``: the paper's experiments, the
+communication study and the safety study, from the same machinery as any experiment.
 
 Both write a Markdown report with PNG figures into ``--out`` (the runs themselves go to
 ``OUT/runs/``, resumable). The paper's published values are printed beside ours; where
@@ -15,17 +15,13 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
 
 from antiflock_agents.mission import PAPER_OBSTACLES, Event, MissionSpec
 from antiflock_agents.params import Params
 
 from .experiment import Job, mean_curves, run_jobs, write_rows
-from .plots import _draw_obstacles, plot_run
+from .plots import _draw_obstacles, figure, plot_run
 
 __all__ = ["comms_report", "paper_report", "safety_report"]
 
@@ -77,9 +73,8 @@ def paper_report(out: Path, *, seeds: int = 10, table1_runs: int = 50, workers: 
     figs.mkdir(exist_ok=True)
 
     # Fig. 2 and Fig. 5: mean AC(t)
-    curves = mean_curves(out, [j for j in jobs if j.engine == "inproc"], 1200.0)
-    t = curves["_t"]
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    t, curves = mean_curves(out, [j for j in jobs if j.engine == "inproc"], 1200.0)
+    fig, ax = figure(figsize=(7, 4.2))
     for n in SIZES:
         ax.plot(t, 100 * curves[f"antiflock-n{n}"], label=f"N = {n}")
     ax.set(xlabel="t (s)", ylabel="mean AC(t) (%)", ylim=(0, 101), xlim=(0, 1200),
@@ -87,8 +82,7 @@ def paper_report(out: Path, *, seeds: int = 10, table1_runs: int = 50, workers: 
     ax.legend()
     fig.tight_layout()
     fig.savefig(figs / "fig2_coverage_vs_n.png", dpi=110)
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = figure(figsize=(7, 4.2))
     ax.plot(t, 100 * curves["antiflock-n5"], label="anti-flocking")
     ax.plot(t, 100 * curves["random-n5"], label="random search")
     ax.set(xlabel="t (s)", ylabel="mean AC(t) (%)", ylim=(0, 101), xlim=(0, 1200),
@@ -96,7 +90,6 @@ def paper_report(out: Path, *, seeds: int = 10, table1_runs: int = 50, workers: 
     ax.legend()
     fig.tight_layout()
     fig.savefig(figs / "fig5_antiflock_vs_random.png", dpi=110)
-    plt.close(fig)
 
     # Fig. 3 and Fig. 4: instantaneous coverage and task time against N
     inst = [_mean([r for r in inproc if r["seed"] <= seeds], f"antiflock-n{n}", "instantaneous_mean") for n in SIZES]
@@ -105,20 +98,18 @@ def paper_report(out: Path, *, seeds: int = 10, table1_runs: int = 50, workers: 
     pred = slope * np.array(SIZES) + icept
     ss = np.sum((np.array([100 * (v or 0) for v in inst]) - pred) ** 2)
     r2 = 1 - ss / np.sum((np.array([100 * (v or 0) for v in inst]) - np.mean([100 * (v or 0) for v in inst])) ** 2)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = figure(figsize=(6, 4))
     ax.plot(SIZES, [100 * (v or 0) for v in inst], "o", label="ours (mean over the mission)")
     ax.plot(SIZES, pred, "-", label=f"fit {slope:.2f}·N + {icept:.2f} (R² = {r2:.3f})")
     ax.set(xlabel="N", ylabel="instantaneous coverage (%)", title="Fig. 3: instantaneous coverage against N")
     ax.legend()
     fig.tight_layout()
     fig.savefig(figs / "fig3_instantaneous_vs_n.png", dpi=110)
-    plt.close(fig)
-    fig, ax = plt.subplots(figsize=(6, 4))
+    fig, ax = figure(figsize=(6, 4))
     ax.plot(SIZES, [v or np.nan for v in task], "o-")
     ax.set(xlabel="N", ylabel="mean time to 99 % (s)", title="Fig. 4: task time against N")
     fig.tight_layout()
     fig.savefig(figs / "fig4_task_time_vs_n.png", dpi=110)
-    plt.close(fig)
 
     # §4.4: trajectories and per-UAV maps of the failure run (Figs. 8-9)
     fail_dir = out / "runs" / Job("failures-n5", "", (), 1, "inproc").run_id
@@ -169,7 +160,8 @@ def paper_report(out: Path, *, seeds: int = 10, table1_runs: int = 50, workers: 
           f"| §4.4: mission completes with U1 failing at 60 s and U3 at 140 s | completes | "
           f"t99 = {_fmt(fail['t99_s'], ' s', 1)}; failures at " + ", ".join(f"UAV {u} tick {k} ({t:g} s)"
                                                                           for u, k, t in kills) + " |", ""]
-    L += ["Obstacle cells count in the area and can never be covered (max. reachable AC = 97.4 %). The paper "
+    L += [f"Obstacle cells count in the area and can never be covered (max. reachable AC = "
+          f"{100 * _coverable_fraction():.1f} %). The paper "
           "claims no collision; under its own rules targets inside or behind an obstacle pull UAVs in and the "
           "turn-rate limit keeps them from pulling out in time — we count every entry.", ""]
     L += ["## Figures", "",
@@ -207,7 +199,7 @@ def _per_uav_maps(run_dir: Path, path: Path) -> None:
     with np.load(run_dir / "maps.npz") as z:
         maps = {k: z[k] for k in z.files if k.startswith("uav")}
     keys = sorted(maps, key=lambda k: int(k[3:]))
-    fig, axes = plt.subplots(1, len(keys), figsize=(3.2 * len(keys), 3.4))
+    fig, axes = figure(1, len(keys), figsize=(3.2 * len(keys), 3.4))
     for ax, k in zip(np.atleast_1d(axes), keys, strict=True):
         m = maps[k].astype(float) * p["T"]
         m[m == 0] = np.nan
@@ -220,7 +212,6 @@ def _per_uav_maps(run_dir: Path, path: Path) -> None:
     fig.suptitle("coverage maps of each UAV at the end (last-visit time)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-    plt.close(fig)
 
 
 LOSSES = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9)
@@ -242,7 +233,7 @@ def comms_report(out: Path, *, seeds: int = 3, engine: str = "zenoh") -> Path:
     write_rows(rows, out / "results.csv")
     figs = out / "figures"
     figs.mkdir(exist_ok=True)
-    fig, (a1, a2) = plt.subplots(1, 2, figsize=(10, 4))
+    fig, (a1, a2) = figure(1, 2, figsize=(10, 4))
     for key, style in (("t95_s", "o-"), ("t99_s", "s--")):
         a1.plot([100 * x for x in LOSSES], [_mean(rows, f"loss={x:g}", key) or np.nan for x in LOSSES], style,
                 label=key[:3])
@@ -254,7 +245,6 @@ def comms_report(out: Path, *, seeds: int = 3, engine: str = "zenoh") -> Path:
     a2.legend()
     fig.tight_layout()
     fig.savefig(figs / "comms.png", dpi=110)
-    plt.close(fig)
     L = ["# How much communication does anti-flocking need?", "",
          f"5 UAVs, the paper's mission, {seeds} seeds per point, engine `{engine}` (lockstep: real agent processes "
          f"over Zenoh; the world's radio medium drops and delays beacons). {len(jobs)} runs, "
@@ -277,11 +267,14 @@ def comms_report(out: Path, *, seeds: int = 3, engine: str = "zenoh") -> Path:
     return report
 
 
-def _coverable_fraction(spec: MissionSpec) -> float:
+def _coverable_fraction(spec: MissionSpec | None = None) -> float:
+    """The share of the grid's cells outside the obstacles (the most AC can reach); default:
+    the paper's area with the three obstacles of §4.3."""
     from antiflock_agents.geometry import Grid
     from sim_world.metrics import GroundTruth
 
-    return GroundTruth(spec.params, Grid.from_params(spec.params), spec.obstacles, spec.uavs).max_coverage
+    spec = spec or MissionSpec(obstacles=PAPER_OBSTACLES)
+    return float(GroundTruth(spec.params, Grid.from_params(spec.params), spec.obstacles, spec.uavs).max_coverage)
 
 
 def safety_report(out: Path, *, seeds: int = 10, workers: int = 2, distributed: bool = True) -> Path:
@@ -358,7 +351,8 @@ def safety_report(out: Path, *, seeds: int = 10, workers: int = 2, distributed: 
          f"`antiflock experiment safety` — {len(jobs)} runs ({len(zenoh)} of them on the distributed engine), "
          f"seeds 1…{seeds}, {(time.perf_counter() - t0) / 60:.1f} min (runs on disk are reused). Separation "
          "30 m, clearance 10 m. Faithful and safe runs of one seed start from the same poses. With the "
-         "obstacles, t95/t99 are taken over the coverable cells (2.6 % of the cells lie inside obstacles). "
+         f"obstacles, t95/t99 are taken over the coverable cells ({100 * (1 - _coverable_fraction()):.1f} % of "
+         "the cells lie inside obstacles). "
          "See docs/safety.md for the guarantee, its assumptions and where it can be lost.", "",
          "## With the ideal radio: the guarantee", "",
          f"Over all {len(ideal_safe)} safe runs with the ideal radio ({len(ideal_safe) - len(zenoh)} single-process, "
@@ -402,7 +396,7 @@ def _safety_figures(figs: Path, rows: list[dict[str, Any]], cases: Sequence[tupl
                     radio_groups: Sequence[tuple[str, str, float]], mean_t99: Any) -> None:
     names = [c[0] for c in cases]
     x = np.arange(len(names))
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = figure(figsize=(7, 4.2))
     for k, (pol, color) in enumerate((("faithful", "tab:gray"), ("safe", "tab:blue"))):
         means = [mean_t99(f"{n}-{pol}") or 0.0 for n in names]
         ax.bar(x + (k - 0.5) * 0.38, means, 0.38, color=color, label=pol)
@@ -414,9 +408,8 @@ def _safety_figures(figs: Path, rows: list[dict[str, Any]], cases: Sequence[tupl
     ax.legend()
     fig.tight_layout()
     fig.savefig(figs / "cost.png", dpi=110)
-    plt.close(fig)
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.8), sharey=True)
+    fig, axes = figure(1, 2, figsize=(9, 3.8), sharey=True)
     for ax, kind, unit in ((axes[0], "loss", "loss rate"), (axes[1], "latency", "latency (ms)")):
         groups = [(g, v) for g, k, v in radio_groups if k == kind]
         if kind == "latency":
@@ -434,9 +427,8 @@ def _safety_figures(figs: Path, rows: list[dict[str, Any]], cases: Sequence[tupl
     axes[1].set_title("constant latency")
     fig.tight_layout()
     fig.savefig(figs / "radio.png", dpi=110)
-    plt.close(fig)
 
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = figure(figsize=(7, 4.2))
     for i, n in enumerate(names):
         for k, (pol, color) in enumerate((("faithful", "tab:gray"), ("safe", "tab:blue"))):
             vals = [r["min_separation_m"] for r in rows if r["group"] == f"{n}-{pol}"]
@@ -448,4 +440,3 @@ def _safety_figures(figs: Path, rows: list[dict[str, Any]], cases: Sequence[tupl
     ax.legend()
     fig.tight_layout()
     fig.savefig(figs / "min_separation.png", dpi=110)
-    plt.close(fig)

@@ -6,29 +6,26 @@ import json
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
 from matplotlib.patches import Circle as CirclePatch
 from matplotlib.patches import Polygon as PolygonPatch
 from matplotlib.patches import Rectangle
 
-__all__ = ["plot_run", "read_csv"]
+from sim_world.recording import read_csv
+
+__all__ = ["figure", "plot_coverage_curves", "plot_run"]
 
 
-def read_csv(path: Path) -> dict[str, np.ndarray]:
-    """A numeric CSV as columns (empty cells read as NaN)."""
-    with open(path) as f:
-        header = f.readline().strip().split(",")
-    if path.stat().st_size <= len(",".join(header)) + 1:
-        return {h: np.empty(0) for h in header}
-    data = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
-    return {h: data[:, i] for i, h in enumerate(header)}
+def figure(*grid: int, figsize: tuple[float, float], **kw: Any) -> tuple[Figure, Any]:
+    """A figure and its axes, without pyplot: no global backend or state is touched (the
+    figure renders with Agg when saved), so importing antiflock never configures matplotlib."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*grid, **kw)
 
 
-def _draw_obstacles(ax: plt.Axes, obstacles: list[dict[str, Any]]) -> None:
+def _draw_obstacles(ax: Axes, obstacles: list[dict[str, Any]]) -> None:
     for ob in obstacles:
         style: dict[str, Any] = {"facecolor": "0.35", "edgecolor": "k", "alpha": 0.85, "zorder": 3}
         if ob["type"] == "circle":
@@ -48,7 +45,7 @@ def plot_run(run_dir: Path) -> list[Path]:
     m = read_csv(run_dir / "metrics.csv")
     out = []
 
-    fig, ax = plt.subplots(figsize=(7, 4.2))
+    fig, ax = figure(figsize=(7, 4.2))
     ax.plot(m["t"], 100 * m["coverage"], label="cumulative AC(t)")
     ax.plot(m["t"], 100 * m["instantaneous"], label="instantaneous", alpha=0.7)
     for th in (90, 95, 99):
@@ -61,11 +58,10 @@ def plot_run(run_dir: Path) -> list[Path]:
     fig.tight_layout()
     p = run_dir / "coverage.png"
     fig.savefig(p, dpi=110)
-    plt.close(fig)
     out.append(p)
 
     tr = read_csv(run_dir / "trajectory.csv")
-    fig, ax = plt.subplots(figsize=(6.4, 6.4))
+    fig, ax = figure(figsize=(6.4, 6.4))
     W, H = params["area_w"], params["area_h"]
     maps_path = run_dir / "maps.npz"
     if maps_path.exists():
@@ -97,6 +93,17 @@ def plot_run(run_dir: Path) -> list[Path]:
     fig.tight_layout()
     p = run_dir / "trajectories.png"
     fig.savefig(p, dpi=110)
-    plt.close(fig)
     out.append(p)
     return out
+
+
+def plot_coverage_curves(path: Path, title: str, t: np.ndarray, curves: dict[str, np.ndarray]) -> Path:
+    """Mean cumulative coverage against time, one line per group (an experiment's grid points)."""
+    fig, ax = figure(figsize=(7, 4.2))
+    for group, c in curves.items():
+        ax.plot(t, 100 * c, label=group)
+    ax.set(xlabel="t (s)", ylabel="mean AC(t) (%)", ylim=(0, 101), title=title)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    return path

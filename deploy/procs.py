@@ -21,6 +21,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO
 
+from antiflock_agents.errors import RunError
+
 __all__ = ["PARENT_ENV", "Child", "ProcessGroup", "cpu_seconds", "die_with_parent", "fixed_layout",
            "free_port", "python_cmd"]
 
@@ -143,7 +145,7 @@ class Child:
                 continue
             chunk = os.read(fd, 4096)
             if not chunk:
-                raise RuntimeError(f"{self.name} exited with {self.popen.wait()} before it was ready "
+                raise RunError(f"{self.name} exited with {self.popen.wait()} before it was ready "
                                    f"(see {self.log_path})")
             self._log.write(chunk)
             self._log.flush()

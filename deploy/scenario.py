@@ -9,7 +9,6 @@ documented in docs/scenarios.md.
 from __future__ import annotations
 
 import math
-import re
 import tomllib
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -17,9 +16,11 @@ from typing import Any
 
 from antiflock_agents.errors import ConfigError, ScenarioError
 from antiflock_agents.geometry import MAX_VERTICES, Circle, Grid, Obstacle, Polygon, Rect
-from antiflock_agents.mission import EVENT_KINDS, LIMITS, Event, MissionSpec, RadioConfig
+from antiflock_agents.mission import EVENT_KINDS, LIMITS, Event, MissionSpec, timeline_problems
 from antiflock_agents.params import Params
 from antiflock_agents.policy import POLICIES
+
+from .settings import Change, apply_settings, canonical, check, parse_latency, radio_event_changes
 
 __all__ = ["MAX_FILE_BYTES", "MAX_SPEED", "Scenario", "ScenarioError", "load_scenario", "parse_latency", "preflight",
            "read_toml"]
@@ -56,20 +57,6 @@ class Scenario:
     speed: float = 1.0
     description: str = ""
     path: str = ""
-
-
-def parse_latency(text: str) -> dict[str, Any]:
-    """``3`` or ``3t`` (ticks), ``200ms`` (constant), ``uniform:100-300ms``, ``exp:150ms``."""
-    t = str(text).strip().lower()
-    if m := re.fullmatch(r"(\d+)t?", t):
-        return {"latency": "ticks", "latency_ticks": int(m[1])}
-    if m := re.fullmatch(r"(?:constant:)?(\d+(?:\.\d*)?)ms", t):
-        return {"latency": "constant", "latency_ms": float(m[1])}
-    if m := re.fullmatch(r"uniform:(\d+(?:\.\d*)?)-(\d+(?:\.\d*)?)ms", t):
-        return {"latency": "uniform", "latency_ms": float(m[1]), "latency_ms_max": float(m[2])}
-    if m := re.fullmatch(r"exp(?:onential)?:(\d+(?:\.\d*)?)ms", t):
-        return {"latency": "exponential", "latency_ms": float(m[1])}
-    raise ConfigError("radio.latency", f"cannot read {text!r}: use 3t, 200ms, uniform:100-300ms or exp:150ms")
 
 
 _TOP = {"name", "description", "seed", "mission", "run", "uavs", "params", "obstacles", "radio", "events"}
@@ -171,33 +158,10 @@ def _obstacle(c: _Checker, ob: Any, where: str) -> Obstacle | None:
         return None
 
 
-def _radio(c: _Checker, t: dict[str, Any], where: str, base: RadioConfig,
-           params: Params | None = None) -> tuple[RadioConfig, float | None]:
-    changes: dict[str, Any] = {}
-    if "latency" in t:
-        try:
-            changes.update(parse_latency(t["latency"]))
-        except ConfigError as exc:
-            c.bad(f"{where}.latency", exc.reason)
-    for key, field_name in (("loss", "loss"), ("loss_edge", "loss_edge")):
-        v = c.number(t, key, where, None, lo=0.0, hi=1.0)
-        if v is not None:
-            changes[field_name] = float(v)
-    bw = c.number(t, "bandwidth", where, None, lo=0.0, lo_open=True)
-    if bw is not None:
-        changes["bandwidth_bps"] = float(bw)
-    q = c.number(t, "queue", where, None, lo=0.0)
-    if q is not None:
-        changes["queue_s"] = float(q)
-    rng = c.number(t, "range", where, None, lo=0.0, lo_open=True)
-    try:
-        return replace(base, **changes), rng
-    except ConfigError as exc:
-        c.bad(f"{where}.{exc.field.split('.')[-1]}", exc.reason)
-        return base, rng
-
-
 def _events(c: _Checker, raw: Any, n0: int, duration: float) -> tuple[Event, ...]:
+    """The timeline: each table read into an :class:`Event` (its fields' types checked here);
+    what the events mean together — order, ids, freezes, groups, radio changes — is
+    checked by the one timeline check, :func:`timeline_problems`."""
     if not isinstance(raw, list):
         c.bad("events", "must be an array of tables ([[events]])")
         return ()
@@ -205,8 +169,8 @@ def _events(c: _Checker, raw: Any, n0: int, duration: float) -> tuple[Event, ...
         c.bad("events", f"{len(raw)} events, more than the limit of {LIMITS['events']}")
         return ()
     out: list[Event] = []
-    n, last = n0, -math.inf
-    frozen: set[int] = set()
+    index: list[int] = []  # out[k] came from raw[index[k]]
+    n = n0
     for idx, e in enumerate(raw):
         where = f"events[{idx}]"
         if not isinstance(e, dict):
@@ -223,29 +187,14 @@ def _events(c: _Checker, raw: Any, n0: int, duration: float) -> tuple[Event, ...
         at = c.number(e, "at", where, None, lo=0.0)
         if at is None:
             continue
-        if at < last:
-            c.bad(f"{where}.at", f"events out of order: {at:g} s comes after {last:g} s")
-        elif at > duration:
-            c.bad(f"{where}.at", f"{at:g} s is after the mission ends ({duration:g} s)")
-        last = max(last, at)
-        uav: int | None = None
+        ev: Event | None = None
         if kind in ("kill", "freeze", "thaw", "restart"):
             if "uav" not in e:
                 c.bad(f"{where}.uav", "missing")
                 continue
             uav = c.number(e, "uav", where, None, lo=0, integer=True)
-            if uav is None:
-                continue
-            if uav >= n:
-                c.bad(f"{where}.uav", f"UAV {uav} does not exist (ids 0…{n - 1} at {at:g} s)")
-                continue
-            if kind == "freeze":
-                frozen.add(uav)
-            elif kind == "thaw":
-                if uav not in frozen:
-                    c.bad(f"{where}.uav", f"UAV {uav} is not frozen at {at:g} s")
-                frozen.discard(uav)
-            out.append(Event(float(at), kind, uav))
+            if uav is not None:
+                ev = Event(float(at), kind, uav)
         elif kind == "spawn":
             pose = None
             if "pose" in e:
@@ -255,35 +204,29 @@ def _events(c: _Checker, raw: Any, n0: int, duration: float) -> tuple[Event, ...
             if policy is not None and policy not in POLICIES:
                 c.bad(f"{where}.policy", f"must be one of {', '.join(POLICIES)}, got {policy!r}")
                 policy = None
-            out.append(Event(float(at), kind, n, pose, policy))
+            ev = Event(float(at), kind, n, pose, policy)
             n += 1
         elif kind == "radio":
-            rc, rng = _radio(c, e, where, RadioConfig())
-            changes = {f.name: getattr(rc, f.name) for f in fields(RadioConfig)
-                       if getattr(rc, f.name) != getattr(RadioConfig(), f.name)}
-            if rng is not None:
-                changes["range_m"] = float(rng)
-            if not changes:
-                c.bad(where, "a radio event must change something (latency, loss, loss_edge, bandwidth, range)")
-            out.append(Event(float(at), kind, radio=changes))
+            changes, problems = radio_event_changes({k: v for k, v in e.items() if k not in ("at", "kind")})
+            for key, why in problems:
+                c.bad(f"{where}.{key}", why)
+            if not problems:
+                ev = Event(float(at), kind, radio=changes)
         elif kind == "partition":
             groups = e.get("groups")
-            ok = (isinstance(groups, list) and len(groups) >= 2
-                  and all(isinstance(g, list) and g and all(type(u) is int for u in g) for g in groups))
-            if not ok:
+            if not (isinstance(groups, list) and all(isinstance(g, list) and all(type(u) is int for u in g)
+                                                    for g in groups)):
                 c.bad(f"{where}.groups", "must be at least two non-empty lists of UAV ids")
                 continue
-            seen: set[int] = set()
-            for g in groups:  # type: ignore[union-attr]
-                for u in g:
-                    if not 0 <= u < n:
-                        c.bad(f"{where}.groups", f"UAV {u} does not exist (ids 0…{n - 1} at {at:g} s)")
-                    if u in seen:
-                        c.bad(f"{where}.groups", f"UAV {u} is in two groups")
-                    seen.add(u)
-            out.append(Event(float(at), kind, groups=tuple(tuple(g) for g in groups)))  # type: ignore[union-attr]
+            ev = Event(float(at), kind, groups=tuple(tuple(g) for g in groups))
         else:
-            out.append(Event(float(at), kind))
+            ev = Event(float(at), kind)
+        if ev is not None:
+            out.append(ev)
+            index.append(idx)
+    for key, why in timeline_problems(tuple(out), n0, duration):  # renumbered to the file's own tables
+        k = int(key[len("events["):key.index("]")])
+        c.bad(f"events[{index[k]}]{key[key.index(']') + 1:]}", why)
     return tuple(out)
 
 
@@ -309,60 +252,52 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ScenarioError(name, [("(syntax)", str(exc))]) from None
 
 
+def _settings(c: _Checker, table: dict[str, Any], section: str, only: set[str] | None = None) -> list[Change]:
+    """The (user name, value) changes of a table, each checked by the schema (deploy/settings.py);
+    every bad one is a problem under its own key."""
+    out: list[Change] = []
+    for key, value in table.items():
+        if only is not None and key not in only:
+            continue
+        name = f"{section}.{key}"
+        try:
+            check(canonical(name), value)  # each bad value named on its own
+            out.append((name, value))
+        except ConfigError as exc:
+            c.bad(name, "unknown key" if "not a setting" in exc.reason else exc.reason)
+    return out
+
+
 def load_scenario(path: str | Path) -> Scenario:
     path = Path(path)
     name = str(path)
     raw = read_toml(path)
     c = _Checker()
     c.keys(raw, _TOP, "")
-    mission = c.keys(raw.get("mission", {}), _MISSION, "mission")
     run = c.keys(raw.get("run", {}), _RUN, "run")
     uavs = c.keys(raw.get("uavs", {}), _UAVS, "uavs")
-    ptable = c.keys(raw.get("params", {}), _PARAMS, "params")
-    radio_t = c.keys(raw.get("radio", {}), _RADIO, "radio")
-
+    # the mission's own settings, through the one schema (names, aliases, checks)
+    changes: list[Change] = []
+    for section in ("mission", "params", "radio"):
+        table = raw.get(section, {})
+        if not isinstance(table, dict):
+            c.bad(section, f"must be a table, got {type(table).__name__}")
+            continue
+        changes += _settings(c, table, section)
+    changes += _settings(c, uavs, "uavs", {"count", "policy"})
+    changes += _settings(c, run, "run", {"deadline"})
     seed = c.number(raw, "seed", "", 1, lo=0, integer=True)
-    pchanges: dict[str, Any] = {}
-    if "area" in mission:
-        a = c.point(mission["area"], "mission.area")
-        if a:
-            pchanges["area_w"], pchanges["area_h"] = a
-    cell = c.number(mission, "cell", "mission", None, lo=0.0, lo_open=True)
-    if cell is not None:
-        pchanges["cell"] = float(cell)
-    for k, v in ptable.items():
-        if k in _PARAMS:
-            pchanges[k] = v
-    radio, rng = _radio(c, radio_t, "radio", RadioConfig())
-    if rng is not None:
-        pchanges["Rc"] = float(rng)
-    params = Params()
-    for k, v in pchanges.items():  # one at a time, so that each bad value is named
-        try:
-            Params(**{**params.to_dict(), k: v})
-        except ConfigError as exc:
-            section = "params" if k in _PARAMS else "mission"
-            key = {"area_w": "area", "area_h": "area", "Rc": "range"}.get(k, k)
-            c.bad(f"{'radio' if k == 'Rc' else section}.{key}", exc.reason)
-    try:
-        params = Params(**{**params.to_dict(), **pchanges})
-    except ConfigError as exc:
-        if not c.problems:
-            c.bad(f"params.{exc.field}", exc.reason)
-
-    duration = c.number(mission, "duration", "mission", 1200.0, lo=0.0, lo_open=True)
-    stop: Any = 0.99
-    if "stop_coverage" in mission:
-        stop = (None if mission["stop_coverage"] is False
-                else c.number(mission, "stop_coverage", "mission", 0.99, lo=0.0, hi=1.0, lo_open=True))
-    on_failure = c.choice(mission, "on_failure", "mission", "remove", ("remove", "fly_on"))
+    values = {canonical(k).name: check(canonical(k), v) for k, v in changes}
+    duration = values.get("duration_s", 1200.0)
     engine = c.choice(run, "engine", "run", "zenoh", ("zenoh", "inproc"))
     clock = c.choice(run, "clock", "run", "lockstep", ("lockstep", "realtime"))
     speed = c.number(run, "speed", "run", 1.0, lo=0.0, lo_open=True, hi=MAX_SPEED)
-    deadline = c.number(run, "deadline", "run", 5.0, lo=0.0, lo_open=True)
 
-    count = c.number(uavs, "count", "uavs", 5, lo=1, hi=LIMITS["uavs"], integer=True)
-    default_policy = c.choice(uavs, "policy", "uavs", "antiflock", POLICIES)
+    count = values.get("uavs", 5)
+    if count > LIMITS["uavs"]:
+        c.bad("uavs.count", f"must be <= {LIMITS['uavs']} (the limit), got {count}")
+        count = 5
+    default_policy = values.get("policy", "antiflock")
     policies = [default_policy] * count
     per = uavs.get("policies", {})
     if not isinstance(per, dict):
@@ -403,12 +338,12 @@ def load_scenario(path: str | Path) -> Scenario:
             c.bad(key, f"must be a string, got {v!r}")
     if c.problems:
         raise ScenarioError(name, c.problems)
+    base = MissionSpec(seed=int(seed), obstacles=tuple(obstacles), name=str(raw.get("name", path.stem)),
+                       uavs=count, policies=tuple(policies) if len(set(policies)) > 1 else (default_policy,),
+                       initial=initial)
     try:
-        spec = MissionSpec(params=params, uavs=int(count), seed=int(seed), duration_s=float(duration),
-                           stop_coverage=stop, obstacles=tuple(obstacles),
-                           policies=tuple(policies) if len(set(policies)) > 1 else (default_policy,),
-                           initial=initial, name=str(raw.get("name", path.stem)), radio=radio,
-                           on_failure=on_failure, deadline_s=float(deadline), events=events)
+        spec = apply_settings(base, [(k, v) for k, v in changes if canonical(k).name not in ("uavs", "policy")])
+        spec = replace(spec, events=events)  # checked against the final swarm and duration
         preflight(spec)
     except ConfigError as exc:
         raise ScenarioError(name, [(exc.field, exc.reason)]) from None

@@ -13,7 +13,6 @@ import base64
 import contextlib
 import json
 import queue
-import re
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -95,25 +94,14 @@ class WebMonitor:
                 pass
 
             def do_GET(self) -> None:
-                path, _, query = self.path.partition("?")
+                path = self.path.partition("?")[0]
                 if path in ("/", "/index.html"):
                     body = PAGE.read_bytes()
-                    hold = re.search(r"(?:^|&)hold=(\d+)", query)
-                    if hold:  # for headless capture: delay the load event so live data arrives first
-                        tag = f'<script src="/api/hold?ms={hold[1]}"></script></body>'
-                        body = body.replace(b"</body>", tag.encode())
                     self.send_response(200)
                     self.send_header("Content-Type", "text/html; charset=utf-8")
                     self.send_header("Content-Length", str(len(body)))
                     self.end_headers()
                     self.wfile.write(body)
-                elif path == "/api/hold":
-                    ms = re.search(r"ms=(\d+)", query)
-                    time.sleep(min(int(ms[1]) if ms else 0, 30_000) / 1000.0)
-                    self.send_response(200)
-                    self.send_header("Content-Type", "text/javascript")
-                    self.send_header("Content-Length", "0")
-                    self.end_headers()
                 elif path == "/api/stream":
                     self.send_response(200)
                     self.send_header("Content-Type", "text/event-stream")

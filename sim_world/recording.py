@@ -22,7 +22,7 @@ import numpy as np
 
 from .metrics import GroundTruth, TickMetrics
 
-__all__ = ["RunRecorder", "finite", "write_json_atomic"]
+__all__ = ["RunRecorder", "finite", "read_csv", "write_json_atomic"]
 
 METRICS_HEADER = "tick,t,coverage,instantaneous,alive,min_separation,out_of_area\n"
 TRAJ_HEADER = "tick,t,uav,x,y,phi,w,alive,target_x,target_y\n"
@@ -59,6 +59,16 @@ def write_json_atomic(path: Path, data: Any) -> None:
         with contextlib.suppress(OSError):
             tmp.unlink()
         raise
+
+
+def read_csv(path: Path) -> dict[str, np.ndarray]:
+    """A numeric CSV of a run directory (metrics, trajectory) as columns; empty cells read as NaN."""
+    with open(path) as f:
+        header = f.readline().strip().split(",")
+    if path.stat().st_size <= len(",".join(header)) + 1:
+        return {h: np.empty(0) for h in header}
+    data = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
+    return {h: data[:, i] for i, h in enumerate(header)}
 
 
 class RunRecorder:

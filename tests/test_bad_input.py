@@ -205,7 +205,7 @@ def test_run_area_over_the_cells_limit(tmp_path):
 
 
 @pytest.mark.parametrize(("setting", "needles"), [
-    pytest.param("nosuchparam=1", ["nosuchparam", "unknown parameter"], id="unknown-param"),
+    pytest.param("nosuchparam=1", ["nosuchparam", "not a setting"], id="unknown-param"),
     pytest.param("k_s=abc", ["k_s", "must be a number", "abc"], id="k_s-not-a-number"),
 ])
 def test_run_bad_set(tmp_path, setting, needles):

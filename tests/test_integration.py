@@ -22,15 +22,26 @@ import numpy as np
 import pytest
 
 from antiflock_agents.beacon import Beacon
+from antiflock_agents.keys import RunKeys
 from antiflock_agents.mission import Event, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
-from antiflock_agents.wire import SCHEMA_VERSION, CommandMsg, encode
+from antiflock_agents.wire import SCHEMA_VERSION, CommandMsg, RadioMsg, decode_radio, decode_tick, encode
 from deploy.launcher import start_router
 from deploy.procs import python_cmd
 from sim_world.engine import InprocEngine
 from sim_world.world_proc import EXIT_INCOMPLETE
 
-from .zharness import Observer, Run, cli_child, kill_leftovers, launcher_ready, leftover_pids, leftovers, wait_gone
+from .zharness import (
+    Observer,
+    Run,
+    Stamped,
+    cli_child,
+    kill_leftovers,
+    launcher_ready,
+    leftover_pids,
+    leftovers,
+    wait_gone,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -304,30 +315,83 @@ async def test_two_runs_on_one_router_do_not_hear_each_other(tmp_path, pg):
 
 
 async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
+    """Deliveries measured on the bus, not the latency the world says it drew: sender j's
+    tick k and every radio message carrying j's beacon of tick k, each with the time the
+    router stamped it on arrival (``Stamped``)."""
+    speed = 4.0
     spec = MissionSpec(seed=9, duration_s=20.0, stop_coverage=None,
                        radio=RadioConfig(latency="constant", latency_ms=300.0))
     async with asyncio.timeout(150):
         ep = start_router(pg)
         run = Run(tmp_path, spec, pg, ep)
-        async with Observer(ep, run.run_id) as obs:
-            # realtime at 4x: 20 s simulated in about 5 s of wall time
-            run.start_world(clock="realtime", speed=4.0)
-            for i in range(spec.uavs):
-                run.start_agent(i)
-            await obs.until_tick(50)
-            assert await run.wait_world(120) == 0
+        keys = RunKeys(run.run_id)
+        kind = {keys.tick(i): ("tick", i) for i in range(spec.uavs)} | {
+            keys.radio(i): ("radio", i) for i in range(spec.uavs)}
+        with Stamped(ep, list(kind)) as bus:  # subscribed before the world exists: it sees tick 0
+            async with Observer(ep, run.run_id) as obs:
+                # realtime at 4x: 20 s simulated in about 5 s of wall time
+                run.start_world(clock="realtime", speed=speed)
+                for i in range(spec.uavs):
+                    run.start_agent(i)
+                await obs.until_tick(50)
+                assert await run.wait_world(120) == 0
     s = run.summary()
     assert s["clock"] == "realtime" and s["ticks"] == 101 and s["uavs_failed"] == 0
+    # what the world drew for each delivery (a constant here): its report, not a measurement
     assert s["latency_ms_p50"] == pytest.approx(300.0) and s["latency_ms_p99"] == pytest.approx(300.0)
     assert s["messages_delivered"] > 0 and "tick_jitter_ms_p99" in s
     # agents heard one another although no tick message carried a beacon
     assert sum(a["beacons_heard"] for a in s["agents"].values()) > 0
+
+    assert all(stamp is not None for _, _, stamp in bus.samples), "the router stamps what it forwards"
+    assert len({stamp[0] for _, _, stamp in bus.samples if stamp}) == 1  # one clock: the router's
+    sent: dict[tuple[int, int], int] = {}  # (uav, tick) -> when the world's tick k to it reached the router
+    radio: list[tuple[RadioMsg, int]] = []
+    for key, payload, stamp in bus.samples:
+        assert stamp is not None
+        what, i = kind[key]
+        if what == "tick":
+            t = decode_tick(payload, i)
+            assert t.realtime and t.beacons == ()  # realtime: beacons travel only on the radio keys
+            sent[(i, t.tick)] = stamp[1]
+        else:
+            radio.append((decode_radio(payload, i), stamp[1]))
+    assert sorted({k for _, k in sent}) == list(range(101))
+    # Every delivery, from the router's stamp of sender j's tick k (before j could have it,
+    # answer it, and the world route its beacon) to the router's stamp of the radio message
+    # carrying that beacon (after the world's timer fired and it was published), spans at
+    # least the configured delay over the speed factor: a timer cannot fire early, and a
+    # busy machine only makes the second stamp later. No upper bound: load can delay it.
+    floor_ms = 300.0 / speed
+    unmatched = [m for m, _ in radio if (m.beacon.sender, m.beacon.tick) not in sent]
+    assert unmatched == []
+    delays = [(at - sent[(m.beacon.sender, m.beacon.tick)]) / 1e6 for m, at in radio]
+    assert min(delays) >= floor_ms, sorted(delays)[:10]
+    assert all(m.uav != m.beacon.sender for m, _ in radio)
+    # many were measured: (nearly) every message the world routed; no more than it routed
+    # (a timer still running when it closed its session never fires)
+    assert max(100, s["messages_delivered"] // 2) <= len(delays) <= s["messages_delivered"]
 
 
 def _launched_run(out: Path) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
     """`antiflock run` for 600 s of simulated mission; world and agents name ``out``."""
     return cli_child([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
                    "--target", "0", "--out", str(out), "--quiet", "--no-plots"], leftovers_of=str(out))
+
+
+async def test_every_process_says_who_it_is(tmp_path):
+    """`ps` names each child by role and identity (docs/deploy.md), so one can be found and
+    stopped by name; the command line it was started with follows in brackets."""
+    out = tmp_path / "run"
+    with _launched_run(out) as proc:
+        async with asyncio.timeout(120):
+            run_id, ep = launcher_ready(proc, 60)
+            async with Observer(ep, run_id) as obs:
+                await obs.until_tick(5)
+            titles = {Path(f"/proc/{pid}/cmdline").read_bytes().split(b"\0")[0].decode().split(" [")[0]
+                      for pid in set(leftover_pids(str(out)) + leftover_pids(ep))}
+    assert {f"antiflock world run={run_id}", f"antiflock router {ep}",
+            *(f"antiflock agent {i} run={run_id}" for i in range(5))} <= titles, titles
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=lambda s: s.name)
@@ -394,28 +458,54 @@ async def test_world_killed_agents_exit_and_recording_is_complete_to_last_tick(t
     assert s["complete"] is False and s["ticks"] <= len(ticks)
 
 
-def test_injected_events_on_real_processes_replay_the_inproc_run(tmp_path):
+# ``run_distributed(spec, out)`` in a process of its own, so that a test can bound it in time:
+# the function owns its children and stops them in ``finally``, which a timeout in a thread
+# of the test could not interrupt
+_RUN_DISTRIBUTED = ("import json, sys; from antiflock_agents.mission import MissionSpec; "
+                    "from deploy.launcher import run_distributed; "
+                    "run_distributed(MissionSpec.from_dict(json.loads(open(sys.argv[1]).read())), sys.argv[2])")
+
+
+async def test_injected_events_on_real_processes_replay_the_inproc_run(tmp_path):
     """Kill, freeze/thaw, restart (after a kill, and of a live agent), spawn, partition, heal
     and a radio change, carried out on real processes by the launcher's supervisor at
     their exact ticks: the distributed run equals the single-process one, byte for byte."""
-    from antiflock_agents.mission import Event
-    from deploy.launcher import run_distributed
-
     evs = (Event(10.0, "kill", uav=1), Event(15.0, "freeze", uav=2), Event(20.0, "thaw", uav=2),
            Event(25.0, "restart", uav=3), Event(28.0, "restart", uav=1), Event(30.0, "spawn", uav=5),
            Event(32.0, "partition", groups=((0, 1, 2), (3, 4, 5))), Event(36.0, "heal"),
            Event(38.0, "radio", radio={"loss": 0.2}))
     spec = MissionSpec(seed=3, duration_s=45.0, stop_coverage=None, events=evs)
-    s = run_distributed(spec, tmp_path / "zenoh")
+    spec_file = tmp_path / "spec.json"
+    spec_file.write_text(json.dumps(spec.to_dict()))
+    assert MissionSpec.from_dict(json.loads(spec_file.read_text())) == spec  # the launcher flies this one
+    out = tmp_path / "zenoh"
+    ep = ""
+    try:
+        # on the way out (a timeout included) the launcher is killed and reaped, then whatever
+        # names its run directory (world, agents)
+        with cli_child([sys.executable, "-c", _RUN_DISTRIBUTED, str(spec_file), str(out)],
+                       leftovers_of=str(out)) as proc:
+            async with asyncio.timeout(180):
+                _, ep = await asyncio.to_thread(launcher_ready, proc, 60)
+                assert proc.stderr is not None
+                rest = await asyncio.to_thread(proc.stderr.read)
+                assert await asyncio.to_thread(proc.wait) == 0, rest
+    finally:
+        # and the router, whose command line names only its endpoint; then until all are gone
+        if ep:
+            kill_leftovers(ep)
+        async with asyncio.timeout(30):
+            await wait_gone(leftover_pids(str(tmp_path)) + (leftover_pids(ep) if ep else []))
+    assert leftovers(str(tmp_path)) == [] and leftovers(ep) == []
+    s = json.loads((out / "summary.json").read_text())
     assert s["supervisor_actions"] == ["kill 1", "freeze 2", "thaw 2", "restart 3", "restart 1", "spawn 5"]
     assert s["uavs_total"] == 6 and s["restarts"] == 2 and s["uavs_failed"] == 0
     assert s["deadline_misses"]["2"] == 25  # frozen from tick 75 to 100
-    ev = [__import__("json").loads(x) for x in (tmp_path / "zenoh" / "events.jsonl").read_text().splitlines()]
+    ev = [json.loads(x) for x in (out / "events.jsonl").read_text().splitlines()]
     ticks = {(e["event"], e.get("uav")): e["tick"] for e in ev}
     assert ticks[("uav_failed", 1)] == 50 and ticks[("uav_frozen", 2)] == 75 and ticks[("uav_thawed", 2)] == 100
     assert ticks[("uav_restarted", 3)] == 125 and ticks[("uav_spawned", 5)] == 150
-    assert trajectory(tmp_path / "zenoh") == inproc_trajectory(spec, tmp_path)
-    assert leftovers(str(tmp_path)) == []
+    assert trajectory(out) == inproc_trajectory(spec, tmp_path)
 
 
 async def test_sigterm_stops_an_agent_cleanly_and_the_world_goes_on(tmp_path, pg):

@@ -137,5 +137,6 @@ def test_router_world_and_two_hosts_in_separate_namespaces(tmp_path, netns, secu
     fetched = json.loads((tmp_path / "logs-b" / "scenario.json").read_text())
     assert fetched["run_id"] == run_id and fetched["seed"] == 5 and fetched["uavs"] == 5
     p50 = {int(k): v for k, v in s["answer_ms_p50"].items()}
+    print("DBG", secure, p50)
     # host b's agents sit behind 20 ms each way: their answers come ≥ 40 ms after the tick
     assert min(p50[3], p50[4]) >= 40.0 > max(p50[0], p50[1], p50[2])

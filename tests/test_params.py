@@ -27,13 +27,22 @@ def test_invalid_values_name_the_field(field, value, needle):
     assert needle in str(ei.value)
 
 
-def test_overrides_parse_by_type_and_reject_unknown():
-    p = Params().with_overrides({"k_s": "0.7", "boundary": "off"})
+def test_settings_parse_by_type_and_reject_unknown():
+    """`--set NAME=VALUE` text goes through the one settings schema (deploy/settings.py)."""
+    from antiflock_agents.mission import MissionSpec
+    from deploy.settings import apply_settings, parse_text
+
+    def with_text(*changes):
+        return apply_settings(MissionSpec(), list(changes), parse=parse_text)
+
+    p = with_text(("k_s", "0.7"), ("boundary", "off")).params
     assert p.k_s == 0.7 and p.boundary is False
-    with pytest.raises(ConfigError, match="k_z: unknown parameter"):
-        Params().with_overrides({"k_z": "1"})
+    with pytest.raises(ConfigError, match="k_z: not a setting"):
+        with_text(("k_z", "1"))
     with pytest.raises(ConfigError, match="alpha: must be a number"):
-        Params().with_overrides({"alpha": "fast"})
+        with_text(("alpha", "fast"))
+    with pytest.raises(ConfigError, match=r"params\.layer: leaves no inner region"):
+        with_text(("params.layer", "5000"))
 
 
 def test_frozen():

@@ -11,8 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy.cli import run_async
-from deploy.environment import Environment, zenoh_runtime
+from deploy.environment import Environment, run_async, zenoh_runtime
 from deploy.procs import ProcessGroup, fixed_layout
 
 linux_only = pytest.mark.skipif(not sys.platform.startswith("linux"), reason="personality(2) is Linux-only")

@@ -1,13 +1,27 @@
-"""The web view, driven by headless Chromium against a live run and a finished one."""
+"""The web view, driven by headless Chromium against a live run and a finished one.
+
+Chromium is driven over the DevTools protocol on a pipe (``--remote-debugging-pipe``: no
+port, no websocket): the test loads the page, then awaits, inside the page, the moment
+its live stream has delivered what the assertions look at (a ``message`` event of the
+page's ``EventSource`` after which a condition on the page holds) — an event, not a hold
+or a sleep — and takes the DOM and a screenshot of that state.
+"""
 
 from __future__ import annotations
 
 import asyncio
+import base64
+import contextlib
+import fcntl
+import json
+import os
 import re
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -15,28 +29,142 @@ from antiflock_agents.mission import PAPER_OBSTACLES, MissionSpec
 from deploy.launcher import start_router
 from deploy.procs import ProcessGroup, free_port
 
-from .zharness import Observer, Run
+from .zharness import Observer, Run, kill_leftovers
 
 pytestmark = pytest.mark.integration
 CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
 
-
-def _chromium(url: str, tmp: Path, screenshot: Path | None = None) -> str:
-    """Load the page headless and return its DOM. ``hold`` delays the page's load event by 5 s
-    (a script the server holds), so the live stream fills the page before the capture."""
-    if CHROMIUM is None:
-        pytest.skip("Chromium is not installed (Debian package 'chromium'; .ci/run installs it)")
-    args = [CHROMIUM, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-            "--disable-background-networking", "--disable-component-update", "--disable-sync",
-            f"--user-data-dir={tmp / 'chromium-profile'}", "--window-size=1100,760"]
-    if screenshot is not None:
-        args += [f"--screenshot={screenshot}"]
-    else:
-        args += ["--dump-dom"]
-    proc = subprocess.run([*args, url + "?hold=5000"], capture_output=True, text=True, timeout=90)
-    return proc.stdout
+# Chromium reads DevTools commands on its fd 3 and writes answers and events on fd 4: a
+# trampoline puts the pipe ends there (no preexec_fn: the test process has Zenoh threads).
+_TRAMPOLINE = ("import os, sys; r, w = int(sys.argv[1]), int(sys.argv[2]); os.dup2(r, 3); os.dup2(w, 4); "
+               "os.close(r); os.close(w); os.execv(sys.argv[3], sys.argv[3:])")
 
 
+class _Chromium:
+    """Headless Chromium with one page, as an async context manager: on the way out the
+    browser is asked to close, then killed with its process group if it does not, and
+    reaped; anything still naming its profile directory is killed too."""
+
+    def __init__(self, tmp: Path) -> None:
+        if CHROMIUM is None:
+            pytest.skip("Chromium is not installed (Debian package 'chromium'; .ci/run installs it)")
+        self.profile = tmp / "chromium-profile"
+        self.next_id = 0
+        self.waiting: dict[int, asyncio.Future[dict[str, Any]]] = {}
+        self.events: dict[str, list[asyncio.Future[dict[str, Any]]]] = {}
+
+    async def __aenter__(self) -> _Chromium:
+        assert CHROMIUM is not None
+        cmd_r, cmd_w = os.pipe()
+        res_r, res_w = os.pipe()
+        # the child's ends above fd 4, so that moving one onto 3 or 4 cannot clobber the other
+        r, w = (fcntl.fcntl(fd, fcntl.F_DUPFD_CLOEXEC, 5) for fd in (cmd_r, res_w))
+        os.close(cmd_r)
+        os.close(res_w)
+        argv = [sys.executable, "-c", _TRAMPOLINE, str(r), str(w), CHROMIUM, "--headless", "--no-sandbox",
+                "--disable-gpu", "--disable-quic", "--no-first-run", "--disable-background-networking",
+                "--disable-component-update", "--disable-sync", "--remote-debugging-pipe",
+                f"--user-data-dir={self.profile}", "--window-size=1100,760", "about:blank"]
+        try:
+            self.proc = subprocess.Popen(argv, pass_fds=(r, w), start_new_session=True, stdin=subprocess.DEVNULL,
+                                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        finally:
+            os.close(r)
+            os.close(w)
+        self.cmd = cmd_w
+        loop = asyncio.get_running_loop()
+        self.reader = asyncio.StreamReader(limit=64 * 1024 * 1024, loop=loop)  # a screenshot is one message
+        await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(self.reader), os.fdopen(res_r, "rb"))
+        self.pump = asyncio.create_task(self._pump())
+        target = await self.call("Target.createTarget", url="about:blank")
+        self.session = (await self.call("Target.attachToTarget", targetId=target["targetId"], flatten=True))[
+            "sessionId"]
+        await self.call("Page.enable", session=self.session)
+        return self
+
+    async def __aexit__(self, *exc: object) -> None:
+        try:
+            with contextlib.suppress(Exception):
+                async with asyncio.timeout(10):
+                    await self.call("Browser.close")
+            try:
+                await asyncio.wait_for(asyncio.to_thread(self.proc.wait), 10)
+            except TimeoutError:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                await asyncio.to_thread(self.proc.wait)
+        finally:
+            if self.proc.poll() is None:  # cancelled above: still kill and reap it
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(self.proc.pid, signal.SIGKILL)
+                self.proc.wait()
+            self.pump.cancel()
+            with contextlib.suppress(asyncio.CancelledError, Exception):
+                await self.pump
+            os.close(self.cmd)
+            kill_leftovers(str(self.profile))  # a renderer or helper that outlived the browser
+
+    async def _pump(self) -> None:
+        """Answers to their calls, events to whoever awaits them; EOF fails everybody."""
+        try:
+            while True:
+                m = json.loads((await self.reader.readuntil(b"\0"))[:-1])
+                if "id" in m and m["id"] in self.waiting:
+                    fut = self.waiting.pop(m["id"])
+                    if not fut.done():
+                        fut.set_result(m)
+                for fut in self.events.pop(m.get("method", ""), []):
+                    if not fut.done():
+                        fut.set_result(m)
+        except (asyncio.IncompleteReadError, ConnectionError) as exc:
+            for fut in [*self.waiting.values(), *(f for fs in self.events.values() for f in fs)]:
+                if not fut.done():
+                    fut.set_exception(RuntimeError(f"Chromium went away: {exc!r}"))
+
+    def _event(self, method: str) -> asyncio.Future[dict[str, Any]]:
+        fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        self.events.setdefault(method, []).append(fut)
+        return fut
+
+    async def call(self, method: str, *, session: str | None = None, **params: Any) -> dict[str, Any]:
+        self.next_id += 1
+        fut: asyncio.Future[dict[str, Any]] = asyncio.get_running_loop().create_future()
+        self.waiting[self.next_id] = fut
+        msg: dict[str, Any] = {"id": self.next_id, "method": method, "params": params}
+        if session:
+            msg["sessionId"] = session
+        os.write(self.cmd, json.dumps(msg).encode() + b"\0")
+        answer = await fut
+        if "error" in answer:
+            raise RuntimeError(f"{method}: {answer['error']}")
+        return dict(answer["result"])
+
+    async def load(self, url: str) -> None:
+        loaded = self._event("Page.loadEventFired")
+        await self.call("Page.navigate", session=self.session, url=url)
+        await loaded
+
+    async def when(self, condition: str) -> str:
+        """The page's DOM as soon as ``condition`` (JavaScript, on the page's globals) holds:
+        checked now and after each message of the page's stream (its own handler runs first),
+        then two animation frames later, so that the canvas has been drawn."""
+        script = f"""new Promise(resolve => {{
+            const ok = () => {{ try {{ return Boolean({condition}); }} catch (e) {{ return false; }} }};
+            const done = () => requestAnimationFrame(() => requestAnimationFrame(
+                () => resolve(document.documentElement.outerHTML)));
+            if (ok()) return done();
+            src.addEventListener("message", function seen() {{
+                if (ok()) {{ src.removeEventListener("message", seen); done(); }}
+            }});
+        }})"""
+        r = await self.call("Runtime.evaluate", session=self.session, expression=script, awaitPromise=True,
+                            returnByValue=True)
+        assert "exceptionDetails" not in r, r
+        return str(r["result"]["value"])
+
+    async def screenshot(self, path: Path) -> None:
+        shot = await self.call("Page.captureScreenshot", session=self.session, format="png")
+        path.write_bytes(base64.b64decode(shot["data"]))
 
 
 def _start_web(pg: ProcessGroup, *args: str) -> str:
@@ -56,11 +184,17 @@ async def test_web_view_shows_a_live_run(tmp_path, pg):
         run = Run(tmp_path, spec, pg, ep)
         async with Observer(ep, run.run_id) as obs:
             run.start_all()
-            await obs.until_tick(130)  # the scenario is republished every 25 ticks: the page has it
+            await obs.until_tick(130)  # the scenario is republished every 25 ticks: the page gets it
             url = _start_web(pg, run.run_id, "--connect", ep)
-            dom = await asyncio.to_thread(_chromium, url, tmp_path)
-            shot = tmp_path / "live.png"
-            await asyncio.to_thread(_chromium, url, tmp_path, shot)
+            async with _Chromium(tmp_path) as browser:
+                await browser.load(url)
+                # the page has the scenario of this run, a swarm frame after tick 130 with
+                # its table, and a coverage map (the heat map of the screenshot)
+                dom = await browser.when(
+                    f"scen && scen.run_id === {json.dumps(run.run_id)} && swarm && swarm.tick > 130 && covered "
+                    "&& document.querySelectorAll('#uavs tbody tr').length === swarm.uavs.length")
+                shot = tmp_path / "live.png"
+                await browser.screenshot(shot)
     assert f"antiflock — {run.run_id}" in dom
     m = re.search(r"tick (\d+) · t = [\d.]+ s · coverage ([\d.]+) % · uavs (\d)", dom)
     assert m, dom[:2000]
@@ -76,12 +210,16 @@ async def test_web_view_replays_a_finished_run(tmp_path, pg):
     from sim_world.engine import InprocEngine
     InprocEngine(MissionSpec(seed=2, duration_s=60.0, stop_coverage=None, events=(Event(30.0, "kill", uav=1),)),
                  out=tmp_path / "done").run()
-    url = _start_web(pg, str(tmp_path / "done"))
-    dom = await asyncio.to_thread(_chromium, url, tmp_path)
+    async with asyncio.timeout(120):
+        url = _start_web(pg, str(tmp_path / "done"))
+        async with _Chromium(tmp_path) as browser:
+            await browser.load(url)
+            # the replay's last message is "end" (after the final frame and the coverage map)
+            dom = await browser.when("document.getElementById('status').textContent.endsWith(' · ended')")
+            shot = tmp_path / "replay.png"
+            await browser.screenshot(shot)
     assert "antiflock — done" in dom and "ended" in dom
     assert "tick 300" in dom and "uavs 4" in dom and 'class="failed"' in dom and "uav_failed" in dom
-    shot = tmp_path / "replay.png"
-    await asyncio.to_thread(_chromium, url, tmp_path, shot)
     _assert_picture(shot)
 
 

@@ -20,7 +20,7 @@ from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
-from antiflock_agents.bus import BoundedQueue, Received, ZenohBus, zenoh_config
+from antiflock_agents.bus import BoundedQueue, Received, ZenohBus, open_session, zenoh_config
 from antiflock_agents.keys import RunKeys
 from antiflock_agents.mission import MissionSpec
 from deploy.procs import ProcessGroup, python_cmd
@@ -111,6 +111,43 @@ class Observer:
 
     def publish(self, key: str, payload: bytes) -> None:
         self.bus.put(key, payload, "application/octet-stream")
+
+
+class Stamped:
+    """A plain Zenoh subscriber in the test process that keeps every sample with the
+    timestamp it carries: ``(key, payload, (clock id, ns))``, ``None`` for an unstamped one.
+
+    A Zenoh router stamps each sample without a timestamp as it arrives, from its one
+    hybrid logical clock (never decreasing). Such a stamp is taken after the sample was
+    published and before the router forwards it to anybody: a bound that a busy machine
+    cannot bend, unlike the time this process happens to run the callback (a stall here
+    can make two samples that were sent far apart look close together); only the system
+    clock being stepped back in between could shrink a difference of two stamps. Read
+    ``samples`` after leaving the ``with`` block (the session is closed: no more callbacks)."""
+
+    def __init__(self, endpoint: str, keys: list[str]) -> None:
+        self.endpoint = endpoint
+        self.keys = keys
+        self.samples: list[tuple[str, bytes, tuple[bytes, int] | None]] = []
+
+    def _on_sample(self, sample: Any) -> None:  # on a Zenoh thread: one append
+        ts = sample.timestamp
+        stamp = None if ts is None else (bytes(ts.get_id()), ts.get_time_as_ntp64().as_nanos())
+        self.samples.append((str(sample.key_expr), sample.payload.to_bytes(), stamp))
+
+    def __enter__(self) -> Stamped:
+        self.session = open_session(zenoh_config(connect=[self.endpoint]))
+        try:
+            self.subs = [self.session.declare_subscriber(k, self._on_sample) for k in self.keys]
+        except BaseException:
+            self.session.close()
+            raise
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for sub in self.subs:
+            sub.undeclare()
+        self.session.close()
 
 
 class Run:
