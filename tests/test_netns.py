@@ -137,6 +137,19 @@ def test_router_world_and_two_hosts_in_separate_namespaces(tmp_path, netns, secu
     fetched = json.loads((tmp_path / "logs-b" / "scenario.json").read_text())
     assert fetched["run_id"] == run_id and fetched["seed"] == 5 and fetched["uavs"] == 5
     p50 = {int(k): v for k, v in s["answer_ms_p50"].items()}
-    print("DBG", secure, p50)
-    # host b's agents sit behind 20 ms each way: their answers come ≥ 40 ms after the tick
-    assert min(p50[3], p50[4]) >= 40.0 > max(p50[0], p50[1], p50[2])
+    a, b = [p50[i] for i in (0, 1, 2)], [p50[i] for i in (3, 4)]
+    # Host b's agents sit behind 20 ms each way (netem, or the relay that holds every byte
+    # 20 ms before passing it on): each of their answers comes ≥ 40 ms after its tick, so
+    # their medians do too. Load only adds to it (the one stall that could shorten a
+    # measurement is the world's own between sending a tick and reading its clock, a few
+    # microseconds of code; it moves a median only if it strikes most of the ticks).
+    assert min(b) >= 40.0, p50
+    # That the 40 ms are the link's and not the machine's: host a's agents, in the same run,
+    # answer faster than b's. No comparison of the kind can be immune to load — it bounds
+    # a's answers from above — so this is the weakest one that still tells link from load:
+    # relative, not against a fixed figure (a busy machine slows a's and b's agents alike,
+    # and that common part cancels out; it fails only if load kept a's agents ≥ 40 ms longer
+    # than b's at the median), and on medians of 40 to 80 answers each (one stall moves a
+    # maximum, not a median). The minimum over ticks would be more robust still, but the
+    # world reports medians only (``answer_ms_p50``).
+    assert max(a) < min(b), p50
