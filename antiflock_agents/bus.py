@@ -16,6 +16,7 @@ so that a frozen process is noticed.
 from __future__ import annotations
 
 import asyncio
+import collections
 import contextlib
 import json
 import logging
@@ -31,6 +32,7 @@ __all__ = ["BoundedQueue", "BusError", "LivelinessChange", "Received", "ZenohBus
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+LINK_SETTLE_S = 0.2  # how long a lost token is held back to tell a lost link from a lost owner (see watch_liveliness)
 
 
 @dataclass(frozen=True, slots=True)
@@ -43,6 +45,7 @@ class Received:
 class LivelinessChange:
     key: str
     alive: bool
+    connected: bool = True  # a loss: whether this session still had its router once the loss had settled
 
 
 class BoundedQueue(Generic[T]):
@@ -206,9 +209,41 @@ class ZenohBus:
 
         self._declared.append(self.session.declare_subscriber(key, on_sample))
 
-    def watch_liveliness(self, key: str, queue: BoundedQueue[LivelinessChange], history: bool = True) -> None:
+    def watch_liveliness(self, key: str, queue: BoundedQueue[LivelinessChange], history: bool = True,
+                         settle_s: float = LINK_SETTLE_S) -> None:
+        """Token changes under ``key`` into ``queue``, in the order Zenoh reports them.
+
+        A token that vanishes because this session lost its router is not its owner's doing.
+        Zenoh reports those losses a fraction of a millisecond *before* the session's own
+        list of routers empties, so a loss is held back ``settle_s`` and then marked with
+        whether the session is still connected (``connected``); changes behind a held loss
+        wait with it, so the order stays Zenoh's. Nothing is held while nothing was lost."""
+        held: collections.deque[tuple[float, str, bool]] = collections.deque()
+        cap = max(queue.q.maxsize, 1)
+
+        def release() -> None:
+            now = self.loop.time()
+            while held and held[0][0] <= now:
+                _, k, alive = held.popleft()
+                queue.offer(LivelinessChange(k, alive, alive or self.connected()))
+            if held:
+                self.loop.call_at(held[0][0], release)
+
+        def arrive(change: tuple[str, bool]) -> None:  # on the loop
+            k, alive = change
+            if alive and not held:
+                queue.offer(LivelinessChange(k, True))
+                return
+            if len(held) >= cap:  # a flood of token changes: as a full queue would
+                queue.received += 1
+                queue.dropped += 1
+                return
+            held.append((self.loop.time() + settle_s, k, alive))
+            if len(held) == 1:
+                self.loop.call_at(held[0][0], release)
+
         def on_change(sample: zenoh.Sample) -> None:
-            self._hand_over(queue.offer, LivelinessChange(str(sample.key_expr), sample.kind != zenoh.SampleKind.DELETE))
+            self._hand_over(arrive, (str(sample.key_expr), sample.kind != zenoh.SampleKind.DELETE))
 
         self._declared.append(self.session.liveliness().declare_subscriber(key, on_change, history=history))
 

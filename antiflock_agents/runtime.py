@@ -87,7 +87,7 @@ class AgentConfig:
     run_id: str
     scenario: dict[str, Any] | None  # the resolved scenario; None: ask the run's world
     world_timeout_s: float = 60.0
-    world_grace_s: float = 1.0  # how long a vanished world token may take to come back
+    world_grace_s: float = 30.0  # how long a vanished world token may take to come back (a frozen world)
     telemetry_every: int = 5
 
 
@@ -186,6 +186,8 @@ class _Agent:
         self.world: str | None = None  # the Zenoh id of the world this agent flies for (its first tick's)
         self.worlds: set[str] = set()  # world tokens of the run present now
         self.started = False  # a tick of the world was answered
+        self.last_command: bytes | None = None  # the answer to the last tick, as sent
+        self.last_tick_payload = b""  # the last tick answered, as received
         self.stop = asyncio.Event()
 
     def reject(self, exc: ProtocolError | str) -> None:
@@ -234,6 +236,10 @@ class _Agent:
         if m.tick > self.spec.max_ticks:
             self.reject("tick: beyond the mission's last tick")
             return None
+        if m.tick == self.last_tick and r.payload == self.last_tick_payload and self.last_command is not None:
+            # the world asks again (its link to the router was lost): the same answer again
+            self.cmd_pub.put(self.last_command)
+            return None
         if m.tick <= self.last_tick:
             self.suspect("tick: a second message for a tick already seen" if m.tick == self.last_tick
                          else "tick: older than a tick already seen")
@@ -245,7 +251,8 @@ class _Agent:
             batch = [await self.ticks.get()]
             while not self.ticks.empty():
                 batch.append(self.ticks.get_nowait())
-            msgs = [m for m in map(self._admissible, batch) if m is not None]
+            decoded = [self._admissible(r) for r in batch]
+            msgs = [m for m in decoded if m is not None]
             if not msgs:
                 continue
             newest = max(msgs, key=lambda m: m.tick)
@@ -266,8 +273,10 @@ class _Agent:
             self.steps += 1
             self.last_tick = newest.tick
             self.started = True
-            self.cmd_pub.put(encode(CommandMsg(self.cfg.uav, newest.tick, cmd.w, cmd.target_x, cmd.target_y,
-                                               self.core.map.known_cells(), beacon, self.zid)))
+            self.last_command = encode(CommandMsg(self.cfg.uav, newest.tick, cmd.w, cmd.target_x, cmd.target_y,
+                                                  self.core.map.known_cells(), beacon, self.zid))
+            self.last_tick_payload = next(r.payload for r, m in zip(batch, decoded, strict=True) if m is newest)
+            self.cmd_pub.put(self.last_command)
             if newest.tick % self.cfg.telemetry_every == 0:
                 self.publish_telemetry()
 
@@ -299,14 +308,20 @@ class _Agent:
         """The run's world tokens and status. Until the first tick binds this agent to its
         world, it waits up to ``world_timeout`` for one, and leaves when every world token of
         the run is gone (a world that gave up before it flew, a refused second world)."""
+        item: Received | LivelinessChange | None = None
         try:
             async with asyncio.timeout(self.cfg.world_timeout_s):
                 while self.world is None:
-                    await self._control(await self.control.get())
+                    item = await self.control.get()
+                    if self.world is None:
+                        await self._control(item)
+                        item = None
         except TimeoutError:
             if self.world is None:
                 raise _Stop(EXIT_NO_WORLD, f"no world of run {self.cfg.run_id!r} flew this UAV "
                                            f"within {self.cfg.world_timeout_s:g} s") from None
+        if item is not None:  # it came after the first tick bound this agent: handled without that timeout
+            await self._control(item)
         while True:
             await self._control(await self.control.get())
 

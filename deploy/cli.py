@@ -140,6 +140,8 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--speed", type=_number(0, MAX_SPEED, lo_open=True), default=1.0)
     w.add_argument("--wait-agents", type=_number(0, 86400, lo_open=True), default=60.0,
                    help="seconds to wait for every agent (default 60)")
+    w.add_argument("--router-grace", type=_number(0, 86400, lo_open=True), default=60.0,
+                   help="how long the run waits for a lost router to come back before it ends (default 60 s)")
     w.add_argument("-v", "--verbose", action="store_true")
     _zenoh_args(w, connect_required=False)
     w.set_defaults(func=cmd_world)
@@ -152,6 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
                     help="Zenoh link lease: a frozen agent is declared gone after this (default 3000)")
     ag.add_argument("--world-timeout", type=_number(0, 86400, lo_open=True), default=60.0,
                     help="exit if no world appears (default 60 s)")
+    ag.add_argument("--world-grace", type=_number(0, 86400, lo_open=True), default=30.0,
+                    help="how long the world's token may be gone (a frozen world) before this agent leaves "
+                         "(default 30 s)")
     ag.add_argument("-v", "--verbose", action="store_true")
     _zenoh_args(ag, connect_required=False)
     ag.set_defaults(func=cmd_agent)

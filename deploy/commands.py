@@ -234,7 +234,7 @@ def cmd_world(a: argparse.Namespace) -> int:
     conf = _zenoh_conf(a, "client", identity="world")
     out = _writable_dir(a.out, "--out")
     cfg = WorldConfig(run_id=a.run_id, out=out, clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents,
-                      owner_pid=a.owner_pid)
+                      owner_pid=a.owner_pid, router_grace_s=a.router_grace)
     s = run_async(run_world(spec, cfg, conf), fast_loop=cfg.clock == "lockstep", loop=a.env.loop)
     print(f"antiflock world: {s['end_reason']} after {s['ticks']} ticks"
           + ("" if s["complete"] else f"; not complete: {'; '.join(s['incomplete_because'])}"), file=sys.stderr)
@@ -248,7 +248,8 @@ def cmd_agent(a: argparse.Namespace) -> int:
     _logging(a.verbose)
     conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms, identity=f"agent-{a.id}")
     scenario = _load_scenario_json(a.scenario) if a.scenario else None
-    cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout)
+    cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout,
+                      world_grace_s=a.world_grace)
     return run_async(run_agent(cfg, conf), loop=a.env.loop)
 
 def cmd_scenario_check(a: argparse.Namespace) -> int:

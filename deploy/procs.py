@@ -17,7 +17,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO
 
@@ -121,6 +121,8 @@ class Child:
         return self.popen.pid
 
     cpu_s: float = 0.0  # last sampled CPU time (see sample_cpu)
+    _unread: list[bytes] = field(default_factory=list)  # lines read past the one a wait_line returned
+    _partial: bytes = b""  # the start of a line not yet complete
 
     def alive(self) -> bool:
         return self.popen.poll() is None
@@ -131,12 +133,16 @@ class Child:
             self.cpu_s = v
 
     def wait_line(self, predicate: Callable[[str], bool], timeout: float) -> str:
-        """Read stdout lines (piped) until one satisfies ``predicate``; event-driven via select."""
+        """Read stdout lines (piped) until one satisfies ``predicate``; event-driven via select.
+        Lines after the one returned are kept for the next call (a child may print several at once)."""
         assert self.popen.stdout is not None, "start(..., pipe_stdout=True) to wait for a line"
         deadline = time.monotonic() + timeout
         fd = self.popen.stdout.fileno()
-        buf = b""
         while True:
+            while self._unread:
+                text = self._unread.pop(0).decode(errors="replace")
+                if predicate(text):
+                    return text
             left = deadline - time.monotonic()
             if left <= 0:
                 raise TimeoutError(f"{self.name}: no readiness line within {timeout:g} s (see {self.log_path})")
@@ -149,12 +155,8 @@ class Child:
                                    f"(see {self.log_path})")
             self._log.write(chunk)
             self._log.flush()
-            buf += chunk
-            *lines, buf = buf.split(b"\n")
-            for line in lines:
-                text = line.decode(errors="replace")
-                if predicate(text):
-                    return text
+            *lines, self._partial = (self._partial + chunk).split(b"\n")
+            self._unread.extend(lines)
 
     def tail(self, n: int = 20) -> str:
         try:

@@ -116,6 +116,8 @@ class WorldSim:
         self.known = np.zeros(spec.uavs, dtype=np.int64)  # cells each agent's map knows (from answers)
         self._recovering: dict[int, int] = {}  # restarted UAV → tick of restart
         self.recoveries: list[int] = []
+        self._rejoining: dict[int, int] = {}  # rejoined UAV → tick it flew again
+        self.reconvergences: list[int] = []
         self._measured: tuple[int, TickMetrics] | None = None
         # kept back by end_tick(write_later=True) until write_tick: tick rows, a summary
         self._unwritten_row: tuple[Any, ...] | None = None
@@ -232,6 +234,24 @@ class WorldSim:
                 self.recoveries.append(k - k0)
                 self.event(k, "map_recovered", uav=i, ticks=k - k0, known=int(self.known[i]))
 
+    def _check_reconvergence(self, k: int) -> None:
+        """A UAV back from a partition (its process was unreachable, not restarted: it kept its
+        map) and its neighbours have reconverged when each of them knows as many cells as the
+        rejoined one and it as many as each of them, within one sensor disk (still in flight).
+        Equal counts are what converged maps must show; they do not prove the same cells."""
+        p = self.spec.params
+        disk = int(np.pi * (p.Rs / p.cell) ** 2) + 1
+        for i, k0 in list(self._rejoining.items()):
+            if not self.alive[i]:
+                continue
+            d = np.hypot(self.x - self.x[i], self.y - self.y[i])
+            near = np.flatnonzero(self.alive & (d < p.Rc))
+            near = near[near != i]
+            if near.size and bool(np.all(np.abs(self.known[near] - self.known[i]) <= disk)):
+                del self._rejoining[i]
+                self.reconvergences.append(k - k0)
+                self.event(k, "map_reconverged", uav=i, ticks=k - k0, known=int(self.known[i]))
+
     def event(self, k: int, kind: str, **fields: Any) -> None:
         t = k * self.spec.params.T
         self.event_counts[kind] = self.event_counts.get(kind, 0) + 1
@@ -260,6 +280,7 @@ class WorldSim:
             return
         self.failed[i] = False
         self.alive[i] = True
+        self._rejoining[i] = k
         self.event(k, "uav_rejoined", uav=i)
 
     def measure(self, k: int) -> TickMetrics:
@@ -283,6 +304,8 @@ class WorldSim:
                 self.known[i] = a.known
         if self._recovering:
             self._check_recovery(k)
+        if self._rejoining:
+            self._check_reconvergence(k)
         measured, self._measured = self._measured, None
         m = measured[1] if measured is not None and measured[0] == k else self.truth.update(k, self.x, self.y,
                                                                                              self.alive)
@@ -366,6 +389,7 @@ class WorldSim:
         s["uavs_total"] = int(self.x.size)
         s["restarts"] = self.restarts
         s["map_recovery_ticks"] = list(self.recoveries)
+        s["rejoin_convergence_ticks"] = list(self.reconvergences)
         s["event_counts"] = dict(self.event_counts)
         if reason is not None:
             s["end_reason"] = reason

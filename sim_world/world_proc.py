@@ -71,13 +71,15 @@ from antiflock_agents.wire import (
 )
 
 from .metrics import TickMetrics
-from .roster import Effect, Roster
+from .roster import RECIPIENTS, Effect, Roster
 from .world import Answer, WorldSim
 
 __all__ = ["EXIT_INCOMPLETE", "WorldConfig", "run_world"]
 
 log = logging.getLogger("antiflock.world")
 EXIT_INCOMPLETE = 3  # the run ended, but not by its own end condition or not as its scenario says
+STALL_S = 1.0  # this process not running for longer than this is a stall (SIGSTOP, starvation)
+AFTER_STALL_S = 5.0  # token losses reported this soon after a stall may be this world's own lost link
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,6 +93,8 @@ class WorldConfig:
     telemetry_every: int = 5
     owner_pid: int | None = None  # the launcher that started this world, if one did
     supervisor_timeout_s: float = 30.0
+    router_grace_s: float = 60.0  # how long the run waits for a lost router (or its own lost link) to come back
+    settle_s: float = 10.0  # after a reconnection: how long the agents' tokens may take to reappear
 
 
 class _Stop(Exception):
@@ -130,6 +134,13 @@ class _World:
         self.wait_s = 0.0  # wall time spent waiting for agents (lockstep)
         self.k = 0  # the tick being worked on
         self.answered: dict[int, int] = {}  # uav → tick of its last command taken (duplicates are incidents)
+        self.answer_bytes: dict[int, bytes] = {}  # uav → that command as received (an identical resend is no conflict)
+        self.sent: dict[int, bytes] = {}  # uav → the tick message of the current tick (resent after a lost link)
+        self.link_lost = False  # this world's link to its router is gone; token losses are not applied meanwhile
+        self.last_beat = time.monotonic()  # the heartbeat: when this process last ran
+        self.last_stall = 0.0  # when it last found itself stalled (frozen, starved) for longer than STALL_S
+        self.tg: asyncio.TaskGroup | None = None
+        self.recovering: asyncio.Task[None] | None = None
 
     # -- set-up ----------------------------------------------------------------------------
 
@@ -203,6 +214,16 @@ class _World:
             # "bound" is handled where a process event waits for it
 
     def _on_liveliness(self, k: int, ch: LivelinessChange) -> None:
+        if not ch.alive and (not ch.connected or self._stalled_since(time.monotonic() - AFTER_STALL_S)):
+            # this world lost its router (the router died, or this process was frozen past its
+            # lease and the router dropped it; thawed, it reconnects at once): every remote
+            # token vanishes at once. Not the agents' failure — the run pauses, and who is
+            # really gone is settled once the link is back (_recover).
+            if not self.link_lost:
+                self.link_lost = True
+                log.warning("lost the router at tick %d: pausing the run", k)
+                self.world.event(k, "router_lost")
+            return
         p = self.keys.parse(ch.key)
         if p is None:
             self.rejected.add("liveliness: not a token of this run's schema", ch.key[:80])
@@ -257,6 +278,8 @@ class _World:
             self.rejected.add("command: its beacon does not carry the pose the world sent")
             return None
         if self.answered.get(uav, -1) >= msg.tick:
+            if msg.tick == self.answered[uav] and r.payload == self.answer_bytes.get(uav):
+                return None  # the same answer again (a tick resent after a lost link): nothing new
             # an agent answers a tick once: one of the two (the one taken, perhaps) was forged
             sim.incident("two answers from one agent's process for one tick (a forged or duplicated sender)")
             self.rejected.add("command: a second answer for an answered tick")
@@ -265,6 +288,7 @@ class _World:
             view.late += 1
             return None
         self.answered[uav] = msg.tick
+        self.answer_bytes[uav] = r.payload
         if self._tick_sent_at is not None:
             ms = self.answer_ms.setdefault(uav, [])
             if len(ms) < 100_000:
@@ -307,13 +331,68 @@ class _World:
         sim = self.world
         rec = self.roster.recipients(range(sim.x.size))
         realtime = self.cfg.clock == "realtime"
+        self.sent.clear()
         for i in rec:
             pose = sim.pose(i)
             zid = self.roster[i].zid
             assert zid is not None
-            self._pub("tick", i).put(encode(TickMsg(i, k, pose.x, pose.y, pose.phi, tuple(deliveries.get(i, ())),
-                                                    self.zid, zid, realtime)))
+            data = self.sent[i] = encode(TickMsg(i, k, pose.x, pose.y, pose.phi, tuple(deliveries.get(i, ())),
+                                                 self.zid, zid, realtime))
+            self._pub("tick", i).put(data)
         return rec
+
+    # -- a lost link, a stalled world ---------------------------------------------------
+
+    async def heartbeat(self) -> None:
+        """Notes when this process could not run for longer than STALL_S (SIGSTOP, a starved
+        machine): a lockstep deadline that expired meanwhile is not the agents' fault."""
+        while True:
+            await asyncio.sleep(0.1)
+            now = time.monotonic()
+            if now - self.last_beat > STALL_S:
+                self.last_stall = now
+                log.warning("this world did not run for %.1f s", now - self.last_beat)
+            self.last_beat = now
+
+    def _stalled_since(self, t: float) -> bool:
+        return self.last_stall > t or time.monotonic() - self.last_beat > STALL_S
+
+    async def _recover(self, k: int) -> None:
+        """After a lost link (or a stall): wait for the router, up to ``router_grace_s``, then
+        settle who is really present — every bound process whose token does not reappear
+        within ``settle_s`` is lost — and go on. Past the grace the run ends (``router_lost``)."""
+        if self.link_lost or not self.bus.connected():
+            if not self.link_lost:
+                self.link_lost = True
+                self.world.event(k, "router_lost")
+            deadline = time.monotonic() + self.cfg.router_grace_s
+            while not self.bus.connected():  # Zenoh reconnects by itself; it has no event to await
+                if time.monotonic() > deadline:
+                    raise _Stop("router_lost", f"no router within {self.cfg.router_grace_s:g} s")
+                await asyncio.sleep(0.1)
+            log.info("the router is back at tick %d", k)
+            self.world.event(k, "router_back")
+        expected = {i: v.zid for i, v in self.roster.views.items()
+                    if v.zid is not None and v.token and v.state in RECIPIENTS | {"frozen", "killing"}}
+        present: set[tuple[int, str]] = set()
+        deadline = time.monotonic() + self.cfg.settle_s
+        while True:
+            keys = await asyncio.to_thread(self.bus.tokens, self.keys.all_agents_alive, 1.0)
+            present = {(p.uav, p.zid) for p in map(self.keys.parse, keys)
+                       if p is not None and p.kind == "alive_agent" and p.uav is not None and p.zid is not None}
+            if all((i, z) in present for i, z in expected.items()) or time.monotonic() > deadline:
+                break
+            await asyncio.sleep(0.2)
+        self.link_lost = False
+        for i, z in sorted(expected.items()):
+            if (i, z) not in present and z is not None:
+                self._effects(k, self.roster.token(i, z, False, k))
+
+    def _resend(self, uavs: set[int]) -> None:
+        """The current tick again, byte for byte, to those that have not answered it."""
+        for i in sorted(uavs):
+            if i in self.sent:
+                self._pub("tick", i).put(self.sent[i])
 
     # -- failure injection -------------------------------------------------------------
 
@@ -471,17 +550,7 @@ class _World:
             if last is not None:
                 self._telemetry(*last)
                 last = None
-            waiting = self.roster.waited(rec)
-            # one timer per tick, not per message: the wait is the hot path of lockstep
-            with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(spec.deadline_s):
-                    while waiting:
-                        uav = self._dispatch(k, await self.control.get(), answers)
-                        if uav is not None:
-                            waiting.discard(uav)
-                        if sim.failed.any():
-                            waiting = {i for i in waiting if not sim.failed[i] or self.roster[i].state == "returning"}
-            self._drain(k, answers)
+            await self._collect(k, rec, answers)
             self.wait_s += time.perf_counter() - t0
             self._effects(k, self.roster.account(k, rec, answers, sorted(sim.frozen)))
             m, end = sim.end_tick(k, answers, write_later=True)
@@ -490,6 +559,34 @@ class _World:
                 self._telemetry(*last)
                 return self._ending(end)
         return "duration"
+
+    async def _collect(self, k: int, rec: list[int], answers: dict[int, Answer]) -> None:
+        """Wait until every waited-for agent answered tick ``k`` or ``deadline_s`` passed. A
+        deadline that passed while this world had lost its router, or could not run, is not
+        the agents': the link is recovered, the tick resent to those that did not answer, and
+        the wait starts again (the run stays exact)."""
+        sim = self.world
+        waiting = self.roster.waited(rec)
+        while True:
+            started = time.monotonic()
+            # one timer per tick, not per message: the wait is the hot path of lockstep
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(self.spec.deadline_s):
+                    while waiting and not self.link_lost:
+                        uav = self._dispatch(k, await self.control.get(), answers)
+                        if uav is not None:
+                            waiting.discard(uav)
+                        if sim.failed.any():
+                            waiting = {i for i in waiting if not sim.failed[i] or self.roster[i].state == "returning"}
+            self._drain(k, answers)
+            waiting -= answers.keys()
+            if not self.link_lost and not self._stalled_since(started):
+                return
+            await self._recover(k)
+            waiting = self.roster.waited(rec) - answers.keys()
+            if not waiting:
+                return
+            self._resend(waiting)
 
     def _ending(self, reason: str) -> str:
         """When the launcher dies, all its children get SIGTERM at once and the agents' exits
@@ -528,6 +625,10 @@ class _World:
                     break
                 self._dispatch(k, item, fresh)
             self._drain(k, fresh)
+            if self.link_lost and self.recovering is None and self.tg is not None:
+                # the clock goes on (UAVs fly their last commands); who is really gone is
+                # settled once the link is back
+                self.recovering = self.tg.create_task(self._recover_realtime(k))
             latest.update(fresh)
             self._effects(k, self.roster.account(k, rec, fresh, sorted(sim.frozen)))
             # the last command of each agent holds; a beacon is sent once
@@ -540,6 +641,12 @@ class _World:
                 sim.extra["tick_jitter_ms_p99"] = round(float(np.percentile(jitter, 99)), 3)
                 return self._ending(end)
         return "duration"
+
+    async def _recover_realtime(self, k: int) -> None:
+        try:
+            await self._recover(k)
+        finally:
+            self.recovering = None
 
     def announce_end(self, reason: str) -> None:
         with contextlib.suppress(Exception):  # the router may be gone
@@ -652,8 +759,10 @@ async def run_world(spec: MissionSpec, cfg: WorldConfig, zconf: zenoh.Config) ->
         w.declare()
         try:
             async with asyncio.TaskGroup() as tg:
+                w.tg = tg
                 tg.create_task(_stopper(stop))
                 tg.create_task(w.telemetry_reader())
+                tg.create_task(w.heartbeat())
                 tg.create_task(w.mission())
         except* _Stop as group:
             first = group.exceptions[0]

@@ -36,6 +36,7 @@ from .zharness import (
     Run,
     Stamped,
     cli_child,
+    exit_of,
     kill_leftovers,
     launcher_ready,
     leftover_pids,
@@ -442,10 +443,12 @@ async def test_world_killed_agents_exit_and_recording_is_complete_to_last_tick(t
         ep = start_router(pg)
         run = Run(tmp_path, spec, pg, ep)
         async with Observer(ep, run.run_id) as obs:
-            run.start_all()
+            run.start_world()
+            for i in range(spec.uavs):  # a short grace: they leave a second after the world is gone
+                run.start_agent(i, 3000, True, "--world-grace", "1")
             await obs.until_tick(60)
             os.kill(run.child("world").pid, signal.SIGKILL)
-        codes = [await asyncio.to_thread(run.child(f"agent-{i}").popen.wait) for i in range(5)]
+        codes = [await exit_of(run.child(f"agent-{i}")) for i in range(5)]
     assert codes == [3] * 5  # "the world is gone": clean exit with a clear status
     assert "the world is gone" in run.child("agent-0").log_path.read_text()
     rows = (run.out / "metrics.csv").read_text().split("\n")
@@ -518,7 +521,7 @@ async def test_sigterm_stops_an_agent_cleanly_and_the_world_goes_on(tmp_path, pg
             await obs.until_tick(30)
             agent = run.child("agent-3")
             agent.popen.send_signal(signal.SIGTERM)
-            assert await asyncio.to_thread(agent.popen.wait) == 0
+            assert await exit_of(agent) == 0
             failed = await obs.until_event(lambda e: e["event"] == "uav_failed")
             assert failed["uav"] == 3
             assert await run.wait_world(120) == EXIT_INCOMPLETE  # its UAV was lost to no scripted event
@@ -548,7 +551,7 @@ async def test_pieces_started_by_hand_with_two_host_supervisors(tmp_path, pg):
             pg.start(f"host-{name}", [sys.executable, "-m", "deploy.cli", "host", "--scenario", str(resolved),
                                       "--run-id", run_id, "--uavs", uavs, "--name", name, "--connect", ep,
                                       "--log-dir", str(tmp_path / f"logs-{name}")])
-        assert await asyncio.to_thread(world.popen.wait) == 0
+        assert await exit_of(world) == 0
     s = __import__("json").loads((out / "summary.json").read_text())
     assert s["uavs_failed"] == 1 and s["event_counts"]["uav_failed"] == 1
     assert "kill agent 4: done" in (tmp_path / "logs" / "host-b.log").read_text()

@@ -32,7 +32,7 @@ from sim_world.engine import InprocEngine
 from sim_world.world_proc import EXIT_INCOMPLETE
 
 from .rogue import FAKE, Rogue
-from .zharness import Observer, Run, cli_child, launcher_ready, leftover_pids, leftovers
+from .zharness import Observer, Run, cli_child, exit_of, launcher_ready, leftover_pids, leftovers
 
 pytestmark = pytest.mark.integration
 
@@ -175,8 +175,8 @@ async def test_a_forged_scenario_is_ignored_and_a_forged_world_stops_the_run_hon
         world = run2.start_world()
         agent = run2.start_agent(0, 3000, False, "--world-timeout", "3")
         async with asyncio.timeout(60):
-            assert await asyncio.to_thread(world.popen.wait) == 5
-            assert await asyncio.to_thread(agent.popen.wait) in (1, 2)
+            assert await exit_of(world) == 5
+            assert await exit_of(agent) in (1, 2)
     finally:
         rogue.close()
     assert f"already has a live world ({FAKE})" in world.log_path.read_text()
@@ -194,12 +194,12 @@ async def test_a_second_agent_or_world_for_a_live_run_is_refused_and_never_merge
             run.start_all()
             await obs.until_tick(20)
             dup = run.start_agent(3, name="agent-3-again")
-            assert await asyncio.to_thread(dup.popen.wait) == 5
+            assert await exit_of(dup) == 5
             second_out = tmp_path / "second"
             second = run.pg.start("second-world", [sys.executable, "-m", "deploy.cli", "world", "--scenario",
                                                    str(run.scenario), "--run-id", run.run_id, "--out",
                                                    str(second_out), "--connect", ep])
-            assert await asyncio.to_thread(second.popen.wait) == 5
+            assert await exit_of(second) == 5
             assert await run.wait_world(120) == 0
     assert "already flown by another live process" in dup.log_path.read_text()
     assert "already has a live world" in second.log_path.read_text()

@@ -150,6 +150,16 @@ class Stamped:
         self.session.close()
 
 
+async def exit_of(child: Any, timeout: float = 60.0) -> int:
+    """The exit status of a child process, awaited for at most ``timeout`` s (TimeoutError).
+    The wait in its thread ends by itself too: a thread still blocked on a child that never
+    exits would keep the test's event loop from closing, and its ``finally`` from running."""
+    try:
+        return int(await asyncio.to_thread(child.popen.wait, timeout))
+    except subprocess.TimeoutExpired:
+        raise TimeoutError(f"{child.name} did not exit within {timeout:g} s") from None
+
+
 class Run:
     """One router (or a shared one), a world and N agents, all owned by ``pg``."""
 
@@ -188,8 +198,7 @@ class Run:
         return c
 
     async def wait_world(self, timeout: float) -> int:
-        world = self.child("world")
-        return int(await asyncio.wait_for(asyncio.to_thread(world.popen.wait), timeout))
+        return await exit_of(self.child("world"), timeout)
 
     def summary(self) -> dict[str, Any]:
         return json.loads((self.out / "summary.json").read_text())
