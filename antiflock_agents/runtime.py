@@ -81,6 +81,9 @@ class _Stop(Exception):
         self.why = why
 
 
+MAX_RESENDS = 8  # answers to one tick sent again at most (a world that lost its link asks again)
+
+
 @dataclass(frozen=True, slots=True)
 class AgentConfig:
     uav: int
@@ -89,6 +92,7 @@ class AgentConfig:
     world_timeout_s: float = 60.0
     world_grace_s: float = 30.0  # how long a vanished world token may take to come back (a frozen world)
     telemetry_every: int = 5
+    resume_at: int | None = None  # join a resumed run: rebuild this agent's state at the end of this tick
 
 
 def core_from_scenario(spec: MissionSpec, uav: int) -> AgentCore:
@@ -188,6 +192,7 @@ class _Agent:
         self.started = False  # a tick of the world was answered
         self.last_command: bytes | None = None  # the answer to the last tick, as sent
         self.last_tick_payload = b""  # the last tick answered, as received
+        self.resent = 0  # times the answer to the last tick was sent again
         self.stop = asyncio.Event()
 
     def reject(self, exc: ProtocolError | str) -> None:
@@ -237,8 +242,14 @@ class _Agent:
             self.reject("tick: beyond the mission's last tick")
             return None
         if m.tick == self.last_tick and r.payload == self.last_tick_payload and self.last_command is not None:
-            # the world asks again (its link to the router was lost): the same answer again
-            self.cmd_pub.put(self.last_command)
+            # the world asks again (its link to the router was lost): the same answer again —
+            # a few times at most (the world resends once per recovery; a replay flood is not
+            # turned into a flood of answers)
+            if self.resent < MAX_RESENDS:
+                self.resent += 1
+                self.cmd_pub.put(self.last_command)
+            else:
+                self.reject("tick: asked again too often")
             return None
         if m.tick <= self.last_tick:
             self.suspect("tick: a second message for a tick already seen" if m.tick == self.last_tick
@@ -251,6 +262,8 @@ class _Agent:
             batch = [await self.ticks.get()]
             while not self.ticks.empty():
                 batch.append(self.ticks.get_nowait())
+            # a tick resent byte for byte (the world's link was lost) may arrive with the first copy
+            batch = list({r.payload: r for r in batch}.values())
             decoded = [self._admissible(r) for r in batch]
             msgs = [m for m in decoded if m is not None]
             if not msgs:
@@ -275,6 +288,7 @@ class _Agent:
             self.started = True
             self.last_command = encode(CommandMsg(self.cfg.uav, newest.tick, cmd.w, cmd.target_x, cmd.target_y,
                                                   self.core.map.known_cells(), beacon, self.zid))
+            self.resent = 0
             self.last_tick_payload = next(r.payload for r, m in zip(batch, decoded, strict=True) if m is newest)
             self.cmd_pub.put(self.last_command)
             if newest.tick % self.cfg.telemetry_every == 0:
@@ -467,6 +481,12 @@ async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
             raise ConfigError("--id", f"must be in [0, {spec.max_uavs}), got {cfg.uav}")
         agent = _Agent(cfg, spec, bus)
         agent.stop = stop
+        if cfg.resume_at is not None:  # before the token: the world waits for it, not for the rebuild
+            from sim_world.checkpoint import rebuild_core  # the one place the agent flies the whole run
+
+            agent.core = await asyncio.to_thread(rebuild_core, spec, cfg.uav, cfg.resume_at)
+            agent.last_tick = cfg.resume_at
+            log.info("uav %d rebuilt its state at tick %d", cfg.uav, cfg.resume_at)
         await agent.claim()
         log.info("uav %d ready on run %s (process %s)", cfg.uav, cfg.run_id, agent.zid)
         try:

@@ -121,6 +121,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="BENCHMARKING ONLY: start the children without address-space randomisation "
                         "(docs/deploy.md); never on a network you do not trust")
     r.add_argument("--out", help="run directory (default runs/<timestamp>-…)")
+    r.add_argument("--resume", metavar="RUN-DIR",
+                   help="continue this killed lockstep run from its checkpoint, with its own scenario "
+                        "(docs/reliability.md)")
     r.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     r.add_argument("--quiet", action="store_true", help="no progress line")
     r.set_defaults(func=cmd_run)
@@ -132,16 +135,23 @@ def build_parser() -> argparse.ArgumentParser:
     ro.set_defaults(func=cmd_router)
 
     w = sub.add_parser("world", help="run the world process (physics, radio, recording)")
-    w.add_argument("--scenario", required=True,
+    w.add_argument("--scenario",
                    help="scenario file (.toml) or resolved scenario JSON (a run directory's scenario.json)")
     w.add_argument("--run-id", type=_run_id, required=True, help="the run's namespace: antiflock/<run-id>/…")
-    w.add_argument("--out", required=True, help="run directory to write")
+    w.add_argument("--out", help="run directory to write")
+    w.add_argument("--resume", metavar="RUN-DIR",
+                   help="continue this killed lockstep run from its checkpoint (instead of --scenario and --out); "
+                        "start its agents with --resume-at TICK (docs/reliability.md)")
+    w.add_argument("--checkpoint-every", type=_number(0, 10**9, integer=True), default=100, metavar="TICKS",
+                   help="lockstep: write a checkpoint at most every TICKS ticks (default 100; 0: none)")
     w.add_argument("--clock", choices=["lockstep", "realtime"], default="lockstep")
     w.add_argument("--speed", type=_number(0, MAX_SPEED, lo_open=True), default=1.0)
     w.add_argument("--wait-agents", type=_number(0, 86400, lo_open=True), default=60.0,
                    help="seconds to wait for every agent (default 60)")
     w.add_argument("--router-grace", type=_number(0, 86400, lo_open=True), default=60.0,
                    help="how long the run waits for a lost router to come back before it ends (default 60 s)")
+    w.add_argument("--lease-ms", type=_number(100, 3_600_000, integer=True), default=3000,
+                   help="Zenoh link lease: a router lost without a word is noticed after this (default 3000)")
     w.add_argument("-v", "--verbose", action="store_true")
     _zenoh_args(w, connect_required=False)
     w.set_defaults(func=cmd_world)
@@ -157,6 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     ag.add_argument("--world-grace", type=_number(0, 86400, lo_open=True), default=30.0,
                     help="how long the world's token may be gone (a frozen world) before this agent leaves "
                          "(default 30 s)")
+    ag.add_argument("--resume-at", type=_number(0, 10**9, integer=True), metavar="TICK",
+                    help="join a resumed run: rebuild this UAV's state at the end of TICK first")
     ag.add_argument("-v", "--verbose", action="store_true")
     _zenoh_args(ag, connect_required=False)
     ag.set_defaults(func=cmd_agent)
@@ -210,6 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="BENCHMARKING ONLY: start the agents without address-space randomisation (docs/deploy.md)")
     h.add_argument("--log-dir", help="agent logs (default host-<name>-logs/)")
     h.add_argument("--exit-with-agents", action="store_true", help="exit once all its agents have exited")
+    h.add_argument("--resume-at", type=_number(0, 10**9, integer=True), metavar="TICK",
+                   help="a resumed run: its agents' first processes rebuild their state at the end of TICK")
     h.add_argument("-v", "--verbose", action="store_true")
     _zenoh_args(h)
     h.set_defaults(func=cmd_host)

@@ -58,6 +58,8 @@ def cmd_run(a: argparse.Namespace) -> int:
     from .plots import plot_run
     from .scenario import preflight
 
+    if a.resume:
+        return _resume_run(a)
     sc = _scenario_from_args(a)
     if sc.engine == "inproc" and (sc.clock != "lockstep" or a.connect or a.secure):
         raise ConfigError("engine", "--clock realtime, --connect and --secure need --engine zenoh")
@@ -102,6 +104,51 @@ def cmd_run(a: argparse.Namespace) -> int:
           f"obstacle intrusions {s['obstacle_intrusions']}; separation violations {s['separation_violations']}"
           + (f" (closest pair {s['min_separation_m']:.1f} m)" if s.get("min_separation_m") is not None else ""),
           file=sys.stderr)
+    print(str(out))
+    if not s.get("complete"):
+        why = "; ".join(s.get("incomplete_because") or [f"ended by {s.get('end_reason')}"])
+        print(f"antiflock: the run is not complete: {why} (summary.json: incomplete_because)", file=sys.stderr)
+        return 3
+    return 0
+
+def _resumable(run_dir: str) -> tuple[Path, MissionSpec, Any]:
+    """A killed lockstep run directory: its scenario and its checkpoint, both checked."""
+    from antiflock_agents.runtime import read_scenario
+    from sim_world.checkpoint import read_checkpoint
+
+    out = Path(run_dir)
+    if not out.is_dir():
+        raise ConfigError("--resume", f"{run_dir}: not a run directory")
+    cp = read_checkpoint(out)
+    spec = read_scenario(_load_scenario_json(str(out / "scenario.json")), None, str(out / "scenario.json"))
+    return out, spec, cp
+
+def _resume_run(a: argparse.Namespace) -> int:
+    from .launcher import run_distributed
+    from .plots import plot_run
+
+    given = [f"--{k.replace('_', '-')}" for k in ("scenario", "engine", "clock", "uavs", "seed", "duration", "deadline",
+                                                  "policy", "radio_loss", "radio_bandwidth", "radio_latency",
+                                                  "target", "obstacles", "set", "out", "speed")
+             if getattr(a, k, None) not in (None, [], False)]
+    if given:
+        raise ConfigError(given[0], "cannot be given with --resume: the run continues with its own scenario")
+    out, spec, cp = _resumable(a.resume)
+    _zenoh_conf(a, "client")
+    print(f"antiflock: resuming {out}/ after tick {cp.tick} ({spec.uavs} UAVs, seed {spec.seed})", file=sys.stderr)
+    prog = Progress(target=spec.stop_coverage or 1.0)
+    try:
+        s = run_distributed(spec, out, clock="lockstep", connect=a.connect or (),
+                            progress=None if a.quiet else prog.simple, fixed_layout=a.fixed_layout,
+                            zenoh_args=_zenoh_passthrough(a), child_env=a.env.for_children(), secure=_secure(a),
+                            resume=cp)
+    except KeyboardInterrupt:
+        prog.done()
+        print(f"antiflock: interrupted; everything up to the last complete tick is in {out}/", file=sys.stderr)
+        return 130
+    prog.done()
+    if not a.no_plots:
+        plot_run(out)
     print(str(out))
     if not s.get("complete"):
         why = "; ".join(s.get("incomplete_because") or [f"ended by {s.get('end_reason')}"])
@@ -223,18 +270,32 @@ def cmd_world(a: argparse.Namespace) -> int:
     from .scenario import preflight
 
     _logging(a.verbose)
-    if a.scenario.endswith(".toml"):  # a scenario file; agents and hosts read its resolved JSON
-        spec = load_scenario(a.scenario).spec
+    cp = None
+    if a.resume:
+        if a.scenario or a.out:
+            raise ConfigError("--scenario" if a.scenario else "--out", "cannot be given with --resume: the run "
+                                                                        "continues in its directory, with its scenario")
+        if a.clock != "lockstep":
+            raise ConfigError("--clock", "only a lockstep run can be resumed")
+        out, spec, cp = _resumable(a.resume)
+        print(f"antiflock world: resuming {out}/ after tick {cp.tick}: start its agents with --resume-at {cp.tick}",
+              file=sys.stderr)
     else:
-        from antiflock_agents.runtime import read_scenario
+        if not a.scenario or not a.out:
+            raise ConfigError("--scenario" if not a.scenario else "--out", "is required (or --resume RUN-DIR)")
+        if a.scenario.endswith(".toml"):  # a scenario file; agents and hosts read its resolved JSON
+            spec = load_scenario(a.scenario).spec
+        else:
+            from antiflock_agents.runtime import read_scenario
 
-        spec = read_scenario(_load_scenario_json(a.scenario), a.run_id, f"{a.scenario}")
+            spec = read_scenario(_load_scenario_json(a.scenario), a.run_id, f"{a.scenario}")
+        out = _writable_dir(a.out, "--out")
     preflight(spec)
     _check_speed(a.speed)
-    conf = _zenoh_conf(a, "client", identity="world")
-    out = _writable_dir(a.out, "--out")
+    conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms, identity="world")
     cfg = WorldConfig(run_id=a.run_id, out=out, clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents,
-                      owner_pid=a.owner_pid, router_grace_s=a.router_grace)
+                      owner_pid=a.owner_pid, router_grace_s=a.router_grace, checkpoint_every=a.checkpoint_every,
+                      resume=cp)
     s = run_async(run_world(spec, cfg, conf), fast_loop=cfg.clock == "lockstep", loop=a.env.loop)
     print(f"antiflock world: {s['end_reason']} after {s['ticks']} ticks"
           + ("" if s["complete"] else f"; not complete: {'; '.join(s['incomplete_because'])}"), file=sys.stderr)
@@ -249,7 +310,7 @@ def cmd_agent(a: argparse.Namespace) -> int:
     conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms, identity=f"agent-{a.id}")
     scenario = _load_scenario_json(a.scenario) if a.scenario else None
     cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout,
-                      world_grace_s=a.world_grace)
+                      world_grace_s=a.world_grace, resume_at=a.resume_at)
     return run_async(run_agent(cfg, conf), loop=a.env.loop)
 
 def cmd_scenario_check(a: argparse.Namespace) -> int:
@@ -372,9 +433,15 @@ def cmd_host(a: argparse.Namespace) -> int:
             sd.check_identity(f"agent-{i}")
         conn += ["--secure", str(sd.path)]
 
+    rebuilding = set(uavs) if a.resume_at is not None else set()  # first processes of a resumed run
+
     def agent_argv(i: int) -> list[str]:
+        again: list[str] = []
+        if i in rebuilding:  # a later process of the UAV (a scripted restart) starts empty, as restarts do
+            rebuilding.discard(i)
+            again = ["--resume-at", str(a.resume_at)]
         return python_cmd("agent", "--id", str(i), "--scenario", scenario_path, "--run-id", a.run_id,
-                          "--lease-ms", str(a.lease_ms), *conn)
+                          "--lease-ms", str(a.lease_ms), *again, *conn)
 
     stop = {"now": False}
     for sig in (signal.SIGTERM, signal.SIGINT):

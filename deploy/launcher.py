@@ -32,6 +32,8 @@ from .procs import ProcessGroup, free_port, python_cmd
 from .supervisor import Supervisor
 
 if TYPE_CHECKING:
+    from sim_world.checkpoint import Checkpoint
+
     from .secure import SecureDir
 
 __all__ = ["MAX_PROCESSES", "make_run_id", "run_distributed", "start_router"]
@@ -83,14 +85,16 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
                     connect: Sequence[str] = (), run_id: str | None = None, lease_ms: int = 3000,
                     progress: Callable[[float, float], None] | None = None, fixed_layout: bool = False,
                     zenoh_args: Sequence[str] = (), child_env: dict[str, str] | None = None,
-                    secure: SecureDir | None = None) -> dict[str, Any]:
+                    secure: SecureDir | None = None, resume: Checkpoint | None = None) -> dict[str, Any]:
     """Fly ``spec`` with real processes; returns the world's final summary (``complete``
     says whether the run ended as its scenario says). ``fixed_layout``: children without
     address-space randomisation (a benchmarking option). ``zenoh_args``: ``--zenoh-config``
     and ``--cfg`` options every child is started with. Raises :class:`RunError` when the
     run could not be carried out (the world died, or wrote no summary). ``secure``: every
     process with its own identity from that secure directory (the launcher's supervisor is
-    ``host-local``), over mutual TLS, the embedded router enforcing the access control."""
+    ``host-local``), over mutual TLS, the embedded router enforcing the access control.
+    ``resume``: continue the lockstep run directory ``out`` from this checkpoint (its world
+    rebuilds the state, every UAV's first process too; the logs go to ``logs-resume-<tick>``)."""
     if spec.max_uavs > MAX_PROCESSES:
         raise ConfigError("uavs", f"{spec.max_uavs} agent processes exceed the limit of {MAX_PROCESSES} on one "
                                   f"machine (use --engine inproc, or hosts on several machines)")
@@ -98,8 +102,11 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
     out.mkdir(parents=True, exist_ok=True)
     run_id = run_id or make_run_id()
     scenario_path = out / "scenario.json"
-    write_json_atomic(scenario_path, spec.to_dict() | {"engine": "zenoh", "clock": clock, "speed": speed})
-    with ProcessGroup(out / "logs", fixed_layout=fixed_layout, env=child_env) as pg:
+    if resume is None:
+        write_json_atomic(scenario_path, spec.to_dict() | {"engine": "zenoh", "clock": clock, "speed": speed})
+    logs = out / ("logs" if resume is None else f"logs-resume-{resume.tick}")
+    rebuilding = set(range(spec.uavs)) if resume is not None else set()  # first processes of a resumed run
+    with ProcessGroup(logs, fixed_layout=fixed_layout, env=child_env) as pg:
         endpoints = list(connect) or [start_router(pg, secure=secure.path if secure else None)]
         if secure is not None:
             from .secure import tls_endpoint
@@ -111,8 +118,13 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
             conn += ["--connect", ep]
 
         def agent_argv(i: int) -> list[str]:
+            again: list[str] = []
+            if i in rebuilding:  # a later process of the UAV (a scripted restart) starts empty, as restarts do
+                rebuilding.discard(i)
+                assert resume is not None
+                again = ["--resume-at", str(resume.tick)]
             return python_cmd("agent", "--id", str(i), "--scenario", str(scenario_path), "--run-id", run_id,
-                              "--lease-ms", str(lease_ms), *conn)
+                              "--lease-ms", str(lease_ms), *again, *conn)
 
         try:  # first: it is also the check that the routers can be reached
             sup = Supervisor(pg, run_id, zenoh_config(connect=endpoints, overrides=secure.client_config("host-local")
@@ -121,8 +133,10 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
             raise BusError(f"{exc} — is a router listening there? (nothing was started)") from None
         world = None
         try:
-            world = pg.start("world", python_cmd("world", "--scenario", str(scenario_path), "--run-id", run_id,
-                                                 "--out", str(out), "--clock", clock, "--speed", str(speed), *conn))
+            how = (["--resume", str(out)] if resume is not None
+                   else ["--scenario", str(scenario_path), "--out", str(out)])
+            world = pg.start("world", python_cmd("world", *how, "--run-id", run_id, "--clock", clock,
+                                                 "--speed", str(speed), *conn))
             for i in range(spec.uavs):
                 sup.start_agent(i)
             last_shown = 0.0

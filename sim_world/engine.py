@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.core import AgentCore
+from antiflock_agents.errors import ConfigError
 from antiflock_agents.mission import Event, MissionSpec
 
 from .metrics import GroundTruth, TickMetrics
@@ -87,25 +88,38 @@ class InprocEngine:
             i = sim.add_uav(k, ev)
             self.agents[i] = self._new_agent(i)
 
+    def _tick(self, k: int) -> str | None:
+        sim = self.sim
+        for ev in sim.due_events(k):
+            self._inject(k, ev)
+        inbox = sim.deliver(k)
+        answers = {}
+        for i in sim.live():
+            if i in sim.frozen or i not in self.agents:
+                continue  # a frozen agent computes nothing; its UAV holds its last command
+            a = self.agents[i]
+            cmd, b = a.step(k, sim.pose(i), inbox.get(i, ()))
+            answers[i] = Answer(cmd.w, cmd.target_x, cmd.target_y, b, a.map.known_cells())
+        m, end = sim.end_tick(k, answers)
+        if self.progress:
+            self.progress(m)
+        return end
+
+    def advance(self, through: int) -> None:
+        """Fly ticks 0 … ``through`` and stop there, the run not ended: the state a resumed
+        lockstep run continues from (a lockstep run is a pure function of its scenario and
+        seed). ``ConfigError`` if the mission ends before."""
+        for k in range(through + 1):
+            if self._tick(k):
+                raise ConfigError("tick", f"the mission ends at tick {k}, before tick {through}")
+
     def run(self) -> RunResult:
         sim = self.sim
         reason = "interrupted"
         summary: dict[str, Any] = {}
         try:
             for k in range(self.spec.max_ticks + 1):
-                for ev in sim.due_events(k):
-                    self._inject(k, ev)
-                inbox = sim.deliver(k)
-                answers = {}
-                for i in sim.live():
-                    if i in sim.frozen or i not in self.agents:
-                        continue  # a frozen agent computes nothing; its UAV holds its last command
-                    a = self.agents[i]
-                    cmd, b = a.step(k, sim.pose(i), inbox.get(i, ()))
-                    answers[i] = Answer(cmd.w, cmd.target_x, cmd.target_y, b, a.map.known_cells())
-                m, end = sim.end_tick(k, answers)
-                if self.progress:
-                    self.progress(m)
+                end = self._tick(k)
                 if end:
                     reason = end
                     break

@@ -26,6 +26,7 @@ __all__ = ["RunRecorder", "finite", "read_csv", "write_json_atomic"]
 
 METRICS_HEADER = "tick,t,coverage,instantaneous,alive,min_separation,out_of_area\n"
 TRAJ_HEADER = "tick,t,uav,x,y,phi,w,alive,target_x,target_y\n"
+RECORDED = ("metrics.csv", "trajectory.csv", "events.jsonl")  # the files a run appends to, tick by tick
 
 
 def _num(v: float) -> str:
@@ -46,15 +47,26 @@ def finite(data: Any, depth: int = 0) -> Any:
     return data
 
 
-def write_json_atomic(path: Path, data: Any) -> None:
+def write_json_atomic(path: Path, data: Any, *, durable: bool = False) -> None:
     """Write ``data`` as JSON through a temporary file renamed over ``path``: a reader (or a
-    crash) sees the old file or the new one, never half of one; no ``.tmp`` is left behind."""
+    crash) sees the old file or the new one, never half of one; no ``.tmp`` is left behind.
+    ``durable``: the new file is on disk (fsynced, and its directory) before this returns,
+    so that even a machine that loses power keeps the old file or the new one."""
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "w") as f:
             json.dump(data, f, indent=2, sort_keys=False, allow_nan=False)
             f.write("\n")
+            if durable:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
+        if durable:
+            fd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
     except BaseException:
         with contextlib.suppress(OSError):
             tmp.unlink()
@@ -72,18 +84,38 @@ def read_csv(path: Path) -> dict[str, np.ndarray]:
 
 
 class RunRecorder:
-    def __init__(self, out: Path, scenario: Mapping[str, Any], *, summary_every: int = 50) -> None:
+    def __init__(self, out: Path, scenario: Mapping[str, Any], *, summary_every: int = 50,
+                 resume: Mapping[str, int] | None = None) -> None:
+        """``resume``: continue a run directory from a checkpoint: each file in
+        :data:`RECORDED` is cut to the byte offset given (what was written after the
+        checkpoint's tick goes; it will be written again) and appended to."""
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
-        write_json_atomic(self.out / "scenario.json", dict(scenario))
+        if resume is None:
+            write_json_atomic(self.out / "scenario.json", dict(scenario))
+        else:
+            for name in RECORDED:
+                os.truncate(self.out / name, resume[name])
+        mode = "w" if resume is None else "a"
         # long-lived on purpose: closed by close() / the context manager
-        self._metrics: IO[str] = open(self.out / "metrics.csv", "w")  # noqa: SIM115
-        self._traj: IO[str] = open(self.out / "trajectory.csv", "w")  # noqa: SIM115
-        self._events: IO[str] = open(self.out / "events.jsonl", "w")  # noqa: SIM115
-        self._metrics.write(METRICS_HEADER)
-        self._traj.write(TRAJ_HEADER)
+        self._metrics: IO[str] = open(self.out / "metrics.csv", mode)  # noqa: SIM115
+        self._traj: IO[str] = open(self.out / "trajectory.csv", mode)  # noqa: SIM115
+        self._events: IO[str] = open(self.out / "events.jsonl", mode)  # noqa: SIM115
+        if resume is None:
+            self._metrics.write(METRICS_HEADER)
+            self._traj.write(TRAJ_HEADER)
         self.summary_every = summary_every
         self._closed = False
+
+    def sync(self) -> dict[str, int]:
+        """Everything written so far on disk (flushed and fsynced): the byte offset of each
+        file in :data:`RECORDED`, as a checkpoint records them."""
+        out = {}
+        for name, f in zip(RECORDED, (self._metrics, self._traj, self._events), strict=True):
+            f.flush()
+            os.fsync(f.fileno())
+            out[name] = f.tell()
+        return out
 
     def event(self, tick: int, t: float, kind: str, **fields: Any) -> None:
         rec = {"tick": tick, "t": round(t, 6), "event": kind, **fields}

@@ -245,7 +245,7 @@ class WorldSim:
             if not self.alive[i]:
                 continue
             d = np.hypot(self.x - self.x[i], self.y - self.y[i])
-            near = np.flatnonzero(self.alive & (d < p.Rc))
+            near = np.flatnonzero(self.alive & ~self.failed & (d < p.Rc))  # flying and reachable
             near = near[near != i]
             if near.size and bool(np.all(np.abs(self.known[near] - self.known[i]) <= disk)):
                 del self._rejoining[i]

@@ -50,6 +50,7 @@ import zenoh
 
 from antiflock_agents.beacon import Beacon
 from antiflock_agents.bus import BoundedQueue, LivelinessChange, Received, TelemetryPublisher, ZenohBus
+from antiflock_agents.core import AgentCore
 from antiflock_agents.coverage import decode_delta, max_encoded_delta
 from antiflock_agents.errors import ClaimError, ProtocolError
 from antiflock_agents.keys import RunKeys
@@ -70,7 +71,9 @@ from antiflock_agents.wire import (
     encode,
 )
 
+from .checkpoint import Checkpoint, rebuild, state_digest, write_checkpoint
 from .metrics import TickMetrics
+from .recording import RunRecorder
 from .roster import RECIPIENTS, Effect, Roster
 from .world import Answer, WorldSim
 
@@ -95,6 +98,8 @@ class WorldConfig:
     supervisor_timeout_s: float = 30.0
     router_grace_s: float = 60.0  # how long the run waits for a lost router (or its own lost link) to come back
     settle_s: float = 10.0  # after a reconnection: how long the agents' tokens may take to reappear
+    checkpoint_every: int = 100  # lockstep: a checkpoint at most every this many ticks (0: none; checkpoint.py)
+    resume: Checkpoint | None = None  # continue the run directory ``out`` from this checkpoint
 
 
 class _Stop(Exception):
@@ -125,7 +130,7 @@ class _World:
         self.replies: BoundedQueue[Received] = BoundedQueue(1024, max_bytes=1024 * 1024)
         self.supervisors: dict[str, set[str]] = {}  # host → Zenoh ids of its live supervisor(s)
         self._req = 0
-        self._pubs: dict[tuple[str, int], zenoh.Publisher] = {}
+        self._pubs: dict[tuple[str, int, bool], zenoh.Publisher] = {}
         self._tick_sent_at: float | None = None
         self.answer_ms: dict[int, list[float]] = {}
         self.agent_telemetry: dict[int, dict[str, Any]] = {}
@@ -136,11 +141,15 @@ class _World:
         self.answered: dict[int, int] = {}  # uav → tick of its last command taken (duplicates are incidents)
         self.answer_bytes: dict[int, bytes] = {}  # uav → that command as received (an identical resend is no conflict)
         self.sent: dict[int, bytes] = {}  # uav → the tick message of the current tick (resent after a lost link)
-        self.link_lost = False  # this world's link to its router is gone; token losses are not applied meanwhile
+        self.link_lost = False  # token losses are held: this world may have lost its link (settled by _recover)
+        self.router_down = False  # this world saw its router gone (router_lost recorded, router_back not yet)
         self.last_beat = time.monotonic()  # the heartbeat: when this process last ran
         self.last_stall = 0.0  # when it last found itself stalled (frozen, starved) for longer than STALL_S
         self.tg: asyncio.TaskGroup | None = None
         self.recovering: asyncio.Task[None] | None = None
+        self.start_tick = 0  # the first tick this process flies (K + 1 when it resumes from tick K)
+        self.rebuilt: dict[int, AgentCore] = {}  # resuming: the world's own copy of each agent's rebuilt core
+        self.checkpoints = 0
 
     # -- set-up ----------------------------------------------------------------------------
 
@@ -152,9 +161,23 @@ class _World:
             raise ClaimError(f"run {self.cfg.run_id} already has a live world ({others[0].rsplit('/', 1)[1]}): "
                              f"refusing to start a second one")
 
+    def resume(self) -> None:
+        """Rebuild the state at the checkpoint's tick (sim_world/checkpoint.py) and append to
+        the run directory from there (what was written after it goes)."""
+        cp = self.cfg.resume
+        assert cp is not None
+        engine = rebuild(self.spec, cp, str(self.cfg.out / "checkpoint.json"))
+        sim = self.sim = engine.sim
+        sim.engine = "zenoh"
+        sim.rec = RunRecorder(self.cfg.out, {}, resume=cp.offsets)
+        sim.extra["resumed_from"] = cp.tick
+        self.rebuilt = engine.agents
+        self.start_tick = cp.tick + 1
+
     def declare(self) -> None:
         k = self.keys
-        self.sim = WorldSim(self.spec, self.cfg.out, "zenoh")
+        if self.sim is None:
+            self.sim = WorldSim(self.spec, self.cfg.out, "zenoh")
         self.sim.on_event = self._publish_event
         self.bus.subscribe(k.all_commands, self.control, max_payload=self.max_command)  # type: ignore[arg-type]
         self.bus.watch_liveliness(k.all_alive, self.control)  # type: ignore[arg-type]
@@ -176,11 +199,15 @@ class _World:
             self._pub("tick", i)
 
     def _pub(self, kind: str, i: int) -> zenoh.Publisher:
-        """Per-UAV publishers, declared on first use (spawned UAVs get theirs late)."""
-        pub = self._pubs.get((kind, i))
+        """Per-UAV publishers, declared on first use (spawned UAVs get theirs late). To a UAV
+        whose process is unresponsive they drop under congestion instead of blocking: a
+        message held for a process behind a cut link would back up the router's queue and
+        stall the traffic of everybody else (what is dropped, it would not have answered)."""
+        lossy = not self.roster[i].responsive
+        pub = self._pubs.get((kind, i, lossy))
         if pub is None:
             key = {"tick": self.keys.tick, "radio": self.keys.radio}[kind](i)
-            pub = self._pubs[(kind, i)] = self.bus.publisher(key, MSGPACK)
+            pub = self._pubs[(kind, i, lossy)] = self.bus.publisher(key, MSGPACK, block=not lossy)
         return pub
 
     def _uav_pub(self, i: int) -> TelemetryPublisher:
@@ -219,10 +246,10 @@ class _World:
             # lease and the router dropped it; thawed, it reconnects at once): every remote
             # token vanishes at once. Not the agents' failure — the run pauses, and who is
             # really gone is settled once the link is back (_recover).
-            if not self.link_lost:
-                self.link_lost = True
-                log.warning("lost the router at tick %d: pausing the run", k)
-                self.world.event(k, "router_lost")
+            # (A loss soon after a stall may also be real: _recover settles every one of them.)
+            self.link_lost = True
+            if not ch.connected:
+                self._router_down()
             return
         p = self.keys.parse(ch.key)
         if p is None:
@@ -345,7 +372,9 @@ class _World:
 
     async def heartbeat(self) -> None:
         """Notes when this process could not run for longer than STALL_S (SIGSTOP, a starved
-        machine): a lockstep deadline that expired meanwhile is not the agents' fault."""
+        machine): a lockstep deadline that expired meanwhile is not the agents' fault, and
+        token losses soon after may be this world's own dropped link."""
+        self.last_beat = time.monotonic()
         while True:
             await asyncio.sleep(0.1)
             now = time.monotonic()
@@ -357,36 +386,56 @@ class _World:
     def _stalled_since(self, t: float) -> bool:
         return self.last_stall > t or time.monotonic() - self.last_beat > STALL_S
 
-    async def _recover(self, k: int) -> None:
+    def _router_down(self) -> None:
+        if not self.router_down:
+            self.router_down = True
+            log.warning("lost the router at tick %d: pausing the run", self.k)
+            self.world.event(self.k, "router_lost")
+
+    async def _recover(self) -> None:
         """After a lost link (or a stall): wait for the router, up to ``router_grace_s``, then
-        settle who is really present — every bound process whose token does not reappear
-        within ``settle_s`` is lost — and go on. Past the grace the run ends (``router_lost``)."""
-        if self.link_lost or not self.bus.connected():
-            if not self.link_lost:
-                self.link_lost = True
-                self.world.event(k, "router_lost")
-            deadline = time.monotonic() + self.cfg.router_grace_s
-            while not self.bus.connected():  # Zenoh reconnects by itself; it has no event to await
-                if time.monotonic() > deadline:
-                    raise _Stop("router_lost", f"no router within {self.cfg.router_grace_s:g} s")
-                await asyncio.sleep(0.1)
-            log.info("the router is back at tick %d", k)
-            self.world.event(k, "router_back")
-        expected = {i: v.zid for i, v in self.roster.views.items()
-                    if v.zid is not None and v.token and v.state in RECIPIENTS | {"frozen", "killing"}}
+        settle who is really present — every bound process whose token is not there within
+        ``settle_s`` is lost, every process refused meanwhile because its predecessor still
+        seemed present is bound — and go on. Past the grace the run ends (``router_lost``).
+        A link lost again while settling starts over."""
         present: set[tuple[int, str]] = set()
-        deadline = time.monotonic() + self.cfg.settle_s
         while True:
-            keys = await asyncio.to_thread(self.bus.tokens, self.keys.all_agents_alive, 1.0)
-            present = {(p.uav, p.zid) for p in map(self.keys.parse, keys)
-                       if p is not None and p.kind == "alive_agent" and p.uav is not None and p.zid is not None}
-            if all((i, z) in present for i, z in expected.items()) or time.monotonic() > deadline:
+            if not self.bus.connected():
+                self._router_down()
+                deadline = time.monotonic() + self.cfg.router_grace_s
+                while not self.bus.connected():  # Zenoh reconnects by itself; it has no event to await
+                    if time.monotonic() > deadline:
+                        raise _Stop("router_lost", f"no router within {self.cfg.router_grace_s:g} s")
+                    await asyncio.sleep(0.1)
+            if self.router_down:
+                self.router_down = False
+                log.info("the router is back at tick %d", self.k)
+                self.world.event(self.k, "router_back")
+            expected = {i: v.zid for i, v in self.roster.views.items() if v.zid is not None and v.token
+                        and v.state in RECIPIENTS | {"frozen", "killing", "replacing"}}
+            deadline = time.monotonic() + self.cfg.settle_s
+            settled = False
+            while self.bus.connected():
+                keys = await asyncio.to_thread(self.bus.tokens, self.keys.all_agents_alive, 1.0)
+                if not self.bus.connected():
+                    break  # the answer may be empty for want of a router, not of agents
+                present = {(p.uav, p.zid) for p in map(self.keys.parse, keys)
+                           if p is not None and p.kind == "alive_agent" and p.uav is not None and p.zid is not None}
+                if all((i, z) in present for i, z in expected.items()) or time.monotonic() > deadline:
+                    settled = True
+                    break
+                await asyncio.sleep(0.2)
+            if settled:
                 break
-            await asyncio.sleep(0.2)
         self.link_lost = False
+        k = self.k
         for i, z in sorted(expected.items()):
             if (i, z) not in present and z is not None:
                 self._effects(k, self.roster.token(i, z, False, k))
+        for i, z in sorted(present):  # refused while its predecessor's loss was held: bind it now
+            v = self.roster.views.get(i)
+            if v is not None and v.zid != z and not v.token and v.state in ("absent", "replacing", "failed"):
+                self._effects(k, self.roster.token(i, z, True, k))
 
     def _resend(self, uavs: set[int]) -> None:
         """The current tick again, byte for byte, to those that have not answered it."""
@@ -400,13 +449,16 @@ class _World:
         """Handle incoming traffic until ``done()`` holds; False on timeout."""
         scratch: dict[int, Answer] = {}
         self._drain(k, scratch)
-        if done():
-            return True
-        with contextlib.suppress(TimeoutError):
-            async with asyncio.timeout(timeout):
-                while not done():
-                    self._dispatch(k, await self.control.get(), scratch)
-        return done()
+        while True:
+            if done():
+                return True
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(timeout):
+                    while not done() and not self.link_lost:
+                        self._dispatch(k, await self.control.get(), scratch)
+            if not self.link_lost:
+                return done()
+            await self._recover()  # and wait again: the time the link was gone does not count
 
     async def _ask(self, action: str, uav: int, event: int) -> None:
         """Ask the supervisors to act, as scenario event ``event`` says; the answer must come
@@ -528,11 +580,49 @@ class _World:
         self.world.start = time.perf_counter()  # wall_s counts the mission, not the start-up
         log.info("all %d agents present; starting %s run %s", self.spec.uavs, self.cfg.clock, self.cfg.run_id)
 
+    def _quiet(self) -> bool:
+        """Whether the run is, so far, the pure outcome of its scenario and seed with every UAV
+        flying and answering: the condition for a checkpoint (sim_world/checkpoint.py)."""
+        sim = self.world
+        return (sim.x.size == self.spec.uavs and not sim.frozen and not bool(sim.failed.any())
+                and not sim.unscripted_losses and not sim.incidents and self.roster.unscripted_misses == 0
+                and all((v := self.roster[i]).state == "active" and v.responsive and v.token
+                        for i in range(self.spec.uavs)))
+
+    def _checkpoint(self, k: int) -> None:
+        """Checkpoint the end of tick ``k`` (its rows are written first)."""
+        sim = self.world
+        sim.write_tick()
+        assert sim.rec is not None
+        write_checkpoint(self.cfg.out, Checkpoint(self.cfg.run_id, k, sim.rec.sync(), state_digest(sim)))
+        self.checkpoints += 1
+        # for watchers only (not recorded: the recording of a resumed run is the uninterrupted one's)
+        self._publish_event({"tick": k, "t": round(k * self.spec.params.T, 6), "event": "checkpoint"})
+
+    def _check_rebuilt(self, k: int, deliveries: dict[int, list[Beacon]], answers: dict[int, Answer]) -> None:
+        """The first tick of a resumed run: every agent's answer must be the one the world's
+        own rebuilt copy of that agent gives; else the agent rebuilt another state."""
+        sim = self.world
+        for i, a in sorted(answers.items()):
+            core = self.rebuilt.get(i)
+            if core is None:
+                continue
+            cmd, _ = core.step(k, sim.pose(i), deliveries.get(i, ()))
+            if not (np.array_equal([a.w, a.target_x, a.target_y], [cmd.w, cmd.target_x, cmd.target_y], equal_nan=True)
+                    and a.known == core.map.known_cells()):
+                sim.incident(f"agent {i}: its answer to the resumed tick is not the rebuilt state's")
+        self.rebuilt = {}
+
     async def lockstep(self) -> str:
         sim, spec = self.world, self.spec
         last: tuple[int, TickMetrics] | None = None
-        for k in range(spec.max_ticks + 1):
+        if self.start_tick:
+            sim.event(self.start_tick, "run_resumed", from_tick=self.start_tick - 1)
+        every = self.cfg.checkpoint_every
+        for k in range(self.start_tick, spec.max_ticks + 1):
             self.k = k
+            if every and k > self.start_tick and k % every == 0 and self._quiet():
+                self._checkpoint(k - 1)
             events = sim.due_events_indexed(k)
             if events:  # injecting can take a while (a supervisor's answer): write first
                 sim.write_tick()
@@ -541,7 +631,8 @@ class _World:
             answers: dict[int, Answer] = {}
             self._drain(k, answers)
             answers.clear()  # nothing can answer k before k is sent
-            rec = self._send_ticks(k, sim.deliver(k))
+            deliveries = sim.deliver(k)
+            rec = self._send_ticks(k, deliveries)
             t0 = self._tick_sent_at = time.perf_counter()
             # while the agents think: the recording of tick k − 1, ground truth of tick k,
             # telemetry of tick k − 1
@@ -552,6 +643,8 @@ class _World:
                 last = None
             await self._collect(k, rec, answers)
             self.wait_s += time.perf_counter() - t0
+            if self.rebuilt:
+                self._check_rebuilt(k, deliveries, answers)
             self._effects(k, self.roster.account(k, rec, answers, sorted(sim.frozen)))
             m, end = sim.end_tick(k, answers, write_later=True)
             last = (k, m)
@@ -582,7 +675,7 @@ class _World:
             waiting -= answers.keys()
             if not self.link_lost and not self._stalled_since(started):
                 return
-            await self._recover(k)
+            await self._recover()
             waiting = self.roster.waited(rec) - answers.keys()
             if not waiting:
                 return
@@ -628,7 +721,7 @@ class _World:
             if self.link_lost and self.recovering is None and self.tg is not None:
                 # the clock goes on (UAVs fly their last commands); who is really gone is
                 # settled once the link is back
-                self.recovering = self.tg.create_task(self._recover_realtime(k))
+                self.recovering = self.tg.create_task(self._recover_realtime())
             latest.update(fresh)
             self._effects(k, self.roster.account(k, rec, fresh, sorted(sim.frozen)))
             # the last command of each agent holds; a beacon is sent once
@@ -642,9 +735,9 @@ class _World:
                 return self._ending(end)
         return "duration"
 
-    async def _recover_realtime(self, k: int) -> None:
+    async def _recover_realtime(self) -> None:
         try:
-            await self._recover(k)
+            await self._recover()
         finally:
             self.recovering = None
 
@@ -716,6 +809,7 @@ class _World:
                                                               ("report", self.reports),
                                                               ("supervisor reply", self.replies))},
             "world_wait_s": round(self.wait_s, 3),
+            "checkpoints_written": self.checkpoints,
             "answer_ms_p50": {str(i): round(float(np.percentile(ms, 50)), 3)
                               for i, ms in sorted(self.answer_ms.items()) if ms},
             "agents": {str(i): t for i, t in sorted(self.agent_telemetry.items())},
@@ -756,6 +850,8 @@ async def run_world(spec: MissionSpec, cfg: WorldConfig, zconf: zenoh.Config) ->
     reason, detail = "error", ""
     try:
         await asyncio.to_thread(w.claim)
+        if cfg.resume is not None:
+            await asyncio.to_thread(w.resume)
         w.declare()
         try:
             async with asyncio.TaskGroup() as tg:

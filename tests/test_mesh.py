@@ -109,15 +109,18 @@ def test_a_cut_between_meshed_routers_partitions_the_swarm_and_it_heals(tmp_path
         def tick_at_least(k: int):
             return lambda s: s.startswith("TICK ") and int(s.split()[1]) >= k
 
-        def failed(uav: int):
-            return lambda s: s.startswith("EVENT ") and json.loads(s[6:]) .get("event") == "uav_failed" \
-                and json.loads(s[6:]).get("uav") == uav
+        lost: set[int] = set()
+
+        def both_lost(line: str) -> bool:  # in whichever order the world reports them
+            if line.startswith("EVENT ") and (e := json.loads(line[6:])).get("event") == "uav_failed":
+                lost.add(e.get("uav"))
+            return {2, 3} <= lost
 
         watch.wait_line(tick_at_least(150), timeout=120)
         _link(ns, links, "b", "down")
         try:
-            for uav in (2, 3):  # the partition, as the world sees it: both lost, once the lease ran out
-                watch.wait_line(failed(uav), timeout=30)
+            # the partition, as the world sees it: both lost, once the lease ran out
+            watch.wait_line(both_lost, timeout=30)
         finally:
             _link(ns, links, "b", "up")
         assert world.popen.wait(timeout=240) == 3, world.tail()  # not complete: losses nobody scripted

@@ -1,0 +1,164 @@
+"""Checkpoints of a lockstep run, and rebuilding the state one names.
+
+A lockstep run is a pure function of its scenario and seed for as long as nothing the
+scenario did not script has happened (no unscripted loss, no missed deadline, no incident):
+the engines are bit-identical. So a checkpoint does not copy the world's arrays, the radio's
+queues, every agent's map and every generator's state; it names what is needed to *rebuild*
+them and to check the rebuild:
+
+- ``tick`` K: the recording is complete up to and including tick K;
+- ``offsets``: the byte length of each file the run appends to (:data:`RECORDED`) at K;
+- ``digest``: a SHA-256 of the world's state at the end of tick K (poses, commands,
+  liveness, cells known per agent, the covered cells, the radio's generator state).
+
+Resuming flies ticks 0 … K in one process (:meth:`InprocEngine.advance`), checks the
+digest, cuts the files back to the offsets and continues from K + 1 with new agent
+processes, each of which rebuilds its own core the same way (``agent --resume-at K``); the
+world checks every agent's first answer against its own rebuilt copy of that agent.
+
+The world writes a checkpoint only at a *quiet* tick: every UAV of the scenario flying and
+answering, none frozen, failed, being killed or replaced, no spawned UAV, and nothing so far
+that made the run differ from its seed. A run past such a point (a scripted kill, say) keeps
+its last checkpoint from before it. Each write is atomic and durable (a temporary file,
+fsynced, renamed over the old one): a kill during a checkpoint leaves the previous one.
+
+Rebuilding costs what flying ticks 0 … K in one process costs (docs/benchmarks.md), once in
+the world and once in every agent process.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from antiflock_agents.errors import ConfigError
+from antiflock_agents.mission import MissionSpec
+
+from .recording import RECORDED, write_json_atomic
+
+if TYPE_CHECKING:
+    from antiflock_agents.core import AgentCore
+
+    from .engine import InprocEngine
+    from .world import WorldSim
+
+__all__ = ["CHECKPOINT", "Checkpoint", "read_checkpoint", "rebuild", "rebuild_core", "state_digest",
+           "write_checkpoint"]
+
+CHECKPOINT = "checkpoint.json"
+SCHEMA = 1
+MAX_BYTES = 64 * 1024
+_RUN_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
+_DIGEST = re.compile(r"^[0-9a-f]{64}$")
+
+
+@dataclass(frozen=True, slots=True)
+class Checkpoint:
+    run_id: str
+    tick: int
+    offsets: dict[str, int]
+    digest: str
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"schema": SCHEMA, "run_id": self.run_id, "tick": self.tick, "offsets": dict(self.offsets),
+                "digest": self.digest}
+
+
+def state_digest(sim: WorldSim) -> str:
+    """SHA-256 of the world's state at the end of a tick (what the next tick starts from)."""
+    h = hashlib.sha256()
+    for a in (sim.x, sim.y, sim.phi, sim.w, sim.alive, sim.failed, sim.targets, sim.known, sim.truth.covered):
+        arr = np.ascontiguousarray(a)
+        h.update(str((arr.dtype.str, arr.shape)).encode())
+        h.update(arr.tobytes())
+    h.update(json.dumps(sim.radio.rng.bit_generator.state, sort_keys=True, default=str).encode())
+    h.update(str(sim.ticks).encode())
+    return h.hexdigest()
+
+
+def write_checkpoint(out: Path, cp: Checkpoint) -> None:
+    write_json_atomic(Path(out) / CHECKPOINT, cp.to_dict(), durable=True)
+
+
+def read_checkpoint(run_dir: Path | str) -> Checkpoint:
+    """The run directory's checkpoint, checked field by field against the files it names
+    (a hostile or damaged file is one ``ConfigError`` naming the field)."""
+    path = Path(run_dir) / CHECKPOINT
+    where = str(path)
+    try:
+        size = path.stat().st_size
+    except OSError:
+        raise ConfigError(where, "no checkpoint (the run wrote none: it is not a lockstep run of this version, "
+                                 "or it never reached a quiet tick; docs/reliability.md)") from None
+    if size > MAX_BYTES:
+        raise ConfigError(where, f"{size} bytes, larger than a checkpoint can be ({MAX_BYTES})")
+    try:
+        data = json.loads(path.read_bytes())
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+        raise ConfigError(where, f"not JSON ({str(exc)[:80]})") from None
+    if not isinstance(data, dict):
+        raise ConfigError(where, "must be a JSON object")
+    expected = {"schema", "run_id", "tick", "offsets", "digest"}
+    if set(data) != expected:
+        odd = sorted(set(data) ^ expected)
+        raise ConfigError(f"{where}: {odd[0][:40]}", "unknown key" if odd[0] in data else "missing")
+    if data["schema"] != SCHEMA or isinstance(data["schema"], bool):
+        raise ConfigError(f"{where}: schema", f"must be {SCHEMA}, got {str(data['schema'])[:20]}")
+    run_id = data["run_id"]
+    if not isinstance(run_id, str) or not _RUN_ID.match(run_id):
+        raise ConfigError(f"{where}: run_id", "must be 1–64 letters, digits, '_', '.' or '-'")
+    tick = data["tick"]
+    if not isinstance(tick, int) or isinstance(tick, bool) or not 0 <= tick < 10**9:
+        raise ConfigError(f"{where}: tick", f"must be an integer in [0, 1e9), got {str(tick)[:20]}")
+    digest = data["digest"]
+    if not isinstance(digest, str) or not _DIGEST.match(digest):
+        raise ConfigError(f"{where}: digest", "must be 64 lower-case hex digits")
+    offsets = data["offsets"]
+    if not isinstance(offsets, dict) or set(offsets) != set(RECORDED):
+        raise ConfigError(f"{where}: offsets", f"must name exactly {', '.join(RECORDED)}")
+    for name in RECORDED:
+        n = offsets[name]
+        if not isinstance(n, int) or isinstance(n, bool) or n < 0:
+            raise ConfigError(f"{where}: offsets.{name}", f"must be a byte offset (integer ≥ 0), got {str(n)[:20]}")
+        try:
+            have = (Path(run_dir) / name).stat().st_size
+        except OSError:
+            raise ConfigError(f"{where}: offsets.{name}", "the file is missing from the run directory") from None
+        if n > have:
+            raise ConfigError(f"{where}: offsets.{name}", f"{n} is past the end of the file ({have} bytes)")
+    return Checkpoint(run_id, tick, dict(offsets), digest)
+
+
+def rebuild(spec: MissionSpec, cp: Checkpoint, where: str = CHECKPOINT) -> InprocEngine:
+    """The whole run at the end of tick ``cp.tick``, flown in this process and checked
+    against the checkpoint's digest."""
+    from .engine import InprocEngine
+
+    if cp.tick >= spec.max_ticks:
+        raise ConfigError(f"{where}: tick", f"{cp.tick} is the mission's last tick: nothing is left to resume")
+    engine = InprocEngine(spec)
+    engine.advance(cp.tick)
+    if state_digest(engine.sim) != cp.digest:
+        raise ConfigError(f"{where}: digest", f"the state rebuilt from the scenario and seed at tick {cp.tick} is "
+                                              "not the one recorded (another scenario.json, or another version)")
+    return engine
+
+
+def rebuild_core(spec: MissionSpec, uav: int, tick: int) -> AgentCore:
+    """One agent's core at the end of tick ``tick``: the whole run flown in this process."""
+    from .engine import InprocEngine
+
+    if not 0 <= tick < spec.max_ticks:
+        raise ConfigError("--resume-at", f"must be a tick in [0, {spec.max_ticks}), got {tick}")
+    engine = InprocEngine(spec)
+    engine.advance(tick)
+    core = engine.agents.get(uav)
+    if core is None or not engine.sim.alive[uav]:
+        raise ConfigError("--resume-at", f"UAV {uav} is not flying at tick {tick}")
+    return core
