@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench clean
+.PHONY: run test lint bench clean nemesis
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -17,6 +17,10 @@ run: $(STAMP)
 
 test: $(STAMP) lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
+
+# the long seeded fault run (about 10 minutes), outside the default suite
+nemesis: $(STAMP)
+	$(BIN)/python -m pytest -m nemesis $(PYTEST_ARGS)
 
 lint: $(STAMP)
 	$(BIN)/ruff check antiflock_agents sim_world deploy tests bench

@@ -20,6 +20,7 @@ import collections
 import contextlib
 import json
 import logging
+import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from typing import Any, Generic, TypeVar
@@ -46,6 +47,7 @@ class LivelinessChange:
     key: str
     alive: bool
     connected: bool = True  # a loss: whether this session still had its router once the loss had settled
+    at: float = 0.0  # time.monotonic() when it was handed over
 
 
 class BoundedQueue(Generic[T]):
@@ -225,14 +227,14 @@ class ZenohBus:
             now = self.loop.time()
             while held and held[0][0] <= now:
                 _, k, alive = held.popleft()
-                queue.offer(LivelinessChange(k, alive, alive or self.connected()))
+                queue.offer(LivelinessChange(k, alive, alive or self.connected(), time.monotonic()))
             if held:
                 self.loop.call_at(held[0][0], release)
 
         def arrive(change: tuple[str, bool]) -> None:  # on the loop
             k, alive = change
             if alive and not held:
-                queue.offer(LivelinessChange(k, True))
+                queue.offer(LivelinessChange(k, True, True, time.monotonic()))
                 return
             if len(held) >= cap:  # a flood of token changes: as a full queue would
                 queue.received += 1

@@ -20,6 +20,7 @@ from .commands import (
     cmd_experiment,
     cmd_host,
     cmd_monitor,
+    cmd_nemesis,
     cmd_params,
     cmd_router,
     cmd_run,
@@ -121,6 +122,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="BENCHMARKING ONLY: start the children without address-space randomisation "
                         "(docs/deploy.md); never on a network you do not trust")
     r.add_argument("--out", help="run directory (default runs/<timestamp>-…)")
+    r.add_argument("--run-id", type=_run_id, help="the run's Zenoh namespace (default: made from the time)")
     r.add_argument("--resume", metavar="RUN-DIR",
                    help="continue this killed lockstep run from its checkpoint, with its own scenario "
                         "(docs/reliability.md)")
@@ -208,6 +210,18 @@ def build_parser() -> argparse.ArgumentParser:
     _zenoh_args(mo)
     mo.set_defaults(func=cmd_monitor)
 
+    ne = sub.add_parser("nemesis", help="a seeded schedule of faults over a long lockstep run, invariants checked "
+                                         "after it (docs/reliability.md)")
+    ne.add_argument("--seed", type=_number(0, 2**32 - 1, integer=True), default=1,
+                    help="the scenario's seed and the schedule's (default 1)")
+    ne.add_argument("--duration", type=_number(0, 10**6, lo_open=True), default=600.0,
+                    help="simulated seconds (default 600)")
+    ne.add_argument("--uavs", type=_number(2, 64, integer=True), default=5, help="agent processes (default 5)")
+    ne.add_argument("--faults", type=_number(1, 10**4, integer=True), default=10,
+                    help="faults, one per slot of at least 30 simulated seconds (default 10)")
+    ne.add_argument("--out", help="output directory (default runs/nemesis-<seed>-<timestamp>)")
+    ne.set_defaults(func=cmd_nemesis)
+
     h = sub.add_parser("host", help="per-machine supervisor: run this machine's agents, inject their failures")
     h.add_argument("--scenario", help="resolved scenario JSON, the run's scenario.json (default: ask the "
                                       "run's world over Zenoh and keep a copy in the log directory)")
@@ -258,11 +272,11 @@ def _interrupt(signum: int, frame: object) -> None:
 
 #: commands that open Zenoh sessions, and the runtime their processes get (see main)
 
-SESSION_COMMANDS = {"run", "router", "world", "agent", "host", "monitor", "experiment"}
+SESSION_COMMANDS = {"run", "router", "world", "agent", "host", "monitor", "experiment", "nemesis"}
 #: commands whose long waits end on SIGTERM/SIGHUP as on Ctrl-C (the asyncio ones, the
 #: router and the host handle signals themselves)
 
-INTERRUPTIBLE = {"run", "monitor", "experiment"}
+INTERRUPTIBLE = {"run", "monitor", "experiment", "nemesis"}
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Parse, read the environment once, dispatch, and map every deliberate error

@@ -90,7 +90,7 @@ def cmd_run(a: argparse.Namespace) -> int:
             s = run_distributed(spec, out, clock=sc.clock, speed=sc.speed, connect=a.connect or (),
                                 progress=None if a.quiet else prog.simple, fixed_layout=a.fixed_layout,
                                 zenoh_args=_zenoh_passthrough(a), child_env=a.env.for_children(),
-                                secure=_secure(a))
+                                secure=_secure(a), run_id=a.run_id)
     except KeyboardInterrupt:
         prog.done()
         print(f"antiflock: interrupted; everything up to the last complete tick is in {out}/", file=sys.stderr)
@@ -141,7 +141,7 @@ def _resume_run(a: argparse.Namespace) -> int:
         s = run_distributed(spec, out, clock="lockstep", connect=a.connect or (),
                             progress=None if a.quiet else prog.simple, fixed_layout=a.fixed_layout,
                             zenoh_args=_zenoh_passthrough(a), child_env=a.env.for_children(), secure=_secure(a),
-                            resume=cp)
+                            resume=cp, run_id=a.run_id)
     except KeyboardInterrupt:
         prog.done()
         print(f"antiflock: interrupted; everything up to the last complete tick is in {out}/", file=sys.stderr)
@@ -371,6 +371,29 @@ def _web(a: argparse.Namespace) -> int:
     with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C (or SIGTERM) ends serving cleanly
         web.serve_forever()
     return 0
+
+def cmd_nemesis(a: argparse.Namespace) -> int:
+    import asyncio
+
+    from .nemesis import make_schedule, run_nemesis
+
+    make_schedule(a.seed, a.duration, a.uavs, a.faults)  # its errors before anything starts
+    out = _writable_dir(a.out or Path("runs") / f"nemesis-{a.seed}-{_dt.datetime.now():%Y%m%d-%H%M%S}", "--out")
+    print(f"antiflock nemesis: seed {a.seed}, {a.uavs} UAVs, {a.duration:g} s, {a.faults} faults, writing {out}/",
+          file=sys.stderr)
+    try:
+        r = asyncio.run(run_nemesis(a.seed, a.duration, a.uavs, a.faults, out))
+    except KeyboardInterrupt:
+        print(f"antiflock nemesis: interrupted; what was recorded is in {out}/", file=sys.stderr)
+        return 130
+    bad = {k: v for k, v in r["invariants"].items() if v != "ok"}
+    print(f"antiflock nemesis: {sum(r['faults_injected'].values())} faults injected "
+          f"({', '.join(f'{k} {v}' for k, v in sorted(r['faults_injected'].items()))}), "
+          f"{r['ticks_recorded']}/{r['ticks_expected']} ticks recorded, data lost: {r['data_lost']}, "
+          f"{r['wall_s']:g} s wall; " + ("every invariant holds" if not bad else
+                                         "; ".join(f"{k}: {v[0]}" for k, v in bad.items())), file=sys.stderr)
+    print(str(out / "nemesis.json"))
+    return 0 if r["ok"] else 3
 
 def cmd_monitor(a: argparse.Namespace) -> int:
     from .monitor import monitor_live, show_finished

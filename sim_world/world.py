@@ -162,6 +162,8 @@ class WorldSim:
                 self.event(k, "partitioned", groups=[list(g) for g in ev.groups])
             elif ev.kind == "heal":
                 self.radio.partition = {}
+                # every UAV flying is back in touch with the others: measure how long maps take
+                self._rejoining.update({int(i): k for i in np.flatnonzero(self.alive & ~self.failed)})
                 self.event(k, "healed")
             else:
                 self.event(k, f"inject_{ev.kind}", uav=ev.uav)

@@ -142,6 +142,7 @@ class _World:
         self.answer_bytes: dict[int, bytes] = {}  # uav → that command as received (an identical resend is no conflict)
         self.sent: dict[int, bytes] = {}  # uav → the tick message of the current tick (resent after a lost link)
         self.link_lost = False  # token losses are held: this world may have lost its link (settled by _recover)
+        self.recovered_at = 0.0  # when the last recovery settled who is there
         self.router_down = False  # this world saw its router gone (router_lost recorded, router_back not yet)
         self.last_beat = time.monotonic()  # the heartbeat: when this process last ran
         self.last_stall = 0.0  # when it last found itself stalled (frozen, starved) for longer than STALL_S
@@ -241,6 +242,8 @@ class _World:
             # "bound" is handled where a process event waits for it
 
     def _on_liveliness(self, k: int, ch: LivelinessChange) -> None:
+        if not ch.alive and ch.at < self.recovered_at:
+            return  # a loss a recovery has since settled (by asking the router who is there)
         if not ch.alive and (not ch.connected or self._stalled_since(time.monotonic() - AFTER_STALL_S)):
             # this world lost its router (the router died, or this process was frozen past its
             # lease and the router dropped it; thawed, it reconnects at once): every remote
@@ -399,6 +402,7 @@ class _World:
         seemed present is bound — and go on. Past the grace the run ends (``router_lost``).
         A link lost again while settling starts over."""
         present: set[tuple[int, str]] = set()
+        asked = 0.0
         while True:
             if not self.bus.connected():
                 self._router_down()
@@ -416,6 +420,7 @@ class _World:
             deadline = time.monotonic() + self.cfg.settle_s
             settled = False
             while self.bus.connected():
+                asked = time.monotonic()  # the answer reflects every loss handed over before this
                 keys = await asyncio.to_thread(self.bus.tokens, self.keys.all_agents_alive, 1.0)
                 if not self.bus.connected():
                     break  # the answer may be empty for want of a router, not of agents
@@ -428,6 +433,7 @@ class _World:
             if settled:
                 break
         self.link_lost = False
+        self.recovered_at = asked
         k = self.k
         for i, z in sorted(expected.items()):
             if (i, z) not in present and z is not None:
