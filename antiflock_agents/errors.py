@@ -79,3 +79,10 @@ class ClaimError(AntiflockError):
 
 class RunError(AntiflockError, RuntimeError):
     """A run could not be carried out (a child failed to start, a supervisor never answered)."""
+
+
+class Interrupted(AntiflockError):
+    """A signal ended a long computation that could not be awaited (rebuilding a resumed run's
+    state): nothing was written; the process exits with 130."""
+
+    exit_code = 130

@@ -17,14 +17,17 @@ process: this one was replaced and waits for the end).
 Ticks: the world sends ``TickMsg`` (pose + delivered beacons). If several are queued
 (the agent was frozen or slow), beacons of all of them are merged and only the newest
 tick is answered — a late answer would be useless to the world anyway. A tick must be
-newer than every tick seen before and inside the mission; a second message for a tick
-already seen, or one older than it, is counted as an *integrity* problem (something
-other than this run's world is sending), reported in the agent's telemetry. In a
+newer than every tick seen before and inside the mission; a second, different message for
+a tick already seen, or one older than it, is counted as an *integrity* problem (something
+other than this run's world is sending), reported in the agent's telemetry. The same tick
+again byte for byte is the world asking again after it lost its link: the same answer is
+sent again (at most ``MAX_RESENDS`` times). In a
 lockstep run beacons arrive only inside ticks: a radio message is rejected.
 
 Exit status: 0 after the world's "ended" or a signal (SIGTERM/SIGINT; 130 if it came
 while the scenario was still being asked for); 3 when the world
-disappears (liveliness lost, and not back within ``world_grace_s``) mid-mission; 4 when
+disappears (liveliness lost, and not back within ``world_grace_s``, 30 s: a frozen world
+may come back) mid-mission; 4 when
 no world appears within ``world_timeout``; 5 when another process holds the UAV id. An
 agent that lost its router (frozen past its lease) sees the world's token vanish too: it
 waits up to ``world_timeout`` for Zenoh to reconnect instead of leaving.
@@ -38,6 +41,7 @@ import json
 import logging
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -48,7 +52,7 @@ from .beacon import Beacon
 from .bus import BoundedQueue, LivelinessChange, Received, ZenohBus
 from .core import AgentCore, Pose
 from .coverage import encode_delta, max_encoded_delta
-from .errors import ClaimError, ConfigError, ProtocolError, RunError
+from .errors import ClaimError, ConfigError, Interrupted, ProtocolError, RunError
 from .geometry import Grid
 from .keys import RunKeys
 from .mission import MissionSpec
@@ -457,8 +461,14 @@ async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
     """Run one agent until the mission ends; returns its exit status (module docstring)."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
+    halt = threading.Event()  # the same signal, for a rebuild running in a thread
+
+    def on_signal() -> None:
+        stop.set()
+        halt.set()
+
     for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
+        loop.add_signal_handler(sig, on_signal)
     bus = ZenohBus(zconf)
     code = EXIT_OK
     agent: _Agent | None = None
@@ -484,7 +494,12 @@ async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
         if cfg.resume_at is not None:  # before the token: the world waits for it, not for the rebuild
             from sim_world.checkpoint import rebuild_core  # the one place the agent flies the whole run
 
-            agent.core = await asyncio.to_thread(rebuild_core, spec, cfg.uav, cfg.resume_at)
+            log.info("uav %d rebuilding its state at tick %d", cfg.uav, cfg.resume_at)
+            try:
+                agent.core = await asyncio.to_thread(rebuild_core, spec, cfg.uav, cfg.resume_at, halt.is_set)
+            except Interrupted:
+                print(f"antiflock agent {cfg.uav}: interrupted (while rebuilding its state)", file=sys.stderr)
+                return EXIT_SIGNAL
             agent.last_tick = cfg.resume_at
             log.info("uav %d rebuilt its state at tick %d", cfg.uav, cfg.resume_at)
         await agent.claim()

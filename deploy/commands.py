@@ -58,39 +58,52 @@ def cmd_run(a: argparse.Namespace) -> int:
     from .plots import plot_run
     from .scenario import preflight
 
-    if a.resume:
-        return _resume_run(a)
-    sc = _scenario_from_args(a)
-    if sc.engine == "inproc" and (sc.clock != "lockstep" or a.connect or a.secure):
-        raise ConfigError("engine", "--clock realtime, --connect and --secure need --engine zenoh")
-    spec = sc.spec
-    preflight(spec)
-    if sc.engine == "zenoh":
-        _zenoh_conf(a, "client")  # the Zenoh options the children get: checked here, before they start
-        sd = _secure(a)
-        if sd is not None:  # every identity the run needs, checked before anything starts
-            for who in ("router", "world", "host-local", *(f"agent-{i}" for i in range(spec.max_uavs))):
-                sd.check_identity(who)
-        from .launcher import MAX_PROCESSES
+    cp = None
+    if a.resume:  # a killed lockstep run, continued with its own scenario
+        given = [f"--{k.replace('_', '-')}" for k in (
+            "scenario", "engine", "clock", "uavs", "seed", "duration", "deadline", "policy", "radio_loss",
+            "radio_bandwidth", "radio_latency", "target", "obstacles", "set", "out", "speed")
+            if getattr(a, k, None) not in (None, [], False)]
+        if given:
+            raise ConfigError(given[0], "cannot be given with --resume: the run continues with its own scenario")
+        out, spec, cp = _resumable(a.resume)
+        _zenoh_conf(a, "client")
+        engine, clock, speed = "zenoh", "lockstep", 1.0
+        print(f"antiflock: resuming {out}/ after tick {cp.tick} ({spec.uavs} UAVs, seed {spec.seed})",
+              file=sys.stderr)
+    else:
+        sc = _scenario_from_args(a)
+        engine, clock, speed = sc.engine, sc.clock, sc.speed
+        if engine == "inproc" and (clock != "lockstep" or a.connect or a.secure):
+            raise ConfigError("engine", "--clock realtime, --connect and --secure need --engine zenoh")
+        spec = sc.spec
+        preflight(spec)
+        if engine == "zenoh":
+            _zenoh_conf(a, "client")  # the Zenoh options the children get: checked here, before they start
+            sd = _secure(a)
+            if sd is not None:  # every identity the run needs, checked before anything starts
+                for who in ("router", "world", "host-local", *(f"agent-{i}" for i in range(spec.max_uavs))):
+                    sd.check_identity(who)
+            from .launcher import MAX_PROCESSES
 
-        _check_speed(sc.speed)
-        if spec.max_uavs > MAX_PROCESSES:
-            raise ConfigError("--uavs", f"{spec.max_uavs} agent processes exceed the limit of {MAX_PROCESSES} on "
-                                        f"one machine (use --engine inproc, or hosts on several machines)")
-    out = _writable_dir(a.out if a.out else Path("runs") / (
-        _dt.datetime.now().strftime("%Y%m%d-%H%M%S") + f"-{spec.name}-n{spec.uavs}-s{spec.seed}-{sc.engine}"),
-        "--out")
-    print(f"antiflock: {spec.name}: {spec.uavs} UAVs, seed {spec.seed}, engine {sc.engine}"
-          f"{f' ({sc.clock})' if sc.engine == 'zenoh' else ''}, writing {out}/", file=sys.stderr)
+            _check_speed(speed)
+            if spec.max_uavs > MAX_PROCESSES:
+                raise ConfigError("--uavs", f"{spec.max_uavs} agent processes exceed the limit of {MAX_PROCESSES} on "
+                                            f"one machine (use --engine inproc, or hosts on several machines)")
+        out = _writable_dir(a.out if a.out else Path("runs") / (
+            _dt.datetime.now().strftime("%Y%m%d-%H%M%S") + f"-{spec.name}-n{spec.uavs}-s{spec.seed}-{engine}"),
+            "--out")
+        print(f"antiflock: {spec.name}: {spec.uavs} UAVs, seed {spec.seed}, engine {engine}"
+              f"{f' ({clock})' if engine == 'zenoh' else ''}, writing {out}/", file=sys.stderr)
     prog = Progress(target=spec.stop_coverage or 1.0)
     try:
-        if sc.engine == "inproc":
+        if engine == "inproc":
             s = InprocEngine(spec, out=out, progress=None if a.quiet else prog).run().summary
         else:
-            s = run_distributed(spec, out, clock=sc.clock, speed=sc.speed, connect=a.connect or (),
+            s = run_distributed(spec, out, clock=clock, speed=speed, connect=a.connect or (),
                                 progress=None if a.quiet else prog.simple, fixed_layout=a.fixed_layout,
                                 zenoh_args=_zenoh_passthrough(a), child_env=a.env.for_children(),
-                                secure=_secure(a), run_id=a.run_id)
+                                secure=_secure(a), run_id=a.run_id, resume=cp)
     except KeyboardInterrupt:
         prog.done()
         print(f"antiflock: interrupted; everything up to the last complete tick is in {out}/", file=sys.stderr)
@@ -122,39 +135,6 @@ def _resumable(run_dir: str) -> tuple[Path, MissionSpec, Any]:
     cp = read_checkpoint(out)
     spec = read_scenario(_load_scenario_json(str(out / "scenario.json")), None, str(out / "scenario.json"))
     return out, spec, cp
-
-def _resume_run(a: argparse.Namespace) -> int:
-    from .launcher import run_distributed
-    from .plots import plot_run
-
-    given = [f"--{k.replace('_', '-')}" for k in ("scenario", "engine", "clock", "uavs", "seed", "duration", "deadline",
-                                                  "policy", "radio_loss", "radio_bandwidth", "radio_latency",
-                                                  "target", "obstacles", "set", "out", "speed")
-             if getattr(a, k, None) not in (None, [], False)]
-    if given:
-        raise ConfigError(given[0], "cannot be given with --resume: the run continues with its own scenario")
-    out, spec, cp = _resumable(a.resume)
-    _zenoh_conf(a, "client")
-    print(f"antiflock: resuming {out}/ after tick {cp.tick} ({spec.uavs} UAVs, seed {spec.seed})", file=sys.stderr)
-    prog = Progress(target=spec.stop_coverage or 1.0)
-    try:
-        s = run_distributed(spec, out, clock="lockstep", connect=a.connect or (),
-                            progress=None if a.quiet else prog.simple, fixed_layout=a.fixed_layout,
-                            zenoh_args=_zenoh_passthrough(a), child_env=a.env.for_children(), secure=_secure(a),
-                            resume=cp, run_id=a.run_id)
-    except KeyboardInterrupt:
-        prog.done()
-        print(f"antiflock: interrupted; everything up to the last complete tick is in {out}/", file=sys.stderr)
-        return 130
-    prog.done()
-    if not a.no_plots:
-        plot_run(out)
-    print(str(out))
-    if not s.get("complete"):
-        why = "; ".join(s.get("incomplete_because") or [f"ended by {s.get('end_reason')}"])
-        print(f"antiflock: the run is not complete: {why} (summary.json: incomplete_because)", file=sys.stderr)
-        return 3
-    return 0
 
 def _zenoh_passthrough(a: argparse.Namespace) -> list[str]:
     """The ``--zenoh-config`` and ``--cfg`` options, for the children of a run or a host."""

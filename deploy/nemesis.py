@@ -48,7 +48,7 @@ from antiflock_agents.bus import BoundedQueue, Received, ZenohBus, zenoh_config
 from antiflock_agents.errors import ConfigError, RunError
 from antiflock_agents.keys import RunKeys
 
-from .procs import Child, ProcessGroup, free_port, python_cmd
+from .procs import Child, ProcessGroup, free_port, live_processes, python_cmd
 
 __all__ = ["KINDS", "Fault", "check", "make_schedule", "run_nemesis", "scenario_toml"]
 
@@ -173,21 +173,6 @@ class _Watch:
             self.bus = None
 
 
-def _live(marker: str) -> list[tuple[int, str]]:
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            raw = Path(f"/proc/{pid}/cmdline").read_bytes()
-            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-        except (OSError, IndexError):
-            continue
-        if marker.encode() in raw and state != "Z":
-            found.append((int(pid), raw.replace(b"\0", b" ").decode(errors="replace")))
-    return found
-
-
 async def _router(pg: ProcessGroup, ep: str, name: str) -> Child:
     r = pg.start(name, python_cmd("router", "--listen", ep), pipe_stdout=True)
     await asyncio.to_thread(r.wait_line, lambda s: s.startswith("READY"), 30)
@@ -232,7 +217,7 @@ async def run_nemesis(seed: int, duration_s: float, uavs: int, faults: int, out:
                 router = await _router(pg, ep, f"router-{len(done)}")
                 done.append({"kind": "router", "tick": watch.tick, "outage_s": f.outage_s})
             else:
-                worlds = [pid for pid, cmd in _live(str(run_dir)) if cmd.startswith("antiflock world")]
+                worlds = [pid for pid, cmd in live_processes(str(run_dir)) if cmd.startswith("antiflock world")]
                 if len(worlds) != 1:
                     raise RunError(f"nemesis: expected one world process of {run_dir}, found {len(worlds)}")
                 os.kill(worlds[0], signal.SIGKILL)
@@ -243,7 +228,7 @@ async def run_nemesis(seed: int, duration_s: float, uavs: int, faults: int, out:
         await watch.until_tick(10**9, launcher)  # the events still in flight
     finally:
         watch.close()
-        pg.stop_all(grace=3)
+        pg.stop_all(grace=15)  # a launcher stops its own children first
     report = check(spec, schedule, run_dir, out, watch.events, done, rc, ep)
     report["wall_s"] = round(time.monotonic() - t0, 1)
     from sim_world.recording import write_json_atomic
@@ -326,7 +311,7 @@ def check(spec: Any, schedule: list[Fault], run_dir: Path, out: Path, seen: list
         except (OSError, ValueError, IndexError):
             break
         ours.add(pid)
-    left = [(p, c) for marker in (str(out), endpoint) for p, c in _live(marker) if p not in ours]
+    left = [(p, c) for marker in (str(out), endpoint) for p, c in live_processes(marker) if p not in ours]
     if left:
         problems["no_orphan"].append(f"{len(left)} processes left: {left[0][1][:120]}")
     injected: dict[str, int] = {}

@@ -104,6 +104,23 @@ def die_with_parent() -> int | None:
     return int(owner)
 
 
+def live_processes(marker: str) -> list[tuple[int, str]]:
+    """(pid, command line) of every live process but this one whose command line mentions
+    ``marker`` (zombies excluded): what a run may have left behind."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit() or int(pid) == os.getpid():
+            continue
+        try:
+            raw = Path(f"/proc/{pid}/cmdline").read_bytes()
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except (OSError, IndexError):
+            continue
+        if marker.encode() in raw and state != "Z":
+            found.append((int(pid), raw.replace(b"\0", b" ").decode(errors="replace")))
+    return found
+
+
 def python_cmd(*args: str) -> list[str]:
     """Run the antiflock CLI with this interpreter (works in a venv and uninstalled)."""
     return [sys.executable, "-m", "deploy.cli", *args]

@@ -31,6 +31,7 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -135,7 +136,8 @@ def read_checkpoint(run_dir: Path | str) -> Checkpoint:
     return Checkpoint(run_id, tick, dict(offsets), digest)
 
 
-def rebuild(spec: MissionSpec, cp: Checkpoint, where: str = CHECKPOINT) -> InprocEngine:
+def rebuild(spec: MissionSpec, cp: Checkpoint, where: str = CHECKPOINT,
+            halted: Callable[[], bool] | None = None) -> InprocEngine:
     """The whole run at the end of tick ``cp.tick``, flown in this process and checked
     against the checkpoint's digest."""
     from .engine import InprocEngine
@@ -143,21 +145,21 @@ def rebuild(spec: MissionSpec, cp: Checkpoint, where: str = CHECKPOINT) -> Inpro
     if cp.tick >= spec.max_ticks:
         raise ConfigError(f"{where}: tick", f"{cp.tick} is the mission's last tick: nothing is left to resume")
     engine = InprocEngine(spec)
-    engine.advance(cp.tick)
+    engine.advance(cp.tick, halted)
     if state_digest(engine.sim) != cp.digest:
         raise ConfigError(f"{where}: digest", f"the state rebuilt from the scenario and seed at tick {cp.tick} is "
                                               "not the one recorded (another scenario.json, or another version)")
     return engine
 
 
-def rebuild_core(spec: MissionSpec, uav: int, tick: int) -> AgentCore:
+def rebuild_core(spec: MissionSpec, uav: int, tick: int, halted: Callable[[], bool] | None = None) -> AgentCore:
     """One agent's core at the end of tick ``tick``: the whole run flown in this process."""
     from .engine import InprocEngine
 
     if not 0 <= tick < spec.max_ticks:
         raise ConfigError("--resume-at", f"must be a tick in [0, {spec.max_ticks}), got {tick}")
     engine = InprocEngine(spec)
-    engine.advance(tick)
+    engine.advance(tick, halted)
     core = engine.agents.get(uav)
     if core is None or not engine.sim.alive[uav]:
         raise ConfigError("--resume-at", f"UAV {uav} is not flying at tick {tick}")

@@ -17,7 +17,7 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.core import AgentCore
-from antiflock_agents.errors import ConfigError
+from antiflock_agents.errors import ConfigError, Interrupted
 from antiflock_agents.mission import Event, MissionSpec
 
 from .metrics import GroundTruth, TickMetrics
@@ -105,11 +105,14 @@ class InprocEngine:
             self.progress(m)
         return end
 
-    def advance(self, through: int) -> None:
+    def advance(self, through: int, halted: Callable[[], bool] | None = None) -> None:
         """Fly ticks 0 … ``through`` and stop there, the run not ended: the state a resumed
         lockstep run continues from (a lockstep run is a pure function of its scenario and
-        seed). ``ConfigError`` if the mission ends before."""
+        seed). ``ConfigError`` if the mission ends before. ``halted`` is asked every tick (a
+        computation in a thread cannot be cancelled; a signal sets it): ``Interrupted``."""
         for k in range(through + 1):
+            if halted is not None and halted():
+                raise Interrupted(f"interrupted while rebuilding the run's state (at tick {k} of {through})")
             if self._tick(k):
                 raise ConfigError("tick", f"the mission ends at tick {k}, before tick {through}")
 

@@ -220,17 +220,25 @@ class WorldSim:
         self.event(k, "uav_spawned", uav=i, x=float(x), y=float(y), phi=float(phi))
         return i
 
+    def _disk(self) -> int:
+        """Cells of one sensor disk: what a UAV in flight may know more than another."""
+        p = self.spec.params
+        return int(np.pi * (p.Rs / p.cell) ** 2) + 1
+
+    def _near(self, i: int, among: np.ndarray) -> np.ndarray:
+        """The UAVs of ``among`` (a mask) within radio range of UAV ``i``, ``i`` left out."""
+        d = np.hypot(self.x - self.x[i], self.y - self.y[i])
+        near = np.flatnonzero(among & (d < self.spec.params.Rc))
+        return near[near != i]
+
     def _check_recovery(self, k: int) -> None:
         """A restarted UAV has recovered its map when it knows at least as many cells as
         every live UAV within radio range, less one sensor disk (still in flight)."""
-        p = self.spec.params
-        disk = int(np.pi * (p.Rs / p.cell) ** 2) + 1
+        disk = self._disk()
         for i, k0 in list(self._recovering.items()):
             if not self.alive[i]:
                 continue
-            d = np.hypot(self.x - self.x[i], self.y - self.y[i])
-            near = np.flatnonzero(self.alive & (d < p.Rc))
-            near = near[near != i]
+            near = self._near(i, self.alive)
             if near.size and self.known[i] >= self.known[near].max() - disk:
                 del self._recovering[i]
                 self.recoveries.append(k - k0)
@@ -241,14 +249,11 @@ class WorldSim:
         map) and its neighbours have reconverged when each of them knows as many cells as the
         rejoined one and it as many as each of them, within one sensor disk (still in flight).
         Equal counts are what converged maps must show; they do not prove the same cells."""
-        p = self.spec.params
-        disk = int(np.pi * (p.Rs / p.cell) ** 2) + 1
+        disk = self._disk()
         for i, k0 in list(self._rejoining.items()):
             if not self.alive[i]:
                 continue
-            d = np.hypot(self.x - self.x[i], self.y - self.y[i])
-            near = np.flatnonzero(self.alive & ~self.failed & (d < p.Rc))  # flying and reachable
-            near = near[near != i]
+            near = self._near(i, self.alive & ~self.failed)  # flying and reachable
             if near.size and bool(np.all(np.abs(self.known[near] - self.known[i]) <= disk)):
                 del self._rejoining[i]
                 self.reconvergences.append(k - k0)

@@ -4,8 +4,9 @@ Shape: a thin I/O shell around two pure pieces — :class:`~sim_world.world.Worl
 tick of the world) and :class:`~sim_world.roster.Roster` (the world's view of each agent
 process, a state machine with a transition table). The shell is one ``asyncio.TaskGroup``:
 the mission (waiting for agents, the clock loop, collecting reports), a telemetry reader,
-and a stopper that ends the group on SIGTERM/SIGINT, so that a signal reaches every wait,
-whatever the phase. Inbound traffic comes on separate bounded queues: control (commands and
+a heartbeat (it notices when this process could not run: frozen, starved) and a stopper
+that ends the group on SIGTERM/SIGINT, so that a signal reaches every wait, whatever the
+phase. Inbound traffic comes on separate bounded queues: control (commands and
 liveliness, in arrival order), agent telemetry, reports and supervisor replies, so that
 control traffic never waits behind telemetry.
 
@@ -13,7 +14,14 @@ Every input is checked where it arrives (docs/protocol.md, Validation): the key 
 UAV of this run, the payload must decode, the sender must be the process bound to that UAV
 (its Zenoh id), a command must answer the tick asked and carry the pose the world sent. What
 fails is counted by reason and ignored; what only a forger or a second sender could cause
-(two answers for one tick) is an *incident* that leaves the run incomplete.
+(two different answers for one tick) is an *incident* that leaves the run incomplete. An
+answer identical byte for byte to one already taken is nothing new (the agent answers a
+resent tick again).
+
+Faults of the infrastructure (docs/reliability.md): a world that lost its router, or that
+was frozen past its lease, pauses and recovers (waits for the router up to
+``router_grace_s``, asks the router who is there, resends the current tick byte for byte);
+the lockstep world writes checkpoints (sim_world/checkpoint.py) and can resume from one.
 
 Lockstep (``clock = "lockstep"``), per tick k:
   1. carry out the scenario's process events of tick k (the supervisors act, the world
@@ -39,6 +47,7 @@ import json
 import logging
 import os
 import signal
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -148,6 +157,7 @@ class _World:
         self.last_stall = 0.0  # when it last found itself stalled (frozen, starved) for longer than STALL_S
         self.tg: asyncio.TaskGroup | None = None
         self.recovering: asyncio.Task[None] | None = None
+        self.halt = threading.Event()  # set by a signal: ends a rebuild (a thread cannot be cancelled)
         self.start_tick = 0  # the first tick this process flies (K + 1 when it resumes from tick K)
         self.rebuilt: dict[int, AgentCore] = {}  # resuming: the world's own copy of each agent's rebuilt core
         self.checkpoints = 0
@@ -167,7 +177,8 @@ class _World:
         the run directory from there (what was written after it goes)."""
         cp = self.cfg.resume
         assert cp is not None
-        engine = rebuild(self.spec, cp, str(self.cfg.out / "checkpoint.json"))
+        log.info("rebuilding the run's state at tick %d", cp.tick)
+        engine = rebuild(self.spec, cp, str(self.cfg.out / "checkpoint.json"), self.halt.is_set)
         sim = self.sim = engine.sim
         sim.engine = "zenoh"
         sim.rec = RunRecorder(self.cfg.out, {}, resume=cp.offsets)
@@ -849,10 +860,17 @@ async def run_world(spec: MissionSpec, cfg: WorldConfig, zconf: zenoh.Config) ->
     :class:`ClaimError` (nothing written) when the run already has a live world."""
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
+    halt = threading.Event()  # the same signal, for a rebuild running in a thread
+
+    def on_signal() -> None:
+        stop.set()
+        halt.set()
+
     for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
+        loop.add_signal_handler(sig, on_signal)
     bus = ZenohBus(zconf)
     w = _World(spec, cfg, bus)
+    w.halt = halt
     reason, detail = "error", ""
     try:
         await asyncio.to_thread(w.claim)

@@ -173,3 +173,32 @@ async def test_a_killed_world_resumes_and_the_run_is_byte_identical_to_the_unint
     assert kinds.count("run_started") == 1 and kinds.count("run_resumed") == 1 and kinds.count("run_ended") == 1
     assert [e["tick"] for e in events if e["event"] == "uav_restarted"] == [400]
     assert (out / "logs").is_dir() and (out / f"logs-resume-{cp.tick}").is_dir()  # the killed run's logs are kept
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("role", ["agent", "world"])
+async def test_a_signal_ends_a_rebuild_at_once(tmp_path, pg, role):
+    """Rebuilding a long run's state is a computation in a thread: SIGTERM still ends it
+    within a second (exit 130, one line), and nothing is written."""
+    spec = MissionSpec(seed=5, duration_s=20000.0, stop_coverage=None)
+    run = _run_dir(tmp_path, (10**6, 10**6, 10**6))
+    (run / "scenario.json").write_text(json.dumps(spec.to_dict()))
+    write_checkpoint(run, Checkpoint("r-1", 90_000, dict.fromkeys(RECORDED, 10), DIGEST))
+    before = {p.name: p.stat().st_size for p in run.iterdir()}
+    async with asyncio.timeout(60):
+        ep = f"tcp/127.0.0.1:{free_port()}"
+        r = pg.start("router", python_cmd("router", "--listen", ep), pipe_stdout=True)
+        await asyncio.to_thread(r.wait_line, lambda s: s.startswith("READY"), 30)
+        argv = (["agent", "--id", "1", "--scenario", str(run / "scenario.json"), "--resume-at", "90000", "-v"]
+                if role == "agent" else ["world", "--resume", str(run), "-v"])
+        with cli_child(python_cmd(*argv, "--run-id", "r-1", "--connect", ep)) as p:
+            assert p.stderr is not None
+            while "rebuilding" not in (line := await asyncio.to_thread(p.stderr.readline)):
+                assert line, "it ended before it rebuilt"
+            p.send_signal(signal.SIGTERM)
+            rc = await asyncio.to_thread(p.wait, 5)
+            rest = p.stderr.read()
+    assert rc == 130, rest
+    assert ("interrupted while rebuilding" if role == "world" else "interrupted (while rebuilding") in rest, rest
+    assert "Traceback" not in rest
+    assert {p.name: p.stat().st_size for p in run.iterdir()} == before

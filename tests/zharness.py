@@ -23,7 +23,7 @@ from typing import Any
 from antiflock_agents.bus import BoundedQueue, Received, ZenohBus, open_session, zenoh_config
 from antiflock_agents.keys import RunKeys
 from antiflock_agents.mission import MissionSpec
-from deploy.procs import ProcessGroup, python_cmd
+from deploy.procs import ProcessGroup, live_processes, python_cmd
 from sim_world.recording import write_json_atomic
 
 
@@ -61,18 +61,7 @@ def kill_leftovers(marker: str) -> None:
 
 
 def _live(marker: str) -> list[tuple[int, str]]:
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit() or int(pid) == os.getpid():
-            continue
-        try:
-            raw = Path(f"/proc/{pid}/cmdline").read_bytes()
-            stat = Path(f"/proc/{pid}/stat").read_text()
-        except OSError:
-            continue
-        if marker.encode() in raw and stat.split()[2] != "Z":
-            found.append((int(pid), raw.replace(b"\0", b" ").decode(errors="replace")))
-    return found
+    return live_processes(marker)
 
 
 class Observer:
