@@ -422,13 +422,16 @@ class _World:
                     if time.monotonic() > deadline:
                         raise _Stop("router_lost", f"no router within {self.cfg.router_grace_s:g} s")
                     await asyncio.sleep(0.1)
+            was_down = self.router_down
             if self.router_down:
                 self.router_down = False
                 log.info("the router is back at tick %d", self.k)
                 self.world.event(self.k, "router_back")
             expected = {i: v.zid for i, v in self.roster.views.items() if v.zid is not None and v.token
                         and v.state in RECIPIENTS | {"frozen", "killing", "replacing"}}
-            deadline = time.monotonic() + self.cfg.settle_s
+            # after a router restart the agents reconnect one by one: give them ``settle_s``;
+            # when the router stayed (this world stalled), its answer is the truth at once
+            deadline = time.monotonic() + (self.cfg.settle_s if was_down else 0.0)
             settled = False
             while self.bus.connected():
                 asked = time.monotonic()  # the answer reflects every loss handed over before this

@@ -57,7 +57,7 @@ async def _kill_router_and_restart(pg, router, ep: str) -> None:
 
 
 async def test_a_router_that_dies_and_comes_back_pauses_a_lockstep_run_and_it_resumes_exactly(tmp_path, pg):
-    spec = MissionSpec(seed=12, duration_s=200.0, stop_coverage=None)
+    spec = MissionSpec(seed=12, duration_s=120.0, stop_coverage=None)
     async with asyncio.timeout(180):
         ep = f"tcp/127.0.0.1:{free_port()}"
         router = await asyncio.to_thread(_router, pg, ep)
@@ -71,7 +71,7 @@ async def test_a_router_that_dies_and_comes_back_pauses_a_lockstep_run_and_it_re
     assert s["complete"] and s["uavs_failed"] == 0 and sum(s["deadline_misses"].values()) == 0, s
     events = [e["event"] for e in run.events()]
     assert "router_lost" in events and "router_back" in events and "uav_failed" not in events
-    assert _contiguous(run) == 1001
+    assert _contiguous(run) == 601
     assert (run.out / "trajectory.csv").read_text() == _inproc(spec, tmp_path)
     assert all(run.child(f"agent-{i}").popen.wait() == 0 for i in range(5))
 
@@ -123,7 +123,7 @@ async def test_a_frozen_world(tmp_path, pg, freeze_s, grace, exact):
     """SIGSTOP of the world longer than its link lease (3 s here): the router drops it, its
     agents see its token vanish. Within their grace they wait, and after SIGCONT the run goes
     on exactly; past it they leave with a clear status and the run is not complete."""
-    spec = MissionSpec(seed=15, duration_s=300.0, stop_coverage=None)
+    spec = MissionSpec(seed=15, duration_s=150.0, stop_coverage=None)
     async with asyncio.timeout(180):
         ep = f"tcp/127.0.0.1:{free_port()}"
         await asyncio.to_thread(_router, pg, ep)

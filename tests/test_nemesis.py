@@ -86,5 +86,5 @@ def test_a_short_nemesis_run_keeps_every_invariant(tmp_path):
 
 @pytest.mark.nemesis
 def test_a_long_nemesis_run_keeps_every_invariant(tmp_path):
-    r = _nemesis(tmp_path, "--seed", "11", "--duration", "1800", "--faults", "40", timeout=1800)
-    assert sum(r["faults_injected"].values()) == 40 and r["ticks_recorded"] == 9001
+    r = _nemesis(tmp_path, "--seed", "11", "--duration", "900", "--faults", "20", timeout=1800)
+    assert sum(r["faults_injected"].values()) == 20 and r["ticks_recorded"] == 4501

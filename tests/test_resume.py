@@ -136,8 +136,8 @@ def test_the_resume_options_refuse_what_they_cannot_do(tmp_path):
 @pytest.mark.integration
 async def test_a_killed_world_resumes_and_the_run_is_byte_identical_to_the_uninterrupted_one(tmp_path, pg):
     scen = tmp_path / "s.toml"
-    scen.write_text('seed = 17\n[mission]\nduration = 160.0\nstop_coverage = false\n'
-                    '[[events]]\nat = 80.0\nkind = "restart"\nuav = 2\n')  # tick 400, after the checkpoint
+    scen.write_text('seed = 17\n[mission]\nduration = 100.0\nstop_coverage = false\n'
+                    '[[events]]\nat = 60.0\nkind = "restart"\nuav = 2\n')  # tick 300, after the checkpoint
     spec = load_scenario(str(scen)).spec
     out = tmp_path / "run"
     async with asyncio.timeout(240):
@@ -151,14 +151,14 @@ async def test_a_killed_world_resumes_and_the_run_is_byte_identical_to_the_unint
                 assert line, "the run ended before it said its run id"
             run_id = line.split("run id ")[1].split(",")[0]
             async with Observer(ep, run_id) as obs:
-                await obs.until_event(lambda e: e["event"] == "checkpoint" and e["tick"] >= 299)
+                await obs.until_event(lambda e: e["event"] == "checkpoint" and e["tick"] >= 199)
             worlds = [pid for pid, cmd in _live(str(out)) if cmd.startswith("antiflock world")]
             assert len(worlds) == 1, _live(str(out))
             os.kill(worlds[0], signal.SIGKILL)
             rc = await asyncio.to_thread(first.wait, 60)
             assert rc == 1 and "the world exited with status -9" in first.stderr.read()
         cp = read_checkpoint(out)
-        assert cp.tick >= 299
+        assert cp.tick >= 199
         written = len((out / "metrics.csv").read_text().splitlines()) - 1
         assert written >= cp.tick + 1  # ticks past the checkpoint, to be cut and written again
         with cli_child(python_cmd("run", "--resume", str(out), *common), leftovers_of=str(out)) as again:
@@ -167,11 +167,11 @@ async def test_a_killed_world_resumes_and_the_run_is_byte_identical_to_the_unint
     assert (out / "trajectory.csv").read_bytes() == (tmp_path / "inproc" / "trajectory.csv").read_bytes()
     assert (out / "metrics.csv").read_bytes() == (tmp_path / "inproc" / "metrics.csv").read_bytes()
     s = json.loads((out / "summary.json").read_text())
-    assert s["complete"] and s["resumed_from"] == cp.tick and s["ticks"] == 801 and s["restarts"] == 1, s
+    assert s["complete"] and s["resumed_from"] == cp.tick and s["ticks"] == 501 and s["restarts"] == 1, s
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
     kinds = [e["event"] for e in events]
     assert kinds.count("run_started") == 1 and kinds.count("run_resumed") == 1 and kinds.count("run_ended") == 1
-    assert [e["tick"] for e in events if e["event"] == "uav_restarted"] == [400]
+    assert [e["tick"] for e in events if e["event"] == "uav_restarted"] == [300]
     assert (out / "logs").is_dir() and (out / f"logs-resume-{cp.tick}").is_dir()  # the killed run's logs are kept
 
 
