@@ -39,9 +39,7 @@ import asyncio
 import contextlib
 import json
 import logging
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -57,6 +55,7 @@ from .geometry import Grid
 from .keys import RunKeys
 from .mission import MissionSpec
 from .rejections import Rejections
+from .stopping import install_stop_signals, remove_stop_signals
 from .wire import (
     JSON,
     MSGPACK,
@@ -460,15 +459,8 @@ class _Agent:
 async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
     """Run one agent until the mission ends; returns its exit status (module docstring)."""
     loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    halt = threading.Event()  # the same signal, for a rebuild running in a thread
-
-    def on_signal() -> None:
-        stop.set()
-        halt.set()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, on_signal)
+    signals = install_stop_signals(loop)
+    stop, halt = signals.stop, signals.halt  # halt: the same signal, for a rebuild in a thread
     bus = ZenohBus(zconf)
     code = EXIT_OK
     agent: _Agent | None = None
@@ -521,7 +513,6 @@ async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
             with contextlib.suppress(Exception):  # best effort: the world may be gone
                 agent.report()
     finally:
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.remove_signal_handler(sig)
+        remove_stop_signals(loop)
         bus.close()
     return code

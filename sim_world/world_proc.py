@@ -46,7 +46,6 @@ import hashlib
 import json
 import logging
 import os
-import signal
 import threading
 import time
 from collections.abc import Callable
@@ -65,6 +64,7 @@ from antiflock_agents.errors import ClaimError, ProtocolError
 from antiflock_agents.keys import RunKeys
 from antiflock_agents.mission import PROCESS_KINDS, Event, MissionSpec
 from antiflock_agents.rejections import Rejections
+from antiflock_agents.stopping import install_stop_signals, remove_stop_signals
 from antiflock_agents.wire import (
     JSON,
     MAX_TELEMETRY,
@@ -862,15 +862,8 @@ async def run_world(spec: MissionSpec, cfg: WorldConfig, zconf: zenoh.Config) ->
     """Fly the mission for the run's agents; returns the final summary. Raises
     :class:`ClaimError` (nothing written) when the run already has a live world."""
     loop = asyncio.get_running_loop()
-    stop = asyncio.Event()
-    halt = threading.Event()  # the same signal, for a rebuild running in a thread
-
-    def on_signal() -> None:
-        stop.set()
-        halt.set()
-
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, on_signal)
+    signals = install_stop_signals(loop)
+    stop, halt = signals.stop, signals.halt  # halt: the same signal, for a rebuild in a thread
     bus = ZenohBus(zconf)
     w = _World(spec, cfg, bus)
     w.halt = halt
@@ -903,8 +896,7 @@ async def run_world(spec: MissionSpec, cfg: WorldConfig, zconf: zenoh.Config) ->
         w.world.extra.update(w.extra())
         return w.world.finish(reason, maps)
     finally:
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            loop.remove_signal_handler(sig)
+        remove_stop_signals(loop)
         if w.sim is not None and not w.sim.finished:  # an error: keep what was recorded
             with contextlib.suppress(Exception):
                 w.sim.extra.update(w.extra())
