@@ -267,11 +267,11 @@ class _Agent:
                 batch.append(self.ticks.get_nowait())
             # a tick resent byte for byte (the world's link was lost) may arrive with the first copy
             batch = list({r.payload: r for r in batch}.values())
-            decoded = [self._admissible(r) for r in batch]
-            msgs = [m for m in decoded if m is not None]
-            if not msgs:
+            taken = [(r.payload, m) for r in batch if (m := self._admissible(r)) is not None]
+            if not taken:
                 continue
-            newest = max(msgs, key=lambda m: m.tick)
+            msgs = [m for _, m in taken]
+            newest_payload, newest = max(taken, key=lambda pm: pm[1].tick)
             ticks = {m.tick for m in msgs}
             if len(ticks) < len(msgs):  # two messages for one tick in one batch
                 self.suspect("tick: a second message for a tick already seen")
@@ -292,7 +292,7 @@ class _Agent:
             self.last_command = encode(CommandMsg(self.cfg.uav, newest.tick, cmd.w, cmd.target_x, cmd.target_y,
                                                   self.core.map.known_cells(), beacon, self.zid))
             self.resent = 0
-            self.last_tick_payload = next(r.payload for r, m in zip(batch, decoded, strict=True) if m is newest)
+            self.last_tick_payload = newest_payload
             self.cmd_pub.put(self.last_command)
             if newest.tick % self.cfg.telemetry_every == 0:
                 self.publish_telemetry()

@@ -403,7 +403,7 @@ def cmd_host(a: argparse.Namespace) -> int:
     from antiflock_agents.runtime import fetch_scenario, read_scenario
 
     from .procs import ProcessGroup, python_cmd
-    from .supervisor import Supervisor
+    from .supervisor import Supervisor, resume_options
 
     _logging(a.verbose)
     if not valid_host(a.name):
@@ -436,15 +436,11 @@ def cmd_host(a: argparse.Namespace) -> int:
             sd.check_identity(f"agent-{i}")
         conn += ["--secure", str(sd.path)]
 
-    rebuilding = set(uavs) if a.resume_at is not None else set()  # first processes of a resumed run
+    again = resume_options(uavs, a.resume_at)
 
     def agent_argv(i: int) -> list[str]:
-        again: list[str] = []
-        if i in rebuilding:  # a later process of the UAV (a scripted restart) starts empty, as restarts do
-            rebuilding.discard(i)
-            again = ["--resume-at", str(a.resume_at)]
         return python_cmd("agent", "--id", str(i), "--scenario", scenario_path, "--run-id", a.run_id,
-                          "--lease-ms", str(a.lease_ms), *again, *conn)
+                          "--lease-ms", str(a.lease_ms), *again(i), *conn)
 
     stop = {"now": False}
     for sig in (signal.SIGTERM, signal.SIGINT):

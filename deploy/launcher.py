@@ -29,7 +29,7 @@ from sim_world.recording import write_json_atomic
 from sim_world.world_proc import EXIT_INCOMPLETE
 
 from .procs import ProcessGroup, free_port, python_cmd
-from .supervisor import Supervisor
+from .supervisor import Supervisor, resume_options
 
 if TYPE_CHECKING:
     from sim_world.checkpoint import Checkpoint
@@ -105,7 +105,7 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
     if resume is None:
         write_json_atomic(scenario_path, spec.to_dict() | {"engine": "zenoh", "clock": clock, "speed": speed})
     logs = out / ("logs" if resume is None else f"logs-resume-{resume.tick}")
-    rebuilding = set(range(spec.uavs)) if resume is not None else set()  # first processes of a resumed run
+    again = resume_options(range(spec.uavs), resume.tick if resume is not None else None)
     with ProcessGroup(logs, fixed_layout=fixed_layout, env=child_env) as pg:
         endpoints = list(connect) or [start_router(pg, secure=secure.path if secure else None)]
         if secure is not None:
@@ -118,13 +118,8 @@ def run_distributed(spec: MissionSpec, out: Path, *, clock: str = "lockstep", sp
             conn += ["--connect", ep]
 
         def agent_argv(i: int) -> list[str]:
-            again: list[str] = []
-            if i in rebuilding:  # a later process of the UAV (a scripted restart) starts empty, as restarts do
-                rebuilding.discard(i)
-                assert resume is not None
-                again = ["--resume-at", str(resume.tick)]
             return python_cmd("agent", "--id", str(i), "--scenario", str(scenario_path), "--run-id", run_id,
-                              "--lease-ms", str(lease_ms), *again, *conn)
+                              "--lease-ms", str(lease_ms), *again(i), *conn)
 
         try:  # first: it is also the check that the routers can be reached
             sup = Supervisor(pg, run_id, zenoh_config(connect=endpoints, overrides=secure.client_config("host-local")

@@ -36,9 +36,24 @@ from antiflock_agents.wire import MSGPACK, SupervisorReply, decode_supervisor_re
 
 from .procs import Child, ProcessGroup
 
-__all__ = ["Supervisor"]
+__all__ = ["Supervisor", "resume_options"]
 
 log = logging.getLogger("antiflock.supervisor")
+
+
+def resume_options(uavs: Sequence[int], tick: int | None) -> Callable[[int], list[str]]:
+    """The extra options of a UAV's next agent process in a run resumed after ``tick``: the
+    first process of each of ``uavs`` rebuilds its state (``--resume-at``); a later one (a
+    scripted restart) starts empty, as restarts do. ``tick`` None: not a resumed run."""
+    first = set(uavs) if tick is not None else set()
+
+    def options(i: int) -> list[str]:
+        if i not in first:
+            return []
+        first.discard(i)
+        return ["--resume-at", str(tick)]
+
+    return options
 
 
 class Supervisor:

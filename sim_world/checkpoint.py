@@ -39,6 +39,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from antiflock_agents.errors import ConfigError
+from antiflock_agents.keys import valid_run_id
 from antiflock_agents.mission import MissionSpec
 
 from .recording import RECORDED, write_json_atomic
@@ -55,7 +56,6 @@ __all__ = ["CHECKPOINT", "Checkpoint", "read_checkpoint", "rebuild", "rebuild_co
 CHECKPOINT = "checkpoint.json"
 SCHEMA = 1
 MAX_BYTES = 64 * 1024
-_RUN_ID = re.compile(r"^[A-Za-z0-9_.-]{1,64}$")
 _DIGEST = re.compile(r"^[0-9a-f]{64}$")
 
 
@@ -112,7 +112,7 @@ def read_checkpoint(run_dir: Path | str) -> Checkpoint:
     if data["schema"] != SCHEMA or isinstance(data["schema"], bool):
         raise ConfigError(f"{where}: schema", f"must be {SCHEMA}, got {str(data['schema'])[:20]}")
     run_id = data["run_id"]
-    if not isinstance(run_id, str) or not _RUN_ID.match(run_id):
+    if not valid_run_id(run_id):
         raise ConfigError(f"{where}: run_id", "must be 1–64 letters, digits, '_', '.' or '-'")
     tick = data["tick"]
     if not isinstance(tick, int) or isinstance(tick, bool) or not 0 <= tick < 10**9:

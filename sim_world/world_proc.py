@@ -121,7 +121,7 @@ class _Stop(Exception):
 
 
 class _World:
-    def __init__(self, spec: MissionSpec, cfg: WorldConfig, bus: ZenohBus) -> None:
+    def __init__(self, spec: MissionSpec, cfg: WorldConfig, bus: ZenohBus, halt: threading.Event) -> None:
         self.spec, self.cfg, self.bus = spec, cfg, bus
         self.keys = RunKeys(cfg.run_id)
         self.zid = bus.zid
@@ -157,7 +157,7 @@ class _World:
         self.last_stall = 0.0  # when it last found itself stalled (frozen, starved) for longer than STALL_S
         self.tg: asyncio.TaskGroup | None = None
         self.recovering: asyncio.Task[None] | None = None
-        self.halt = threading.Event()  # set by a signal: ends a rebuild (a thread cannot be cancelled)
+        self.halt = halt  # set by a signal: ends a rebuild (a thread cannot be cancelled)
         self.start_tick = 0  # the first tick this process flies (K + 1 when it resumes from tick K)
         self.rebuilt: dict[int, AgentCore] = {}  # resuming: the world's own copy of each agent's rebuilt core
         self.checkpoints = 0
@@ -863,10 +863,9 @@ async def run_world(spec: MissionSpec, cfg: WorldConfig, zconf: zenoh.Config) ->
     :class:`ClaimError` (nothing written) when the run already has a live world."""
     loop = asyncio.get_running_loop()
     signals = install_stop_signals(loop)
-    stop, halt = signals.stop, signals.halt  # halt: the same signal, for a rebuild in a thread
+    stop = signals.stop
     bus = ZenohBus(zconf)
-    w = _World(spec, cfg, bus)
-    w.halt = halt
+    w = _World(spec, cfg, bus, signals.halt)  # halt: the same signal, for a rebuild in a thread
     reason, detail = "error", ""
     try:
         await asyncio.to_thread(w.claim)

@@ -28,7 +28,7 @@ import pytest
 
 from deploy.procs import ProcessGroup, python_cmd
 
-from .test_netns import _netns_available, _sh
+from .test_netns import _add_netns, _netns_available, _sh, _veth
 from .zharness import leftovers
 
 pytestmark = pytest.mark.integration
@@ -48,18 +48,10 @@ def sites():
     links: dict[str, tuple[str, str]] = {}
     try:
         for name in ns.values():
-            _sh("ip", "netns", "add", name)
-            made.append(name)
-            _sh("ip", "-n", name, "link", "set", "lo", "up")
+            _add_netns(name, made)
         for idx, far in enumerate("bc", start=1):
             hub_end, far_end = f"m{far}a{tag}", f"m{far}{far}{tag}"
-            _sh("ip", "link", "add", hub_end, "type", "veth", "peer", "name", far_end)
-            _sh("ip", "link", "set", hub_end, "netns", ns["a"])
-            _sh("ip", "link", "set", far_end, "netns", ns[far])
-            _sh("ip", "-n", ns["a"], "addr", "add", f"10.214.{idx}.1/24", "dev", hub_end)
-            _sh("ip", "-n", ns[far], "addr", "add", f"10.214.{idx}.2/24", "dev", far_end)
-            _sh("ip", "-n", ns["a"], "link", "set", hub_end, "up")
-            _sh("ip", "-n", ns[far], "link", "set", far_end, "up")
+            _veth(ns["a"], hub_end, f"10.214.{idx}.1", ns[far], far_end, f"10.214.{idx}.2")
             links[far] = (hub_end, far_end)
         yield ns, links
     finally:

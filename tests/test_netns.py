@@ -46,6 +46,22 @@ def _netns_available() -> str | None:
     return None
 
 
+def _add_netns(name: str, made: list[str]) -> None:
+    """A network namespace with its loopback up (``made``: to delete in ``finally``)."""
+    _sh("ip", "netns", "add", name)
+    made.append(name)
+    _sh("ip", "-n", name, "link", "set", "lo", "up")
+
+
+def _veth(ns_a: str, end_a: str, addr_a: str, ns_b: str, end_b: str, addr_b: str) -> None:
+    """A veth pair between two namespaces, each end addressed (``addr``/24) and up."""
+    _sh("ip", "link", "add", end_a, "type", "veth", "peer", "name", end_b)
+    for ns, end, addr in ((ns_a, end_a, addr_a), (ns_b, end_b, addr_b)):
+        _sh("ip", "link", "set", end, "netns", ns)
+        _sh("ip", "-n", ns, "addr", "add", f"{addr}/24", "dev", end)
+        _sh("ip", "-n", ns, "link", "set", end, "up")
+
+
 @pytest.fixture
 def netns():
     why = _netns_available()
@@ -56,18 +72,10 @@ def netns():
     made: list[str] = []
     try:
         for ns in names.values():
-            _sh("ip", "netns", "add", ns)
-            made.append(ns)
-            _sh("ip", "-n", ns, "link", "set", "lo", "up")
+            _add_netns(ns, made)
         for idx, role in enumerate(("w", "a", "b"), start=1):
-            rv, hv = f"r{role}{tag}", f"h{role}{tag}"
-            _sh("ip", "link", "add", rv, "type", "veth", "peer", "name", hv)
-            _sh("ip", "link", "set", rv, "netns", names["r"])
-            _sh("ip", "link", "set", hv, "netns", names[role])
-            _sh("ip", "-n", names["r"], "addr", "add", f"10.213.{idx}.1/24", "dev", rv)
-            _sh("ip", "-n", names[role], "addr", "add", f"10.213.{idx}.2/24", "dev", hv)
-            _sh("ip", "-n", names["r"], "link", "set", rv, "up")
-            _sh("ip", "-n", names[role], "link", "set", hv, "up")
+            hv = f"h{role}{tag}"
+            _veth(names["r"], f"r{role}{tag}", f"10.213.{idx}.1", names[role], hv, f"10.213.{idx}.2")
             if role == "b":  # a slow link to host b: 20 ms each way
                 try:
                     _sh("ip", "netns", "exec", names["b"], "tc", "qdisc", "add", "dev", hv, "root", "netem",

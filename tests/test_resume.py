@@ -21,13 +21,13 @@ import pytest
 
 from antiflock_agents.errors import ConfigError
 from antiflock_agents.mission import Event, MissionSpec
-from deploy.procs import free_port, python_cmd
+from deploy.procs import free_port, live_processes, python_cmd
 from deploy.scenario import load_scenario
 from sim_world.checkpoint import CHECKPOINT, Checkpoint, read_checkpoint, rebuild, rebuild_core, write_checkpoint
 from sim_world.engine import InprocEngine
 from sim_world.recording import RECORDED
 
-from .zharness import Observer, _live, cli_child
+from .zharness import Observer, cli_child
 
 DIGEST = "ab" * 32
 
@@ -152,8 +152,8 @@ async def test_a_killed_world_resumes_and_the_run_is_byte_identical_to_the_unint
             run_id = line.split("run id ")[1].split(",")[0]
             async with Observer(ep, run_id) as obs:
                 await obs.until_event(lambda e: e["event"] == "checkpoint" and e["tick"] >= 199)
-            worlds = [pid for pid, cmd in _live(str(out)) if cmd.startswith("antiflock world")]
-            assert len(worlds) == 1, _live(str(out))
+            worlds = [pid for pid, cmd in live_processes(str(out)) if cmd.startswith("antiflock world")]
+            assert len(worlds) == 1, live_processes(str(out))
             os.kill(worlds[0], signal.SIGKILL)
             rc = await asyncio.to_thread(first.wait, 60)
             assert rc == 1 and "the world exited with status -9" in first.stderr.read()
@@ -202,3 +202,12 @@ async def test_a_signal_ends_a_rebuild_at_once(tmp_path, pg, role):
     assert ("interrupted while rebuilding" if role == "world" else "interrupted (while rebuilding") in rest, rest
     assert "Traceback" not in rest
     assert {p.name: p.stat().st_size for p in run.iterdir()} == before
+
+
+def test_only_the_first_process_of_each_uav_of_a_resumed_run_rebuilds():
+    from deploy.supervisor import resume_options
+
+    again = resume_options([0, 2], 199)
+    assert again(0) == ["--resume-at", "199"] and again(0) == []  # a scripted restart later starts empty
+    assert again(1) == [] and again(2) == ["--resume-at", "199"]
+    assert resume_options([0], None)(0) == []  # not a resumed run

@@ -29,11 +29,11 @@ from sim_world.recording import write_json_atomic
 
 def leftovers(marker: str) -> list[str]:
     """Command lines of live processes that mention ``marker``."""
-    return [cmd for _, cmd in _live(marker)]
+    return [cmd for _, cmd in live_processes(marker)]
 
 
 def leftover_pids(marker: str) -> list[int]:
-    return [pid for pid, _ in _live(marker)]
+    return [pid for pid, _ in live_processes(marker)]
 
 
 async def wait_gone(pids: list[int]) -> None:
@@ -58,10 +58,6 @@ def kill_leftovers(marker: str) -> None:
     for pid in leftover_pids(marker):
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
-
-
-def _live(marker: str) -> list[tuple[int, str]]:
-    return live_processes(marker)
 
 
 class Observer:
