@@ -265,7 +265,8 @@ async def test_live_fuzz_of_every_key_changes_nothing_and_the_worlds_memory_stay
                 while proc.poll() is None:  # the world's resident memory, sampled while the run lasts
                     with contextlib.suppress(OSError):
                         status = Path(f"/proc/{world}/status").read_text()
-                        rss.append(int(next(x for x in status.splitlines() if x.startswith("VmRSS")).split()[1]))
+                        # an exited world not yet reaped (a zombie) has no VmRSS line
+                        rss += [int(x.split()[1]) for x in status.splitlines() if x.startswith("VmRSS")]
                     await asyncio.sleep(0.2)  # a sampling period, not a readiness wait
                 rc = proc.wait()
             finally:
@@ -277,6 +278,7 @@ async def test_live_fuzz_of_every_key_changes_nothing_and_the_worlds_memory_stay
     assert rc == 0 and s["complete"], s.get("incomplete_because")
     _same_run(out, _inproc(load_scenario(scenario).spec, tmp_path / "inproc"))
     assert s["messages_rejected"] > 1000 and len(s["rejected_reasons"]) <= 49
+    assert rss, "the world's memory was never sampled"
     assert max(rss) - rss[0] < 150_000, (rss[0], max(rss))  # kB: bounded queues, nothing stored
 
 
