@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: run test lint bench clean nemesis
+.PHONY: run test test-long lint bench clean nemesis
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -18,7 +18,12 @@ run: $(STAMP)
 test: $(STAMP) lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
-# the long seeded fault run (about 10 minutes), outside the default suite
+# the checks that take minutes (the paper's figures, long fault runs, fuzzing): outside the
+# 10-minute CI suite; about 10 minutes on 2 cores
+test-long: $(STAMP)
+	$(BIN)/python -m pytest -m long $(PYTEST_ARGS)
+
+# the long seeded fault run (about 15 minutes), outside the default suite
 nemesis: $(STAMP)
 	$(BIN)/python -m pytest -m nemesis $(PYTEST_ARGS)
 

@@ -1,5 +1,5 @@
 """The radio beacon: what a UAV broadcasts each tick (pose, command and committed escape
-circle, map delta, sync state).
+circle, map delta, sync state, the policy's custom payload).
 
 This is the in-memory form shared by the agent core, the single-process engine and
 the wire schema (which adds the msgpack codec and validation on top).
@@ -25,3 +25,4 @@ class Beacon:
     delta: bytes  # encoded coverage-map delta (``coverage.encode_delta``)
     w: float = 0.0  # the turn rate the sender answered with at ``tick``
     side: int = 0  # the sender's committed escape circle (+1 left, −1 right, 0 none)
+    payload: bytes = b""  # the policy's custom payload, msgpack (``wire.encode_payload``); b"": none

@@ -3,8 +3,17 @@
 ``AgentCore.step(tick, pose, inbox) -> (Command, Beacon)`` is everything an agent
 does per tick (docs/protocol.md, Lifecycle): merge the delivered beacons (eq. 3),
 update the neighbour table from them, mark its own sensor disk (eq. 2), run the
-policy, and compose its broadcast. The Zenoh agent process and the single-process
-engine both drive this class, which is why they agree tick for tick.
+policy (any class written on :mod:`antiflock_agents.api`), pass its turn rate through the
+safety filter when ``params.safe``, and compose its broadcast (the policy's custom payload
+included). The Zenoh agent process and the single-process engine both drive this class,
+which is why they agree tick for tick.
+
+The policy's contract is checked here, every tick: ``decide`` must return a
+:class:`~antiflock_agents.api.Decision` with finite numbers (else :class:`PolicyError`);
+a payload that cannot be sent (over ``params.payload_cap``, not msgpack-able, non-finite)
+is dropped and counted in ``stats.payloads_refused`` and ``stats.rejected_reasons``
+(``own payload: …``); a received payload that fails the same checks reaches the policy as
+None and is counted (``payload: …``).
 
 Map synchronisation (delta-state CRDT with resync)
 --------------------------------------------------
@@ -25,19 +34,27 @@ diameter D hops agrees within D + 3 ticks of the last change.
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
+import math
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .api import Context, Decision, Neighbour, Observation, steer, steer_to
 from .beacon import Beacon
 from .coverage import CoverageMap, decode_delta, encode_delta
-from .errors import DeltaDecodeError
+from .errors import ConfigError, DeltaDecodeError, PolicyError, ProtocolError
 from .geometry import Grid, Obstacle
 from .params import Params
-from .policy import Command, NeighbourView, Observation, Policy, make_policy
+from .policy import check_options, load_policy
+from .safety import SafetyFilter
+from .wire import decode_payload, encode_payload
 
-__all__ = ["AgentCore", "AgentStats", "Pose", "agent_rng"]
+if TYPE_CHECKING:
+    from .mission import MissionSpec
+
+__all__ = ["AgentCore", "AgentStats", "Command", "Pose", "agent_rng", "check_policies"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -45,6 +62,17 @@ class Pose:
     x: float
     y: float
     phi: float
+
+
+@dataclass(frozen=True, slots=True)
+class Command:
+    """What the agent answers with: the turn rate flown, the target recorded, the committed
+    escape circle (safe flight)."""
+
+    w: float
+    target_x: float
+    target_y: float
+    side: int = 0
 
 
 def agent_rng(seed: int, uav: int) -> np.random.Generator:
@@ -61,6 +89,7 @@ class _Peer:
     heard_tick: int
     w: float = 0.0
     side: int = 0
+    payload: Any = None  # the decoded custom payload of its newest beacon
     synced_seq: int | None = None  # last seq whose content we hold, None = not in sync
     asked_tick: int | None = None  # when we last asked for a keyframe
 
@@ -73,18 +102,43 @@ class AgentStats:
     keyframes_heard: int = 0
     resync_requests: int = 0
     bytes_sent: int = 0
+    payloads_refused: int = 0  # own payloads that could not be sent
     rejected_reasons: dict[str, int] = field(default_factory=dict)
 
 
+def _finite(v: Any) -> bool:
+    return type(v) in (int, float) and math.isfinite(v)
+
+
 class AgentCore:
+    """One UAV's agent. ``policy``: a policy name (:func:`~antiflock_agents.policy.load_policy`),
+    a policy class, or an instance; ``options`` its options (checked against its defaults);
+    ``swarm`` the UAVs the mission starts with; ``restarted``: this core replaces one that
+    crashed (the policy is told so at ``start``)."""
+
     def __init__(self, uav: int, params: Params, grid: Grid, obstacles: Sequence[Obstacle],
-                 policy: str | Policy = "antiflock", seed: int = 0) -> None:
+                 policy: str | type | Any = "antiflock", seed: int = 0, *,
+                 options: Mapping[str, Any] | None = None, swarm: int = 1, restarted: bool = False) -> None:
         self.uav = uav
         self.params = params
         self.grid = grid
+        self.obstacles = tuple(obstacles)
         self.map = CoverageMap(grid.nx, grid.ny)
-        self.policy: Policy = (make_policy(policy, params, grid, obstacles, agent_rng(seed, uav))
-                               if isinstance(policy, str) else policy)
+        if isinstance(policy, str):
+            cls: type = load_policy(policy)
+            name = policy
+        else:
+            cls = policy if isinstance(policy, type) else type(policy)
+            name = getattr(cls, "name", "") or cls.__name__
+        self.policy_name = name
+        self.options = check_options(name, cls, options)
+        self.policy: Any = cls() if isinstance(policy, (str, type)) else policy
+        self._seed = seed
+        self._swarm = swarm
+        self._restarted = restarted
+        self.started = False
+        self.safety = SafetyFilter(params, self.obstacles) if params.safe else None
+        self._cap = int(params.payload_cap)
         self.peers: dict[int, _Peer] = {}
         self.seq = 0
         self._sent_version = 0
@@ -94,12 +148,23 @@ class AgentCore:
         self._forget = max(1, round(params.peer_forget / params.T))
         self.stats = AgentStats()
 
+    @classmethod
+    def for_mission(cls, spec: MissionSpec, uav: int, grid: Grid | None = None, *,
+                    restarted: bool = False) -> AgentCore:
+        """The core of UAV ``uav`` of a mission: its policy and options from the scenario."""
+        name = spec.policy_of(uav)
+        return cls(uav, spec.params, grid if grid is not None else Grid.from_params(spec.params), spec.obstacles,
+                   name, spec.seed, options=spec.policy_options.get(name), swarm=spec.uavs, restarted=restarted)
+
     # -- inbound ---------------------------------------------------------------------
+
+    def _count(self, reason: str) -> None:
+        if reason in self.stats.rejected_reasons or len(self.stats.rejected_reasons) < 32:
+            self.stats.rejected_reasons[reason] = self.stats.rejected_reasons.get(reason, 0) + 1
 
     def _reject(self, reason: str) -> None:
         self.stats.beacons_rejected += 1
-        if reason in self.stats.rejected_reasons or len(self.stats.rejected_reasons) < 32:
-            self.stats.rejected_reasons[reason] = self.stats.rejected_reasons.get(reason, 0) + 1
+        self._count(reason)
 
     def receive(self, tick: int, beacon: Beacon) -> None:
         """Merge one delivered beacon. Malformed content is counted and dropped."""
@@ -118,16 +183,22 @@ class AgentCore:
             return
         self.stats.beacons_heard += 1
         self.map.merge(delta)
+        payload = None
+        if beacon.payload:
+            try:
+                payload = decode_payload(beacon.payload, self._cap)
+            except ProtocolError as exc:
+                self._count(exc.reason)
         peer = self.peers.get(beacon.sender)
         if peer is None:
             peer = self.peers[beacon.sender] = _Peer(beacon.x, beacon.y, beacon.phi, beacon.tick, tick,
-                                                     beacon.w, beacon.side)
+                                                     beacon.w, beacon.side, payload)
             newer = True
         else:
             newer = beacon.tick > peer.sent_tick
             if beacon.tick >= peer.sent_tick:  # a late, reordered beacon must not move it back
                 peer.x, peer.y, peer.phi, peer.sent_tick = beacon.x, beacon.y, beacon.phi, beacon.tick
-                peer.w, peer.side = beacon.w, beacon.side
+                peer.w, peer.side, peer.payload = beacon.w, beacon.side, payload
         peer.heard_tick = tick
         if beacon.keyframe:
             self.stats.keyframes_heard += 1
@@ -142,18 +213,18 @@ class AgentCore:
 
     # -- one tick ------------------------------------------------------------------------
 
-    def neighbours(self, tick: int) -> tuple[NeighbourView, ...]:
+    def neighbours(self, tick: int) -> tuple[Neighbour, ...]:
         """N_i as heard: peers whose beacon arrived within the hold time, in id order."""
         return self._views(tick, None, self._hold)
 
-    def silent_neighbours(self, tick: int) -> tuple[NeighbourView, ...]:
+    def silent_neighbours(self, tick: int) -> tuple[Neighbour, ...]:
         """Safe policy: peers silent for at least the hold time but less than ``safe_hold``
         (the safety filter keeps them, their margin growing with the age of their pose)."""
         return self._views(tick, self._hold, self._safe_hold)
 
-    def _views(self, tick: int, lo: int | None, hi: int) -> tuple[NeighbourView, ...]:
+    def _views(self, tick: int, lo: int | None, hi: int) -> tuple[Neighbour, ...]:
         """Peers last heard fewer than ``hi`` (and at least ``lo``) ticks ago, in id order."""
-        return tuple(NeighbourView(j, p.x, p.y, p.phi, tick - p.sent_tick, p.w, p.side)
+        return tuple(Neighbour(j, p.x, p.y, p.phi, tick - p.sent_tick, p.w, p.side, p.payload)
                      for j, p in sorted(self.peers.items())
                      if (lo is None or lo <= tick - p.heard_tick) and tick - p.heard_tick < hi)
 
@@ -163,12 +234,67 @@ class AgentCore:
         for j in [j for j, p in self.peers.items() if tick - p.heard_tick > self._forget]:
             del self.peers[j]
         self.map.mark(self.grid.disk_indices(pose.x, pose.y, self.params.Rs), tick + 1)
+        if not self.started:
+            self.started = True
+            start = getattr(self.policy, "start", None)
+            if start is not None:
+                start(Context(self.uav, self.params, self.grid, self.obstacles, agent_rng(self._seed, self.uav),
+                              self.options, self._swarm, tick, self._restarted))
         silent = self.silent_neighbours(tick) if self._safe_hold > self._hold else ()
-        obs = Observation(tick, pose.x, pose.y, pose.phi, self.neighbours(tick), self.map.stamps, silent)
-        cmd = self.policy.decide(obs)
-        return cmd, self._compose(tick, pose, cmd)
+        neighbours = self.neighbours(tick)
+        coverage = self.map.stamps.view()
+        coverage.flags.writeable = False
+        decision = self.policy.decide(Observation(tick, tick * self.params.T, pose.x, pose.y, pose.phi, neighbours,
+                                                  coverage, silent))
+        cmd = self._command(tick, pose, decision, neighbours + silent)
+        return cmd, self._compose(tick, pose, cmd, self._payload(decision.payload))
 
-    def _compose(self, tick: int, pose: Pose, cmd: Command) -> Beacon:
+    def finish(self, reason: str) -> None:
+        """The run ended for this UAV: the policy's ``finish`` hook, once."""
+        finish = getattr(self.policy, "finish", None)
+        if self.started and finish is not None:
+            self.started = False
+            finish(reason)
+
+    def _command(self, tick: int, pose: Pose, d: Any, heard: tuple[Neighbour, ...]) -> Command:
+        """The policy's decision as the turn rate flown (the control law for a heading or a
+        target; the safety filter when ``params.safe``), checked."""
+        p, who = self.params, f"policy {self.policy_name!r}"
+        if type(d) is not Decision:
+            raise PolicyError(f"{who}: decide() returned {type(d).__name__}, not a Decision")
+        target = d.target
+        if target is not None and not (isinstance(target, (tuple, list)) and len(target) == 2
+                                       and _finite(target[0]) and _finite(target[1])):
+            raise PolicyError(f"{who}: Decision.target must be a pair of finite numbers, got {target!r:.60}")
+        if d.w is not None:
+            if not _finite(d.w):
+                raise PolicyError(f"{who}: Decision.w must be a finite number, got {d.w!r:.40}")
+            w = max(-p.w_max, min(p.w_max, float(d.w)))
+        elif d.heading is not None:
+            if not _finite(d.heading):
+                raise PolicyError(f"{who}: Decision.heading must be a finite number, got {d.heading!r:.40}")
+            w = steer(p, pose.phi, float(d.heading))
+        elif target is not None:
+            w = steer_to(p, pose.x, pose.y, pose.phi, float(target[0]), float(target[1]))
+        else:
+            raise PolicyError(f"{who}: the Decision steers by none of w, heading or target")
+        tx, ty = (float(target[0]), float(target[1])) if target is not None else (pose.x, pose.y)
+        if self.safety is not None:
+            w = self.safety.filter(pose.x, pose.y, pose.phi, w, heard, tick)
+            return Command(w, tx, ty, self.safety.side)
+        return Command(w, tx, ty)
+
+    def _payload(self, value: Any) -> bytes:
+        if value is None:
+            return b""
+        try:
+            return encode_payload(value, self._cap)
+        except ProtocolError as exc:
+            self.stats.payloads_refused += 1
+            self._count(f"own {exc.reason}")
+            return b""
+
+    def _compose(self, tick: int, pose: Pose, cmd: Command, payload: bytes = b"") -> Beacon:
         self.seq += 1
         keyframe = self._keyframe_due or self.seq == 1
         delta = self.map.full() if keyframe else self.map.delta_since(self._sent_version)
@@ -184,8 +310,32 @@ class AgentCore:
                 resync.append(j)
         self.stats.resync_requests += len(resync)
         data = encode_delta(delta, self.grid.nx, self.grid.ny)
-        self.stats.bytes_sent += len(data)
+        self.stats.bytes_sent += len(data) + len(payload)
         if keyframe:
             self.stats.keyframes_sent += 1
         return Beacon(self.uav, tick, pose.x, pose.y, pose.phi, self.seq, keyframe, tuple(resync), data,
-                      cmd.w, cmd.side)
+                      cmd.w, cmd.side, payload)
+
+
+def check_policies(spec: MissionSpec) -> None:
+    """Every policy a mission names (its UAVs' and its spawns'), checked before a run: the
+    class loads, takes its options from the scenario, and answers a first tick (a UAV at
+    the area's centre, nothing heard) with a valid Decision. One ``ConfigError`` naming the
+    policy and the problem."""
+    names = {spec.policy_of(i): i for i in reversed(range(spec.max_uavs))}
+    unused = set(spec.policy_options) - set(names)
+    if unused:
+        name = sorted(unused)[0]
+        raise ConfigError(f"policy.{name}", f"options for a policy no UAV of this mission flies "
+                                            f"(it flies {', '.join(sorted(names))})")
+    grid = Grid.from_params(spec.params)
+    for name, uav in names.items():
+        core = AgentCore.for_mission(spec, uav, grid)
+        p = spec.params
+        try:
+            core.step(0, Pose(p.area_w / 2, p.area_h / 2, 0.0))
+        except PolicyError as exc:
+            raise ConfigError("policy", str(exc)) from None
+        except Exception as exc:  # the policy's own bug, named before the run starts
+            raise ConfigError("policy", f"policy {name!r} failed its first decision: {type(exc).__name__}: "
+                                        f"{str(exc)[:200]}") from None

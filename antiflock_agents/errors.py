@@ -8,6 +8,7 @@
     │   └── DeltaDecodeError  -- a coverage-map delta is malformed
     ├── BusError              -- no Zenoh session could be opened (status 1)
     ├── ClaimError            -- another live process already holds this identity (status 5)
+    ├── PolicyError           -- a policy broke its contract (a wrong return value; status 1)
     └── RunError              -- a run could not be carried out (status 1)
 
 Local misuse of an API (wrong argument types from our own code) raises the usual
@@ -17,8 +18,8 @@ maps an :class:`AntiflockError` to one line on stderr and :attr:`exit_code`, in 
 
 from __future__ import annotations
 
-__all__ = ["AntiflockError", "BusError", "ClaimError", "ConfigError", "DeltaDecodeError", "ProtocolError",
-           "RunError", "ScenarioError", "SecurityError"]
+__all__ = ["AntiflockError", "BusError", "ClaimError", "ConfigError", "DeltaDecodeError", "PolicyError",
+           "ProtocolError", "RunError", "ScenarioError", "SecurityError"]
 
 
 class AntiflockError(Exception):
@@ -75,6 +76,13 @@ class ClaimError(AntiflockError):
     world, the same host name): this one refuses to start."""
 
     exit_code = 5
+
+
+class PolicyError(AntiflockError):
+    """A policy broke the agent API's contract: ``decide`` returned something that is not a
+    :class:`~antiflock_agents.api.Decision`, or one with a non-finite or missing steering
+    value. A bug of the policy, named in one line; ``antiflock policy check`` finds it
+    before a run."""
 
 
 class RunError(AntiflockError, RuntimeError):

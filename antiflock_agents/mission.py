@@ -33,7 +33,7 @@ from typing import Any
 from .errors import ConfigError
 from .geometry import Circle, Obstacle, Rect, obstacle_from_dict
 from .params import Params
-from .policy import POLICIES
+from .policy import policy_name_problem
 
 __all__ = ["EVENT_KINDS", "LATENCY_KINDS", "LIMITS", "PAPER_OBSTACLES", "PROCESS_KINDS", "Event", "MissionSpec",
            "RadioConfig", "timeline_problems"]
@@ -143,8 +143,8 @@ class Event:
                 raise ConfigError(f"{where}.pose", "must be [x, y, heading]")
             pose = tuple(_number(v, f"{where}.pose", -1e8, 1e8) for v in pose)
         policy = d.get("policy")
-        if policy is not None and policy not in POLICIES:
-            raise ConfigError(f"{where}.policy", f"must be one of {', '.join(POLICIES)}, got {policy!r:.40}")
+        if policy is not None and (why := policy_name_problem(policy)):
+            raise ConfigError(f"{where}.policy", why)
         radio = d.get("radio", {})
         if not isinstance(radio, dict):
             raise ConfigError(f"{where}.radio", "must be an object of radio settings")
@@ -165,6 +165,34 @@ def _integer(v: Any, where: str, lo: int, hi: int) -> int:
     if isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi:
         raise ConfigError(where, f"must be an integer in [{lo}, {hi}], got {v!r:.40}")
     return v
+
+
+MAX_OPTIONS = 100  # options of one policy in a scenario
+
+
+def _check_policy_options(options: Any, where: str = "policy") -> None:
+    """A scenario's policy options: policy name → {option: bool, int, finite float or string}.
+    Whether each option exists and has the right type is for the policy class to say
+    (``policy.check_options``, where the class is loaded)."""
+    if not isinstance(options, dict) or len(options) > 64:
+        raise ConfigError(where, "policy options must map at most 64 policy names to tables of options")
+    for name, table in options.items():
+        if why := policy_name_problem(name):
+            raise ConfigError(f"{where}.{name!s:.60}", why)
+        if not isinstance(table, dict) or len(table) > MAX_OPTIONS:
+            raise ConfigError(f"{where}.{name}", f"must be a table of at most {MAX_OPTIONS} options")
+        for key, v in table.items():
+            if not isinstance(key, str) or not key.isidentifier() or len(key) > 100:
+                raise ConfigError(f"{where}.{name}", f"{key!r:.40} is not an option name")
+            if type(v) not in (bool, int, float, str) or (type(v) is float and not math.isfinite(v)) or (
+                    type(v) is str and len(v) > 1000):
+                raise ConfigError(f"{where}.{name}.{key}", f"must be a boolean, a finite number or a short "
+                                                           f"string, got {v!r:.40}")
+
+
+def _policy_options(d: Any, where: str) -> dict[str, dict[str, Any]]:
+    _check_policy_options(d, f"{where}.policy_options")
+    return {name: dict(table) for name, table in d.items()}
 
 
 def timeline_problems(events: tuple[Event, ...], uavs: int, duration_s: float | None = None) -> list[tuple[str, str]]:
@@ -245,6 +273,7 @@ class MissionSpec:
     stop_coverage: float | None = 0.99  # None: run for the whole duration
     obstacles: tuple[Obstacle, ...] = ()
     policies: tuple[str, ...] = ("antiflock",)  # one for all, or one per UAV
+    policy_options: dict[str, dict[str, Any]] = field(default_factory=dict)  # policy name → its options
     initial: tuple[tuple[float, float, float], ...] | None = None  # explicit (x, y, φ) per UAV
     name: str = "paper"
     radio: RadioConfig = field(default_factory=RadioConfig)
@@ -277,8 +306,9 @@ class MissionSpec:
         if len(self.policies) not in (1, self.uavs):
             raise ConfigError("policies", f"give one policy or one per UAV ({self.uavs}), got {len(self.policies)}")
         for p in self.policies:
-            if p not in POLICIES:
-                raise ConfigError("policy", f"unknown policy {p!r} (known: {', '.join(POLICIES)})")
+            if why := policy_name_problem(p):
+                raise ConfigError("policy", why)
+        _check_policy_options(self.policy_options)
         if self.on_failure not in ("remove", "fly_on"):
             raise ConfigError("on_failure", f"must be remove or fly_on, got {self.on_failure!r}")
         if not self.deadline_s > 0:
@@ -313,6 +343,7 @@ class MissionSpec:
             "duration_s": self.duration_s,
             "stop_coverage": self.stop_coverage,
             "policies": list(self.policies),
+            "policy_options": {k: dict(v) for k, v in self.policy_options.items()},
             "initial": [list(p) for p in self.initial] if self.initial else None,
             "obstacles": [ob.to_dict() for ob in self.obstacles],
             "params": self.params.to_dict(),
@@ -332,7 +363,8 @@ class MissionSpec:
         (``scenario.params.k_s: …``)."""
         if not isinstance(d, dict):
             raise ConfigError(where, "must be a JSON object")
-        known = {"name", "uavs", "seed", "duration_s", "stop_coverage", "policies", "initial", "obstacles", "params",
+        known = {"name", "uavs", "seed", "duration_s", "stop_coverage", "policies", "policy_options", "initial",
+                 "obstacles", "params",
                  "radio", "on_failure", "deadline_s", "events", *cls.RUN_FIELDS}
         unknown = set(d) - known
         if unknown:
@@ -380,7 +412,7 @@ class MissionSpec:
                 duration_s=_number(d["duration_s"], f"{where}.duration_s", 0.0, LIMITS["duration_s"]),
                 stop_coverage=None if stop is None else _number(stop, f"{where}.stop_coverage", 0.0, 1.0),
                 obstacles=tuple(obstacle_from_dict(o, f"{where}.obstacles[{i}]") for i, o in enumerate(obstacles)),
-                policies=tuple(policies),
+                policies=tuple(policies), policy_options=_policy_options(d.get("policy_options", {}), where),
                 initial=tuple(tuple(_number(c, f"{where}.initial", -1e8, 1e8) for c in q)  # type: ignore[misc]
                               for q in initial) if initial else None,
                 name=name, radio=RadioConfig(**radio),

@@ -54,11 +54,13 @@ class Params:
     d_o: float = _f(50.0, 0.0, lo_open=True, doc="safety distance to UAVs and obstacles, m (eq. 7)")
     d_c: float = _f(400.0, 0.0, lo_open=True, doc="decentering threshold, m (eq. 9)")
     # safety (the "safe" option of the anti-flocking policy; docs/safety.md)
-    safe: bool = field(default=False, metadata={"doc": "keep an escape turning circle clear (policy antiflock)"})
+    safe: bool = field(default=False, metadata={"doc": "keep an escape turning circle clear (wraps any policy)"})
     clearance: float = _f(10.0, 0.0, doc="safe: minimum distance kept from obstacles, m")
     separation: float = _f(30.0, 0.0, doc="minimum pair distance; closer is a separation violation, m")
     safe_hold: float = _f(3.0, 0.0, doc="safe: how long a silent neighbour still counts, its margin growing, s")
     # agent runtime
+    payload_cap: float = _f(512.0, 0.0, 65536.0, doc="largest custom payload a UAV may broadcast per tick, bytes "
+                                                    "(msgpack-encoded; docs/api.md)")
     neighbour_hold: float = _f(1.0, 0.0, doc="how long a heard beacon keeps a neighbour in N_i, s")
     peer_forget: float = _f(30.0, 0.0, lo_open=True, doc="silence after which a peer's sync state is dropped, s")
 

@@ -70,7 +70,7 @@ from .wire import (
 )
 
 __all__ = ["EXIT_CLAIMED", "EXIT_NO_WORLD", "EXIT_OK", "EXIT_SIGNAL", "EXIT_WORLD_GONE", "AgentConfig",
-           "core_from_scenario", "fetch_scenario", "run_agent"]
+           "core_from_scenario", "fetch_scenario", "remote_policies", "run_agent"]
 
 log = logging.getLogger("antiflock.agent")
 EXIT_OK, EXIT_WORLD_GONE, EXIT_NO_WORLD, EXIT_CLAIMED, EXIT_SIGNAL = 0, 3, 4, 5, 130
@@ -96,11 +96,12 @@ class AgentConfig:
     world_grace_s: float = 30.0  # how long a vanished world token may take to come back (a frozen world)
     telemetry_every: int = 5
     resume_at: int | None = None  # join a resumed run: rebuild this agent's state at the end of this tick
+    restarted: bool = False  # this process replaces one of this UAV that crashed (the policy is told)
 
 
-def core_from_scenario(spec: MissionSpec, uav: int) -> AgentCore:
+def core_from_scenario(spec: MissionSpec, uav: int, restarted: bool = False) -> AgentCore:
     """Build the agent's core from the resolved scenario (no simulator import)."""
-    return AgentCore(uav, spec.params, Grid.from_params(spec.params), spec.obstacles, spec.policy_of(uav), spec.seed)
+    return AgentCore.for_mission(spec, uav, Grid.from_params(spec.params), restarted=restarted)
 
 
 def read_scenario(data: Any, run_id: str | None = None, where: str = "scenario") -> MissionSpec:
@@ -108,6 +109,21 @@ def read_scenario(data: Any, run_id: str | None = None, where: str = "scenario")
     spec = MissionSpec.from_dict(data, where)
     if run_id is not None and data.get("run_id") not in (None, run_id):
         raise ConfigError(f"{where}.run_id", f"is {data.get('run_id')!r:.70}, not this run's {run_id!r}")
+    return spec
+
+
+def remote_policies(spec: MissionSpec) -> MissionSpec:
+    """A scenario received over Zenoh may name only built-in policies and installed plug-ins
+    (entry points): a ``package.module:Class`` name would make this process import whatever
+    module the sender chose. ``ConfigError`` naming the field; the scenario file
+    (``--scenario``) may name any."""
+    named = [*spec.policies, *(ev.policy for ev in spec.events if ev.policy), *spec.policy_options]
+    for name in named:
+        if ":" in name:
+            raise ConfigError("scenario (from the world).policies",
+                              f"names the module path {name!r:.80}: a scenario received over Zenoh may name only "
+                              f"built-in policies and installed plug-ins (give this process the scenario file with "
+                              f"--scenario to fly a module path)")
     return spec
 
 
@@ -161,7 +177,7 @@ def fetch_scenario(session: zenoh.Session, run_id: str, timeout_s: float) -> dic
                 except ProtocolError as exc:
                     raise ConfigError("scenario", f"the world's answer on {keys.world_scenario} is not valid: "
                                                   f"{exc}") from None
-                read_scenario(data, run_id, "scenario (from the world)")  # every field checked
+                remote_policies(read_scenario(data, run_id, "scenario (from the world)"))  # every field checked
                 return dict(data)
         if time.monotonic() >= deadline:
             raise ConfigError("--scenario", f"not given, and no world of run {run_id!r} answered on "
@@ -175,12 +191,12 @@ class _Agent:
         self.cfg = cfg
         self.spec = spec
         self.keys = RunKeys(cfg.run_id)
-        self.core = core_from_scenario(spec, cfg.uav)
+        self.core = core_from_scenario(spec, cfg.uav, cfg.restarted)
         self.bus = bus
         self.zid = bus.zid
         self.max_uav = spec.max_uavs - 1
         g = self.core.grid
-        self.max_message = max_encoded_delta(g.nx, g.ny) + 4096
+        self.max_message = max_encoded_delta(g.nx, g.ny) + 4096 + int(spec.params.payload_cap)
         self.ticks: BoundedQueue[Received] = BoundedQueue(256, "drop_oldest", max_bytes=64 * 1024 * 1024)
         self.radio: BoundedQueue[Received] = BoundedQueue(4096, "drop_oldest", max_bytes=32 * 1024 * 1024)
         self.control: BoundedQueue[Received | LivelinessChange] = BoundedQueue(256, max_bytes=1024 * 1024)

@@ -55,7 +55,7 @@ _TOL = 1e-6  # metres: floating-point slack on "clear" (the world's numpy vs mat
 
 
 class HeardPose(Protocol):
-    """What the filter needs of a neighbour (``policy.NeighbourView`` is one)."""
+    """What the filter needs of a neighbour (``api.Neighbour`` is one)."""
 
     @property
     def x(self) -> float: ...

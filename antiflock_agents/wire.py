@@ -44,6 +44,7 @@ __all__ = [
     "decode_agent_telemetry",
     "decode_command",
     "decode_json",
+    "decode_payload",
     "decode_radio",
     "decode_report",
     "decode_status",
@@ -51,9 +52,10 @@ __all__ = [
     "decode_supervisor_request",
     "decode_tick",
     "encode",
+    "encode_payload",
 ]
 
-SCHEMA_VERSION = 3  # 3: messages name the sending (or bound) process by its Zenoh id; requests name their event
+SCHEMA_VERSION = 4  # 4: beacons carry a custom payload; 3: messages name the sending (or bound) process by its Zenoh id
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 MAX_PAYLOAD = 8 * 1024 * 1024  # any msgpack message
@@ -63,6 +65,8 @@ MAX_DELTA = 4 * 1024 * 1024
 MAX_TICK = 2**40  # far beyond any mission; keeps stamps (tick + 1) inside uint32 only with the mission's own bound
 MAX_TELEMETRY = 16 * 1024  # one agent's JSON telemetry
 MAX_REASONS = 64  # rejected_reasons entries an agent may report
+MAX_CUSTOM = 65536  # a beacon's custom payload on the wire (the mission's params.payload_cap is the real cap)
+MAX_PAYLOAD_DEPTH = 16  # nesting of a custom payload
 
 T_TICK, T_COMMAND, T_STATUS, T_REPORT, T_RADIO = "tick", "cmd", "status", "report", "radio"
 T_SUP, T_SUP_REPLY = "sup", "supr"
@@ -155,7 +159,71 @@ class SupervisorReply:
 
 
 def _beacon_list(b: Beacon) -> list[Any]:
-    return [b.sender, b.tick, b.x, b.y, b.phi, b.seq, b.keyframe, list(b.resync), b.delta, b.w, b.side]
+    return [b.sender, b.tick, b.x, b.y, b.phi, b.seq, b.keyframe, list(b.resync), b.delta, b.w, b.side, b.payload]
+
+
+# --- custom payloads (docs/api.md, docs/protocol.md) --------------------------------
+
+
+def _payload_problem(v: Any, depth: int) -> str | None:
+    if v is None or type(v) in (bool, int, str, bytes):
+        return None
+    if type(v) is float:
+        return None if math.isfinite(v) else "a non-finite number"
+    if depth >= MAX_PAYLOAD_DEPTH:
+        return f"nested deeper than {MAX_PAYLOAD_DEPTH}"
+    if type(v) in (list, tuple):
+        for x in v:
+            why = _payload_problem(x, depth + 1)
+            if why:
+                return why
+        return None
+    if type(v) is dict:
+        for k, x in v.items():
+            if type(k) not in (str, int):
+                return "a map key that is not a string or an integer"
+            why = _payload_problem(x, depth + 1)
+            if why:
+                return why
+        return None
+    return f"a value of type {type(v).__name__}"
+
+
+def _no_ext(code: int, data: bytes) -> Any:
+    raise ValueError("extension type")
+
+
+def decode_payload(data: bytes, cap: int) -> Any:
+    """A beacon's custom payload: ``b""`` is none (None); otherwise at most ``cap`` bytes of
+    msgpack holding only None, bools, integers, finite floats, strings, bytes, lists and
+    maps with string or integer keys, nested at most :data:`MAX_PAYLOAD_DEPTH` deep, and
+    nothing after it. Anything else is a :class:`ProtocolError` (reason ``payload: …``)."""
+    if not data:
+        return None
+    if len(data) > cap:
+        raise ProtocolError(f"payload: {len(data)} bytes exceed the cap of {cap}", "payload: over the cap")
+    try:
+        v = msgpack.unpackb(data, raw=False, strict_map_key=False, ext_hook=_no_ext, timestamp=0)
+    except (ValueError, TypeError, msgpack.UnpackException, RecursionError) as exc:  # ExtraData is a ValueError
+        raise ProtocolError(f"payload: not msgpack ({type(exc).__name__})", "payload: not msgpack") from None
+    why = _payload_problem(v, 0)
+    if why:
+        raise ProtocolError(f"payload: holds {why}", f"payload: holds {why.split(' of type')[0]}")
+    return v
+
+
+def encode_payload(value: Any, cap: int) -> bytes:
+    """The bytes a policy's payload travels as (``b""`` for None), checked as a receiver
+    will check them: :class:`ProtocolError` (reason ``payload: …``) if it cannot be sent."""
+    if value is None:
+        return b""
+    why = _payload_problem(value, 0)
+    if why:
+        raise ProtocolError(f"payload: holds {why}", f"payload: holds {why.split(' of type')[0]}")
+    data: bytes = msgpack.packb(value, use_bin_type=True)
+    if len(data) > cap:
+        raise ProtocolError(f"payload: {len(data)} bytes exceed the cap of {cap}", "payload: over the cap")
+    return data
 
 
 def encode(msg: TickMsg | CommandMsg | StatusMsg | ReportMsg | RadioMsg | SupervisorRequest
@@ -241,8 +309,8 @@ def _unpack(data: bytes, mtype: str, arity: int, max_bytes: int = MAX_PAYLOAD) -
 
 
 def _beacon(v: Any, what: str, max_uav: int = MAX_UAV) -> Beacon:
-    if not isinstance(v, list) or len(v) != 11:
-        raise _bad(what, "not an 11-field beacon")
+    if not isinstance(v, list) or len(v) != 12:
+        raise _bad(what, "not a 12-field beacon")
     sender = _int(v[0], f"{what}.sender", 0, max_uav)
     resync = v[7]
     if not isinstance(resync, list) or len(resync) > min(max_uav + 1, MAX_UAV):
@@ -251,10 +319,12 @@ def _beacon(v: Any, what: str, max_uav: int = MAX_UAV) -> Beacon:
         raise _bad(f"{what}.keyframe", "not a boolean")
     if not isinstance(v[8], bytes) or len(v[8]) > MAX_DELTA:
         raise _bad(f"{what}.delta", "not bytes")
+    if not isinstance(v[11], bytes) or len(v[11]) > MAX_CUSTOM:
+        raise _bad(f"{what}.payload", f"not bytes of at most {MAX_CUSTOM}")
     return Beacon(sender, _int(v[1], f"{what}.tick"), _float(v[2], f"{what}.x"), _float(v[3], f"{what}.y"),
                   _float(v[4], f"{what}.phi", 100.0), _int(v[5], f"{what}.seq", 1, MAX_TICK),
                   v[6], tuple(_int(r, f"{what}.resync", 0, max_uav) for r in resync), v[8],
-                  _float(v[9], f"{what}.w", 100.0), _int(v[10], f"{what}.side", -1, 1))
+                  _float(v[9], f"{what}.w", 100.0), _int(v[10], f"{what}.side", -1, 1), v[11])
 
 
 def _key_uav(uav: int, key_uav: int | None, mtype: str) -> None:
@@ -276,7 +346,9 @@ def decode_tick(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV)
 
 
 def decode_command(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV,
-                   max_bytes: int = MAX_PAYLOAD) -> CommandMsg:
+                   max_bytes: int = MAX_PAYLOAD, payload_cap: int = MAX_CUSTOM) -> CommandMsg:
+    """An agent's answer; its beacon's custom payload is checked against the mission's
+    ``payload_cap`` here, where it arrives, before the world relays it."""
     b = _unpack(data, T_COMMAND, 10, max_bytes)
     uav = _int(b[2], "cmd.uav", 0, max_uav)
     _key_uav(uav, key_uav, T_COMMAND)
@@ -284,6 +356,10 @@ def decode_command(data: bytes, key_uav: int | None = None, max_uav: int = MAX_U
     if beacon.sender != uav:
         raise ProtocolError(f"cmd: beacon sender {beacon.sender} differs from uav {uav} (spoofed sender)",
                             "cmd: beacon sender differs from uav")
+    try:
+        decode_payload(beacon.payload, payload_cap)
+    except ProtocolError as exc:
+        raise ProtocolError(f"cmd: {exc}", f"cmd: {exc.reason}") from None
     return CommandMsg(uav, _int(b[3], "cmd.tick"), _float(b[4], "cmd.w", 100.0), _float(b[5], "cmd.target_x"),
                       _float(b[6], "cmd.target_y"), _int(b[7], "cmd.known", 0, 2**40), beacon,
                       _zid(b[9], "cmd.agent"))

@@ -15,10 +15,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np
 
+from antiflock_agents.api import Observation
 from antiflock_agents.core import AgentCore, Pose
 from antiflock_agents.geometry import Grid
 from antiflock_agents.params import Params
-from antiflock_agents.policy import Observation
 from bench._common import machine, table
 
 
@@ -40,7 +40,7 @@ def run(cell: float, ticks: int = 300, safe: bool = False) -> tuple[int, float, 
         t0 = time.perf_counter()
         me.step(k, pose, inbox)
         step_t.append(time.perf_counter() - t0)
-        obs = Observation(k, pose.x, pose.y, pose.phi, me.neighbours(k), me.map.stamps)
+        obs = Observation(k, k * p.T, pose.x, pose.y, pose.phi, me.neighbours(k), me.map.stamps)
         t0 = time.perf_counter()
         me.policy.decide(obs)
         dec_t.append(time.perf_counter() - t0)

@@ -13,7 +13,7 @@ from typing import NoReturn
 
 from antiflock_agents.errors import AntiflockError, ScenarioError
 from antiflock_agents.mission import LIMITS
-from antiflock_agents.policy import POLICIES
+from antiflock_agents.policy import BUILTIN
 
 from .commands import (
     cmd_agent,
@@ -22,6 +22,8 @@ from .commands import (
     cmd_monitor,
     cmd_nemesis,
     cmd_params,
+    cmd_policy_check,
+    cmd_policy_list,
     cmd_router,
     cmd_run,
     cmd_scenario_check,
@@ -99,7 +101,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="simulated seconds at most (default 1200)")
     r.add_argument("--target", type=_number(0, 1), default=None,
                    help="stop at this cumulative coverage (default 0.99; 0 runs the whole duration)")
-    r.add_argument("--policy", choices=POLICIES, default=None, help="policy of every UAV")
+    r.add_argument("--policy", default=None, metavar="NAME",
+                   help=f"policy of every UAV: {', '.join(BUILTIN)}, package.module:Class, or an installed "
+                        f"plug-in's name (docs/api.md)")
     r.add_argument("--obstacles", choices=["none", "paper"], default=None,
                    help="paper: the three obstacles of §4.3")
     r.add_argument("--radio-latency", metavar="L", help="3t (ticks), 200ms, uniform:100-300ms or exp:150ms")
@@ -171,6 +175,8 @@ def build_parser() -> argparse.ArgumentParser:
                          "(default 30 s)")
     ag.add_argument("--resume-at", type=_number(0, 10**9, integer=True), metavar="TICK",
                     help="join a resumed run: rebuild this UAV's state at the end of TICK first")
+    ag.add_argument("--restarted", action="store_true",
+                    help="this process replaces one of this UAV that crashed (its policy is told so at start)")
     ag.add_argument("-v", "--verbose", action="store_true")
     _zenoh_args(ag, connect_required=False)
     ag.set_defaults(func=cmd_agent)
@@ -185,16 +191,31 @@ def build_parser() -> argparse.ArgumentParser:
     res.add_argument("--out", help="file to write (default: standard output)")
     res.set_defaults(func=cmd_scenario_resolve)
 
-    ex = sub.add_parser("experiment", help="run a grid of scenarios × values × seeds (or: paper, comms)")
-    ex.add_argument("spec", help="experiment file (TOML), or 'paper', 'comms' or 'safety' for the built-in studies")
+    po = sub.add_parser("policy", help="policies: list them, check one against the agent API (docs/api.md)")
+    pos = po.add_subparsers(dest="policy_command", required=True)
+    pc = pos.add_parser("check", help="run the conformance kit on a policy; exit 1 if a property fails")
+    pc.add_argument("name", help="a built-in name, package.module:Class, or an installed plug-in's name")
+    pc.add_argument("--option", action="append", metavar="KEY=VALUE",
+                    help="one of the policy's options (repeatable)")
+    pc.add_argument("--budget-ms", type=_number(0, 10_000, lo_open=True), default=10.0,
+                    help="decision-time budget, 99th percentile (default 10 ms)")
+    pc.set_defaults(func=cmd_policy_check)
+    pl = pos.add_parser("list", help="the built-in policies and those installed plug-ins provide")
+    pl.set_defaults(func=cmd_policy_list)
+
+    ex = sub.add_parser("experiment",
+                        help="run a grid of scenarios × values × seeds (or: paper, comms, safety, policies)")
+    ex.add_argument("spec", help="experiment file (TOML), or 'paper', 'comms', 'safety' or 'policies' for the "
+                                 "built-in studies")
     ex.add_argument("--out", help="output directory (default runs/experiment-<name>); rerun to resume")
     ex.add_argument("--workers", type=_number(1, 256, integer=True),
                     help="parallel single-process runs (default 2)")
     ex.add_argument("--seeds", type=_number(1, 10_000, integer=True),
-                    help="paper/comms: seeds per point (default 10 / 3)")
+                    help="paper, safety, policies / comms: seeds per point (default 10 / 3)")
     ex.add_argument("--table1-runs", type=_number(1, 10_000, integer=True), default=50,
                     help="paper: runs per Table 1 column (default 50)")
-    ex.add_argument("--no-distributed", action="store_true", help="paper, safety: skip the distributed runs")
+    ex.add_argument("--no-distributed", action="store_true",
+                    help="paper, safety, policies: skip the distributed runs")
     ex.set_defaults(func=cmd_experiment)
 
     mo = sub.add_parser("monitor", help="live terminal view of a run (or of a finished run directory)")

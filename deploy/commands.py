@@ -26,8 +26,9 @@ from .environment import run_async
 from .progress import Progress
 from .scenario import Scenario, load_scenario
 
-__all__ = ["cmd_agent", "cmd_experiment", "cmd_host", "cmd_monitor", "cmd_params", "cmd_router", "cmd_run",
-           "cmd_scenario_check", "cmd_scenario_resolve", "cmd_secure_init", "cmd_world"]
+__all__ = ["cmd_agent", "cmd_experiment", "cmd_host", "cmd_monitor", "cmd_params", "cmd_policy_check",
+           "cmd_policy_list", "cmd_router", "cmd_run", "cmd_scenario_check", "cmd_scenario_resolve", "cmd_secure_init",
+           "cmd_world"]
 
 
 def _scenario_from_args(a: argparse.Namespace) -> Scenario:
@@ -264,13 +265,13 @@ def cmd_world(a: argparse.Namespace) -> int:
         if not a.scenario or not a.out:
             raise ConfigError("--scenario" if not a.scenario else "--out", "is required (or --resume RUN-DIR)")
         if a.scenario.endswith(".toml"):  # a scenario file; agents and hosts read its resolved JSON
-            spec = load_scenario(a.scenario).spec
+            spec = load_scenario(a.scenario, load_policies=False).spec  # the world only relays their beacons
         else:
             from antiflock_agents.runtime import read_scenario
 
             spec = read_scenario(_load_scenario_json(a.scenario), a.run_id, f"{a.scenario}")
         out = _writable_dir(a.out, "--out")
-    preflight(spec)
+    preflight(spec, policies=False)
     _check_speed(a.speed)
     conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms, identity="world")
     cfg = WorldConfig(run_id=a.run_id, out=out, clock=a.clock, speed=a.speed, wait_agents_s=a.wait_agents,
@@ -290,8 +291,37 @@ def cmd_agent(a: argparse.Namespace) -> int:
     conf = _zenoh_conf(a, "client", lease_ms=a.lease_ms, identity=f"agent-{a.id}")
     scenario = _load_scenario_json(a.scenario) if a.scenario else None
     cfg = AgentConfig(uav=a.id, run_id=a.run_id, scenario=scenario, world_timeout_s=a.world_timeout,
-                      world_grace_s=a.world_grace, resume_at=a.resume_at)
+                      world_grace_s=a.world_grace, resume_at=a.resume_at, restarted=a.restarted)
     return run_async(run_agent(cfg, conf), loop=a.env.loop)
+
+def cmd_policy_check(a: argparse.Namespace) -> int:
+    """The conformance kit on one policy (deploy/conformance.py): the report on standard
+    output, exit 0 when every property holds, 1 otherwise."""
+    from .conformance import check_policy
+    from .settings import _option_text
+
+    options = {}
+    for item in a.option or []:
+        key, eq, value = item.partition("=")
+        if not eq or not key.isidentifier():
+            raise ConfigError("--option", f"must be KEY=VALUE, got {item!r:.60}")
+        options[key] = _option_text(value)
+    report = check_policy(a.name, options=options, budget_ms=a.budget_ms)
+    print(report.format())
+    return 0 if report.ok else 1
+
+
+def cmd_policy_list(a: argparse.Namespace) -> int:
+    from antiflock_agents.policy import BUILTIN, _entry_points
+
+    eps = _entry_points()
+    for name in BUILTIN:
+        print(f"{name}  (built in)")
+    for name in sorted(set(eps) - set(BUILTIN)):
+        dist = eps[name].dist
+        print(f"{name}  ({eps[name].value}, from {dist.name if dist is not None else 'an installed package'})")
+    return 0
+
 
 def cmd_scenario_check(a: argparse.Namespace) -> int:
     bad = 0
@@ -311,9 +341,14 @@ def cmd_experiment(a: argparse.Namespace) -> int:
     from .experiment import load_experiment, run_experiment
     from .paper import comms_report, paper_report
 
-    if a.spec in ("paper", "comms", "safety"):
+    if a.spec in ("paper", "comms", "safety", "policies"):
         out = Path(a.out or f"runs/experiment-{a.spec}")
-        if a.spec == "safety":
+        if a.spec == "policies":
+            from .policy_study import policies_report
+
+            report = policies_report(out, seeds=a.seeds or 10, workers=a.workers or 2,
+                                     distributed=not a.no_distributed)
+        elif a.spec == "safety":
             from .paper import safety_report
 
             report = safety_report(out, seeds=a.seeds or 10, workers=a.workers or 2,

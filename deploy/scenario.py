@@ -14,11 +14,12 @@ from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
+from antiflock_agents.core import check_policies
 from antiflock_agents.errors import ConfigError, ScenarioError
 from antiflock_agents.geometry import MAX_VERTICES, Circle, Grid, Obstacle, Polygon, Rect
 from antiflock_agents.mission import EVENT_KINDS, LIMITS, Event, MissionSpec, timeline_problems
 from antiflock_agents.params import Params
-from antiflock_agents.policy import POLICIES
+from antiflock_agents.policy import policy_name_problem
 
 from .settings import Change, apply_settings, canonical, check, parse_latency, radio_event_changes
 
@@ -32,10 +33,12 @@ MAX_FILE_BYTES = 1024 * 1024
 MAX_SPEED = 1000.0
 
 
-def preflight(spec: MissionSpec) -> None:
+def preflight(spec: MissionSpec, *, policies: bool = True) -> None:
     """What only flying the mission would otherwise find out, checked before anything
-    starts: a cell is left to cover, and the swarm can be placed (outside obstacles, d_o
-    apart). Raises ``ConfigError`` naming the field."""
+    starts: a cell is left to cover, the swarm can be placed (outside obstacles, d_o
+    apart), and (``policies``) every policy loads, takes its options and answers its first
+    tick with a Decision (:func:`~antiflock_agents.core.check_policies`). Raises
+    ``ConfigError`` naming the field."""
     from sim_world.initial import initial_poses
     from sim_world.metrics import GroundTruth
 
@@ -47,6 +50,8 @@ def preflight(spec: MissionSpec) -> None:
             initial_poses(spec.params, spec.uavs, spec.seed, spec.obstacles)
         except ValueError as exc:
             raise ConfigError("uavs", str(exc)) from None
+    if policies:
+        check_policies(spec)
 
 
 @dataclass(frozen=True, slots=True)
@@ -59,7 +64,7 @@ class Scenario:
     path: str = ""
 
 
-_TOP = {"name", "description", "seed", "mission", "run", "uavs", "params", "obstacles", "radio", "events"}
+_TOP = {"name", "description", "seed", "mission", "run", "uavs", "params", "obstacles", "radio", "events", "policy"}
 _MISSION = {"area", "cell", "duration", "stop_coverage", "on_failure"}
 _RUN = {"engine", "clock", "speed", "deadline"}
 _UAVS = {"count", "policy", "policies", "initial"}
@@ -201,8 +206,8 @@ def _events(c: _Checker, raw: Any, n0: int, duration: float) -> tuple[Event, ...
                 p = c.point(e["pose"], f"{where}.pose", 3)
                 pose = (p[0], p[1], math.radians(p[2])) if p else None
             policy = e.get("policy")
-            if policy is not None and policy not in POLICIES:
-                c.bad(f"{where}.policy", f"must be one of {', '.join(POLICIES)}, got {policy!r}")
+            if policy is not None and (why := policy_name_problem(policy)):
+                c.bad(f"{where}.policy", why)
                 policy = None
             ev = Event(float(at), kind, n, pose, policy)
             n += 1
@@ -268,7 +273,10 @@ def _settings(c: _Checker, table: dict[str, Any], section: str, only: set[str] |
     return out
 
 
-def load_scenario(path: str | Path) -> Scenario:
+def load_scenario(path: str | Path, *, load_policies: bool = True) -> Scenario:
+    """A scenario file, checked whole (every problem as ``FILE: key: reason``).
+    ``load_policies``: also load every policy it names and check their options and first decision (a world
+    that only relays their beacons need not have a plug-in installed: False)."""
     path = Path(path)
     name = str(path)
     raw = read_toml(path)
@@ -306,8 +314,8 @@ def load_scenario(path: str | Path) -> Scenario:
     for k, v in per.items():
         if not (k.isdigit() and int(k) < count):
             c.bad(f"uavs.policies.{k}", f"UAV {k} does not exist (ids 0…{count - 1})")
-        elif v not in POLICIES:
-            c.bad(f"uavs.policies.{k}", f"must be one of {', '.join(POLICIES)}, got {v!r}")
+        elif why := policy_name_problem(v):
+            c.bad(f"uavs.policies.{k}", why)
         else:
             policies[int(k)] = v
     initial = None
@@ -336,15 +344,23 @@ def load_scenario(path: str | Path) -> Scenario:
     for key, v in (("name", raw.get("name", path.stem)), ("description", raw.get("description", ""))):
         if not isinstance(v, str):
             c.bad(key, f"must be a string, got {v!r}")
+    options = raw.get("policy", {})
+    if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
+        c.bad("policy", 'must hold one table of options per policy: [policy.NAME] (or [policy."pkg.mod:Class"])')
+        options = {}
     if c.problems:
         raise ScenarioError(name, c.problems)
     base = MissionSpec(seed=int(seed), obstacles=tuple(obstacles), name=str(raw.get("name", path.stem)),
                        uavs=count, policies=tuple(policies) if len(set(policies)) > 1 else (default_policy,),
                        initial=initial)
     try:
-        spec = apply_settings(base, [(k, v) for k, v in changes if canonical(k).name not in ("uavs", "policy")])
-        spec = replace(spec, events=events)  # checked against the final swarm and duration
-        preflight(spec)
+        base = replace(base, policy_options={k: dict(v) for k, v in options.items()})
     except ConfigError as exc:
         raise ScenarioError(name, [(exc.field, exc.reason)]) from None
+    try:
+        spec = apply_settings(base, [(k, v) for k, v in changes if canonical(k).name not in ("uavs", "policy")])
+        spec = replace(spec, events=events)  # checked against the final swarm and duration
+        preflight(spec, policies=load_policies)
+    except ConfigError as exc:
+        raise ScenarioError(name, [("uavs.policy" if exc.field == "policy" else exc.field, exc.reason)]) from None
     return Scenario(spec, engine, clock, float(speed), str(raw.get("description", "")), name)

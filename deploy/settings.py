@@ -10,7 +10,9 @@ Canonical names: ``uavs``, ``seed``, ``duration_s``, ``stop_coverage``, ``on_fai
 ``deadline_s``, ``policy``, ``name``, ``area`` (both sides), ``obstacles``, ``events``,
 ``params.<field>`` for every algorithm parameter (``antiflock params``) and
 ``radio.<field>`` for every field of the radio medium (:class:`RadioConfig`), plus
-``radio.latency`` written as ``3t``, ``200ms``, ``uniform:100-300ms`` or ``exp:150ms``.
+``radio.latency`` written as ``3t``, ``200ms``, ``uniform:100-300ms`` or ``exp:150ms``, and
+``policy.<NAME>.<option>`` for an option of a policy (a scenario's ``[policy.NAME]`` table;
+the policy's class checks it where it is loaded).
 
 Aliases (user name → canonical): a parameter's bare name (``k_s`` → ``params.k_s``);
 ``duration``, ``mission.duration`` → ``duration_s``; ``deadline``, ``run.deadline`` →
@@ -35,7 +37,7 @@ from typing import Any
 from antiflock_agents.errors import ConfigError
 from antiflock_agents.mission import MissionSpec, RadioConfig
 from antiflock_agents.params import Params
-from antiflock_agents.policy import POLICIES
+from antiflock_agents.policy import policy_name_problem
 
 __all__ = ["ALIASES", "SETTINGS", "Setting", "apply_settings", "canonical", "parse_latency", "parse_text"]
 
@@ -75,7 +77,7 @@ SETTINGS: dict[str, Setting] = {s.name: s for s in [
     Setting("stop_coverage", "fraction", "stop at this cumulative coverage (false / 0: run the whole duration)"),
     Setting("on_failure", "choice", "a killed agent's UAV", choices=("remove", "fly_on")),
     Setting("deadline_s", "number", "lockstep: wall seconds the world waits for an answer", 0, 3600, lo_open=True),
-    Setting("policy", "policy", "policy of every UAV", choices=POLICIES),
+    Setting("policy", "policy", "policy of every UAV (a built-in, package.module:Class, a plug-in's name)"),
     Setting("name", "text", "the scenario's name"),
     Setting("area", "pair", "mission area [L, W], metres"),
     Setting("obstacles", "list", "the obstacles (a grid may vary whole lists)"),
@@ -155,7 +157,11 @@ def check(s: Setting, v: Any) -> Any:
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not (math.isfinite(v) and 0 < v <= 1):
             raise ConfigError(s.name, f"must be in (0, 1], or false to run the whole duration, got {v!r:.40}")
         return float(v)
-    if s.kind in ("choice", "policy"):
+    if s.kind == "policy":
+        if why := policy_name_problem(v):
+            raise ConfigError(s.name, why)
+        return str(v)
+    if s.kind == "choice":
         if v not in s.choices:
             raise ConfigError(s.name, f"must be one of {', '.join(s.choices)}, got {v!r:.40}")
         return str(v)
@@ -212,6 +218,19 @@ def parse_text(s: Setting, text: str) -> Any:
 Change = tuple[str, Any]
 
 
+def _option_text(text: Any) -> Any:
+    """A policy option written as text: true/false, an integer, a number, else the string."""
+    t = str(text).strip()
+    if t.lower() in ("true", "false"):
+        return t.lower() == "true"
+    for kind in (int, float):
+        try:
+            return kind(t)
+        except ValueError:
+            pass
+    return t
+
+
 def apply_settings(spec: MissionSpec, changes: Sequence[Change], *, parse: Callable[[Setting, Any], Any] = check,
                    where: str = "") -> MissionSpec:
     """``spec`` with every (name, value) applied, in order: names go through the alias table,
@@ -221,7 +240,15 @@ def apply_settings(spec: MissionSpec, changes: Sequence[Change], *, parse: Calla
     radio: dict[str, Any] = {}
     top: dict[str, Any] = {}
     user_name: dict[str, str] = {}
+    options = {k: dict(v) for k, v in spec.policy_options.items()}
     for name, raw in changes:
+        if name.startswith("policy."):  # policy.NAME.option (NAME may hold dots: pkg.mod:Class)
+            pname, dot, key = name[7:].rpartition(".")
+            if not dot or not pname or not key.isidentifier():
+                raise ConfigError(f"{where}{name}", "a policy option is named policy.NAME.OPTION")
+            value = _option_text(raw) if parse is parse_text else raw
+            options.setdefault(pname, {})[key] = value
+            continue
         try:
             s = canonical(name)
             value = parse(s, raw)
@@ -256,6 +283,8 @@ def apply_settings(spec: MissionSpec, changes: Sequence[Change], *, parse: Calla
         field = exc.field.split(".", 1)[-1]
         raise ConfigError(f"{where}{user_name.get(field, exc.field)}", exc.reason) from None
     kw: dict[str, Any] = {"params": p, "radio": r}
+    if options != spec.policy_options:
+        kw["policy_options"] = options
     if "uavs" in top:
         kw["uavs"] = top["uavs"]
         if spec.initial is not None and len(spec.initial) != top["uavs"]:

@@ -114,8 +114,10 @@ class Supervisor:
     def agent(self, uav: int) -> Child | None:
         return self.pg.get(f"agent-{uav}")
 
-    def start_agent(self, uav: int) -> Child:
-        return self.pg.start(f"agent-{uav}", self.agent_argv(uav))
+    def start_agent(self, uav: int, restarted: bool = False) -> Child:
+        """Start UAV ``uav``'s agent process; ``restarted``: it replaces one that was killed
+        (a scripted restart), and its policy is told so."""
+        return self.pg.start(f"agent-{uav}", [*self.agent_argv(uav), *(["--restarted"] if restarted else [])])
 
     def serve(self, timeout: float) -> None:
         """Handle what arrives within ``timeout`` seconds (at least the first item)."""
@@ -194,7 +196,7 @@ class Supervisor:
                 if child is not None and child.alive():
                     self._signal(child, signal.SIGKILL)
                     child.popen.wait()
-                self.start_agent(uav)
+                self.start_agent(uav, restarted=action == "restart")
             detail = f"{action} agent {uav}: {'done' if ok else 'no such live process'}"
         except OSError as exc:
             ok, detail = False, f"{action} agent {uav}: {exc}"

@@ -63,9 +63,8 @@ class InprocEngine:
     def truth(self) -> GroundTruth:
         return self.sim.truth
 
-    def _new_agent(self, i: int) -> AgentCore:
-        spec = self.spec
-        return AgentCore(i, spec.params, self.sim.grid, spec.obstacles, spec.policy_of(i), spec.seed)
+    def _new_agent(self, i: int, restarted: bool = False) -> AgentCore:
+        return AgentCore.for_mission(self.spec, i, self.sim.grid, restarted=restarted)
 
     def _inject(self, k: int, ev: Event) -> None:
         """Process events, carried out on the in-process agents exactly as the launcher's
@@ -82,7 +81,7 @@ class InprocEngine:
         elif ev.kind == "thaw":
             sim.thaw(k, ev.uav)
         elif ev.kind == "restart":
-            self.agents[ev.uav] = self._new_agent(ev.uav)
+            self.agents[ev.uav] = self._new_agent(ev.uav, restarted=True)
             sim.restarted(k, ev.uav)
         elif ev.kind == "spawn":
             i = sim.add_uav(k, ev)
@@ -127,6 +126,8 @@ class InprocEngine:
                     reason = end
                     break
         finally:
+            for a in self.agents.values():
+                a.finish(reason)
             sim.extra = {"keyframes_sent": sum(a.stats.keyframes_sent for a in self.agents.values())}
             maps = self.dead_maps | {i: a.map.stamps for i, a in self.agents.items()}
             summary = sim.finish(reason, dict(sorted(maps.items())))

@@ -38,7 +38,7 @@ BEACON_OVERHEAD_BYTES = 48
 
 
 def beacon_size(b: Beacon) -> int:
-    return len(b.delta) + BEACON_OVERHEAD_BYTES + 2 * len(b.resync)
+    return len(b.delta) + len(b.payload) + BEACON_OVERHEAD_BYTES + 2 * len(b.resync)
 
 
 @dataclass(frozen=True, slots=True)

@@ -128,7 +128,7 @@ class _World:
         self.sim: WorldSim | None = None
         self.roster = Roster(spec.max_uavs)
         g = spec.params
-        self.max_command = max_encoded_delta(g.nx, g.ny) + 4096
+        self.max_command = max_encoded_delta(g.nx, g.ny) + 4096 + int(spec.params.payload_cap)
         # control traffic in arrival order (a command after the token it depends on), apart
         # from telemetry, reports and supervisor replies
         self.control: BoundedQueue[Received | LivelinessChange] = BoundedQueue(
@@ -297,7 +297,8 @@ class _World:
         assert p.uav is not None
         sim, uav = self.world, p.uav
         try:
-            msg = decode_command(r.payload, uav, self.spec.max_uavs - 1, self.max_command)
+            msg = decode_command(r.payload, uav, self.spec.max_uavs - 1, self.max_command,
+                                 int(self.spec.params.payload_cap))
         except ProtocolError as exc:
             self.rejected.add(exc.reason, str(exc))
             return None

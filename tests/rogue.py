@@ -18,14 +18,26 @@ from typing import Any, ClassVar
 import msgpack
 import zenoh
 
-V = 3  # the schema version the forgeries imitate
+V = 4  # the schema version the forgeries imitate
 FAKE = "0123456789abcdef0123456789abcdef"  # a Zenoh id no process has
 
 
-def _beacon(sender: int, tick: int, x: float = 1000.0, y: float = 1000.0) -> list[Any]:
-    # a keyframe with an empty runs delta of the paper grid (80 × 80)
+def _beacon(sender: int, tick: int, x: float = 1000.0, y: float = 1000.0, payload: bytes = b"") -> list[Any]:
+    # a keyframe with an empty runs delta of the paper grid (80 × 80); the custom payload last
     delta = b"\x01" + msgpack.packb([80, 80, [], [], []])
-    return [sender, tick, x, y, 0.0, 1, True, [], delta, 0.1, 0]
+    return [sender, tick, x, y, 0.0, 1, True, [], delta, 0.1, 0, payload]
+
+
+def payload_bombs(rng: random.Random) -> bytes:
+    """A custom payload that must be refused: over the cap, non-finite, deeply nested, an
+    extension type, trailing bytes, not msgpack at all."""
+    return rng.choice([
+        msgpack.packb("x" * rng.randint(600, 60_000)),
+        msgpack.packb([1.0, float("nan")]), msgpack.packb({"a": float("-inf")}),
+        b"\x91" * rng.randint(17, 5000) + b"\xc0",
+        msgpack.packb(msgpack.ExtType(5, b"abc")), msgpack.packb(1) + b"\x00",
+        rng.randbytes(rng.randint(1, 400)),
+    ])
 
 
 class Rogue:
@@ -97,6 +109,10 @@ class Rogue:
         self.put("agent/3/command", msgpack.packb([V, "cmd", 3, 5, 0.2, 0.0, 0.0, 9, _beacon(3, 5), FAKE]))
         self.put("agent/3/command", msgpack.packb([V, "cmd", 4, 5, 0.2, 0.0, 0.0, 9, _beacon(4, 5), FAKE]))
         self.put("agent/3/command", msgpack.packb([V, "cmd", 3, 5, float("nan"), 0, 0, 9, _beacon(3, 5), FAKE]))
+        # custom payloads the world must refuse where they arrive: over the cap, non-finite
+        for bomb in (msgpack.packb("x" * 2000), msgpack.packb({"t": float("nan")}), b"\x91" * 40 + b"\xc0"):
+            self.put("agent/3/command", msgpack.packb([V, "cmd", 3, 5, 0.2, 0.0, 0.0, 9,
+                                                       _beacon(3, 5, payload=bomb), FAKE]))
 
     def forge_supervisor(self, world: str) -> None:
         for event, action, uav, w in ((0, "kill", 3, world), (0, "restart", 4, FAKE), (5, "kill", 1, world),
@@ -201,7 +217,7 @@ class Rogue:
             empty = b"\x01" + msgpack.packb([80, 80, [], [], []])
             with lock:
                 for px in (x + 1.0, x):  # a pose the world never sent, then the one it sent
-                    beacon = [3, tick, px, y, phi, 1, True, [], empty, 0.2, 0]
+                    beacon = [3, tick, px, y, phi, 1, True, [], empty, 0.2, 0, b""]
                     self.session.put(f"{self.base}/agent/3/command",
                                      msgpack.packb([V, "cmd", 3, tick, 0.2, 0.0, 0.0, 0, beacon, agent3]))
 
@@ -241,7 +257,8 @@ class Rogue:
         body: list[Any] = [rng.choice([V, V, 2, 4]), kind]
         body += [rng.choice(values) for _ in range(rng.randint(0, 12))]
         if rng.random() < 0.3 and len(body) > 8:
-            body[8] = _beacon(rng.randint(0, 9), rng.randint(0, 99))
+            body[8] = _beacon(rng.randint(0, 9), rng.randint(0, 99),
+                              payload=payload_bombs(rng) if rng.random() < 0.5 else b"")
         return msgpack.packb(body, use_bin_type=True)
 
     def fuzz(self, stop: threading.Event, count: int = 10_000, seed: int = 5) -> None:

@@ -88,3 +88,27 @@ def test_experiment_cli_writes_csv_and_plot(tmp_path, capsys):
     assert len(lines) == 5 and "ac_5s" in lines[0] and "engine" in lines[0]
     assert (out / "coverage.png").stat().st_size > 0
     assert "reached 99 %" in capsys.readouterr().err
+
+
+def test_mean_ci_is_students_t():
+    from deploy.policy_study import lower_bound, mean_ci
+
+    assert mean_ci([]) is None
+    m, h = mean_ci([1.0])
+    assert m == 1.0 and h == float("inf")
+    m, h = mean_ci([1.0, 2.0, 3.0, 4.0])  # s = 1.291, t(3) = 3.182
+    assert m == 2.5 and abs(h - 3.182 * 1.2909944 / 2) < 1e-4
+    from antiflock_agents.params import Params
+
+    assert abs(lower_bound(Params(), 5) - 4e6 / (5 * 300 * 18)) < 1e-9
+
+
+def test_the_policies_study_writes_its_report(tmp_path):
+    from deploy.policy_study import policies_report
+
+    report = policies_report(tmp_path, seeds=2, workers=1, sizes=(3,), distributed=False, duration_s=60.0)
+    text = report.read_text()
+    for row in ("| antiflock | ideal |", "| random | degraded |", "| sweep, safe = true | ideal |"):
+        assert row in text
+    assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 7 * 2
+    assert (tmp_path / "figures" / "t99_over_lb.png").stat().st_size > 1000

@@ -76,6 +76,7 @@ async def test_a_router_that_dies_and_comes_back_pauses_a_lockstep_run_and_it_re
     assert all(run.child(f"agent-{i}").popen.wait() == 0 for i in range(5))
 
 
+@pytest.mark.long
 async def test_in_realtime_the_clock_goes_on_while_the_router_is_gone(tmp_path, pg):
     spec = MissionSpec(seed=13, duration_s=40.0, stop_coverage=None)  # 201 ticks, 20 s of wall time at 2x
     async with asyncio.timeout(180):
@@ -119,6 +120,7 @@ async def test_a_router_gone_past_the_grace_ends_the_run_honestly(tmp_path, pg):
 
 @pytest.mark.parametrize("freeze_s, grace, exact", [(5.0, "30", True), (5.0, "1.5", False)],
                          ids=["within-the-grace", "past-the-grace"])
+@pytest.mark.long
 async def test_a_frozen_world(tmp_path, pg, freeze_s, grace, exact):
     """SIGSTOP of the world longer than its link lease (3 s here): the router drops it, its
     agents see its token vanish. Within their grace they wait, and after SIGCONT the run goes

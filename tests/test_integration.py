@@ -201,6 +201,7 @@ async def test_agent_interrupted_while_asking_for_the_scenario_exits_cleanly(tmp
         assert "antiflock agent 0: interrupted" in rest and "Traceback" not in rest
 
 
+@pytest.mark.long
 async def test_freeze_longer_than_the_lease_fails_the_uav_and_it_rejoins_after_reconnecting(tmp_path, pg):
     """SIGSTOP past the agent's link lease: the router drops its session, the world marks
     the UAV failed (liveliness lost); after SIGCONT the agent's client reconnects, its token

@@ -65,6 +65,7 @@ def _link(ns: dict[str, str], links: dict[str, tuple[str, str]], far: str, state
     _sh("ip", "-n", ns[far], "link", "set", far_end, state)
 
 
+@pytest.mark.long
 def test_a_cut_between_meshed_routers_partitions_the_swarm_and_it_heals(tmp_path, sites):
     ns, links = sites
     scen = tmp_path / "s.toml"

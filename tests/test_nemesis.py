@@ -76,6 +76,7 @@ def _nemesis(tmp_path, *args: str, timeout: float) -> dict:
     return report
 
 
+@pytest.mark.long
 @pytest.mark.integration
 def test_a_short_nemesis_run_keeps_every_invariant(tmp_path):
     r = _nemesis(tmp_path, "--seed", "2", "--duration", "180", "--faults", "5", timeout=300)

@@ -8,7 +8,7 @@ from antiflock_agents.mission import PAPER_OBSTACLES, MissionSpec
 from antiflock_agents.params import Params
 from sim_world.engine import InprocEngine
 
-pytestmark = pytest.mark.reproduction
+pytestmark = [pytest.mark.reproduction, pytest.mark.long]
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])

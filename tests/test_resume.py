@@ -133,6 +133,7 @@ def test_the_resume_options_refuse_what_they_cannot_do(tmp_path):
         assert p.returncode == 2 and msg in p.stderr and "Traceback" not in p.stderr, (argv, p.stderr)
 
 
+@pytest.mark.long
 @pytest.mark.integration
 async def test_a_killed_world_resumes_and_the_run_is_byte_identical_to_the_uninterrupted_one(tmp_path, pg):
     scen = tmp_path / "s.toml"

@@ -104,7 +104,8 @@ async def test_the_forgeries_of_a_plain_client_are_rejected_and_change_nothing(t
                    "agent telemetry: on a key of no UAV of this run", "agent telemetry: not JSON",
                    "liveliness: not a token of this run's schema",
                    "liveliness: a token for a UAV id this run does not have",
-                   "report: sent before the mission ended"):
+                   "report: sent before the mission ended", "cmd: payload: over the cap",
+                   "cmd: payload: holds a non-finite number", "cmd: payload: holds nested deeper than 16"):
         assert world.get(reason, 0) > 0, (reason, world)
     agent3 = s["agents"]["3"]["rejected_reasons"]
     for reason in ("tick: beyond the mission's last tick", "tick.tick: not an integer in [0, 1099511627776]",
@@ -232,6 +233,7 @@ async def test_fake_tokens_for_every_agent_do_not_make_a_mission_fly_without_age
     assert not s["complete"] and any("lockstep ticks missed" in why for why in s["incomplete_because"])
 
 
+@pytest.mark.long
 async def test_a_flood_of_large_junk_does_not_stall_the_router_or_the_world(tmp_path):
     """200 KB junk payloads at 20/s on keys the world and the agents subscribe to, during a
     whole run: it completes exactly as without them. (The embedded router keeps Zenoh's own
@@ -244,6 +246,7 @@ async def test_a_flood_of_large_junk_does_not_stall_the_router_or_the_world(tmp_
     _same_run(out, _inproc(load_scenario(tmp_path / "s.toml").spec, tmp_path / "inproc"))
 
 
+@pytest.mark.long
 async def test_live_fuzz_of_every_key_changes_nothing_and_the_worlds_memory_stays_bounded(tmp_path):
     """10,000 malformed payloads (1 % of them 100 KB to 1 MB) on every key the world and the
     agents subscribe to, for UAV ids that fly and ids that do not, during a run."""

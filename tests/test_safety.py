@@ -13,10 +13,10 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from antiflock_agents.api import Neighbour as NeighbourView
 from antiflock_agents.geometry import Rect
 from antiflock_agents.mission import PAPER_OBSTACLES, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
-from antiflock_agents.policy import NeighbourView
 from antiflock_agents.safety import (
     SafetyFilter,
     circle_centre,

@@ -64,7 +64,7 @@ def test_paper_scenarios_mean_what_they_say():
     ("[uavs]\ncount = \"five\"\n", "uavs.count", "must be an integer"),  # 3 wrong type
     ("[uavs]\ncount = 0\n", "uavs.count", "must be >= 1"),  # 4 out of range
     ("[params]\nk_s = -1.0\n", "params.k_s", "must be >= 0"),  # 5 algorithm parameter out of range
-    ("[uavs]\npolicy = \"greedy\"\n", "uavs.policy", "must be one of"),  # 6 unknown policy
+    ("[uavs]\npolicy = \"greedy\"\n", "uavs.policy", "unknown policy 'greedy'"),  # 6 unknown policy
     ("[[obstacles]]\ntype = \"star\"\n", "obstacles[0].type", "circle, rect or polygon"),  # 7
     ("[[obstacles]]\ntype = \"circle\"\ncenter = [1, 2]\n", "obstacles[0].radius", "missing"),  # 8 missing
     ("[[events]]\nat = 5.0\nkind = \"kill\"\nuav = 9\n", "events[0].uav", "does not exist"),  # 9

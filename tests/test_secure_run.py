@@ -46,6 +46,7 @@ def _client(sd: SecureDir, identity: str, ep: str) -> zenoh.Config:
     return zenoh_config(connect=[ep], overrides=sd.client_config(identity))
 
 
+@pytest.mark.long
 async def test_a_secure_run_stops_every_forgery_at_the_router(tmp_path):
     sd = _secure_init(tmp_path / "pki", "--monitors", "2")
     scenario = tmp_path / "s.toml"

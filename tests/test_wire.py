@@ -158,7 +158,7 @@ def _cmd_with_beacon(fields):
     return msgpack.packb([SCHEMA_VERSION, "cmd", 0, 5, 0.0, 0.0, 0.0, 0, fields, ZID], use_bin_type=True)
 
 
-GOOD = [0, 5, 1.0, 2.0, 0.0, 1, True, [], b"\x01\x90", 0.1, 1]
+GOOD = [0, 5, 1.0, 2.0, 0.0, 1, True, [], b"\x01\x90", 0.1, 1, b""]
 
 
 @pytest.mark.parametrize("index, value, reason", [
@@ -181,7 +181,7 @@ def test_bad_fields_are_rejected_with_the_field_named(index, value, reason):
 
 def test_older_schemas_and_foreign_ids_are_rejected():
     assert decode_command(_cmd_with_beacon(GOOD), 0).beacon.side == 1
-    with pytest.raises(ProtocolError, match="11-field beacon"):
+    with pytest.raises(ProtocolError, match="12-field beacon"):
         decode_command(_cmd_with_beacon(GOOD[:9]), 0)
     with pytest.raises(ProtocolError, match="schema version"):  # a schema-2 command: no process id
         decode_command(msgpack.packb([2, "cmd", 0, 5, 0.0, 0.0, 0.0, 0, GOOD], use_bin_type=True), 0)

@@ -209,10 +209,13 @@ def launcher_ready(proc: subprocess.Popen[str], timeout: float) -> tuple[str, st
 
 
 @contextlib.contextmanager
-def cli_child(argv: list[str], leftovers_of: str | None = None) -> Iterator[subprocess.Popen[str]]:
+def cli_child(argv: list[str], leftovers_of: str | None = None,
+              env: dict[str, str] | None = None) -> Iterator[subprocess.Popen[str]]:
     """A CLI process of the test with its stderr piped; on the way out it is killed and
-    reaped, and so is anything still alive whose command line names ``leftovers_of``."""
-    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    reaped, and so is anything still alive whose command line names ``leftovers_of``.
+    ``env``: variables added to the test's environment."""
+    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                            env={**os.environ, **env} if env else None)
     try:
         yield proc
     finally:

@@ -1,0 +1,198 @@
+"""``antiflock experiment policies``: the built-in policies side by side — coverage time
+against the physical lower bound, with 95 % confidence intervals, under the ideal radio and
+a degraded one, and the new policy with safe flight on.
+
+The lower bound of the time to cover the area is LB = L·W / (N · 2 Rs · v): every UAV
+sweeping a strip as wide as its sensor, never over covered ground, from the first tick. The
+report gives mean t99 / LB per policy and swarm size with a 95 % interval (Student's t over
+the seeds that reached 99 %, and how many did), says where two policies' intervals do not
+overlap, and repeats a few runs on the distributed engine to show the same trajectories.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from antiflock_agents.mission import MissionSpec, RadioConfig
+from antiflock_agents.params import Params
+
+from .experiment import Job, run_jobs, write_rows
+from .plots import figure
+
+__all__ = ["POLICIES", "lower_bound", "mean_ci", "policies_report"]
+
+POLICIES = ("antiflock", "random", "sweep")
+SIZES = (5, 10, 20)
+DEGRADED = RadioConfig(latency="constant", latency_ms=1000.0, loss=0.3)
+
+# two-sided 95 % quantiles of Student's t for 1…30 degrees of freedom (beyond: 1.96)
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+         2.045, 2.042)
+
+
+def lower_bound(p: Params, n: int) -> float:
+    """LB = L·W / (N · 2 Rs · v), seconds."""
+    return p.area_w * p.area_h / (n * 2.0 * p.Rs * p.v)
+
+
+def mean_ci(values: Sequence[float]) -> tuple[float, float] | None:
+    """The mean and the half-width of its 95 % confidence interval (Student's t); None
+    without values, an infinite half-width with one."""
+    v = [float(x) for x in values]
+    if not v:
+        return None
+    if len(v) == 1:
+        return v[0], math.inf
+    df = len(v) - 1
+    t = _T975[df - 1] if df <= len(_T975) else 1.96
+    return float(np.mean(v)), t * float(np.std(v, ddof=1)) / math.sqrt(len(v))
+
+
+def _fmt(m: tuple[float, float] | None) -> str:
+    if m is None:
+        return "—"
+    return f"{m[0]:.2f} ± {m[1]:.2f}" if math.isfinite(m[1]) else f"{m[0]:.2f}"
+
+
+def policies_report(out: Path, *, seeds: int = 10, workers: int = 2, sizes: Sequence[int] = SIZES,
+                    distributed: bool = True, duration_s: float = 1200.0) -> Path:
+    t0 = time.perf_counter()
+    out.mkdir(parents=True, exist_ok=True)
+    S = list(range(1, seeds + 1))
+    base = MissionSpec(duration_s=duration_s, name="policies")
+    p = base.params
+    jobs: list[Job] = []
+    radios = (("ideal", RadioConfig()), ("degraded", DEGRADED))
+    for radio_name, radio in radios:
+        for policy in POLICIES:
+            for n in sizes:
+                spec = replace(base, uavs=n, policies=(policy,), radio=radio)
+                jobs += [Job(f"{policy}-n{n}-{radio_name}", "", (), s, "inproc", spec) for s in S]
+    for n in sizes:  # the new policy under safe flight
+        spec = replace(base, uavs=n, policies=("sweep",), params=Params(safe=True))
+        jobs += [Job(f"sweep-safe-n{n}-ideal", "", (), s, "inproc", spec) for s in S]
+    twins = []
+    if distributed:  # the same runs as real agent processes: byte-identical trajectories
+        for n in sizes[:1]:
+            spec = replace(base, uavs=n, policies=("sweep",))
+            twins = [Job(f"sweep-n{n}-ideal", "", (), s, "zenoh", spec) for s in S[:2]]
+    rows = run_jobs([*jobs, *twins], out, workers, label="policies")
+    write_rows(rows, out / "results.csv")
+    inproc = [r for r in rows if r["engine"] == "inproc"]
+
+    def ratios(group: str, n: int) -> tuple[list[float], int]:
+        sel = [r for r in inproc if r["group"] == group]
+        lb = lower_bound(p, n)
+        return [r["t99_s"] / lb for r in sel if r.get("t99_s") is not None], len(sel)
+
+    table: dict[tuple[str, int, str], tuple[tuple[float, float] | None, int, int]] = {}
+    for radio_name, _ in radios:
+        for policy in (*POLICIES, "sweep-safe"):
+            if policy == "sweep-safe" and radio_name != "ideal":
+                continue
+            for n in sizes:
+                vals, total = ratios(f"{policy}-n{n}-{radio_name}", n)
+                table[(policy, n, radio_name)] = (mean_ci(vals), len(vals), total)
+
+    def cell(policy: str, n: int, radio_name: str) -> str:
+        m, reached, total = table[(policy, n, radio_name)]
+        return f"{_fmt(m)} ({reached}/{total})"
+
+    def beyond(a: str, b: str, n: int, radio_name: str) -> str:
+        ma, mb = table[(a, n, radio_name)][0], table[(b, n, radio_name)][0]
+        if ma is None or mb is None or not (math.isfinite(ma[1]) and math.isfinite(mb[1])):
+            return "—"
+        lo_a, hi_a, lo_b, hi_b = ma[0] - ma[1], ma[0] + ma[1], mb[0] - mb[1], mb[0] + mb[1]
+        if hi_a < lo_b:
+            return f"lower, beyond the intervals ({ma[0]:.2f} vs {mb[0]:.2f})"
+        if hi_b < lo_a:
+            return f"higher, beyond the intervals ({ma[0]:.2f} vs {mb[0]:.2f})"
+        return f"within the intervals ({ma[0]:.2f} vs {mb[0]:.2f})"
+
+    figs = out / "figures"
+    figs.mkdir(exist_ok=True)
+    fig, axes = figure(1, 2, figsize=(10, 4), sharey=True)
+    for ax, (radio_name, _) in zip(axes, radios, strict=True):
+        for policy, color in (("antiflock", "tab:gray"), ("random", "tab:orange"), ("sweep", "tab:blue"),
+                              ("sweep-safe", "tab:cyan")):
+            if (policy, sizes[0], radio_name) not in table:
+                continue
+            xs, ys, es = [], [], []
+            for n in sizes:
+                m = table[(policy, n, radio_name)][0]
+                if m is not None:
+                    xs.append(n)
+                    ys.append(m[0])
+                    es.append(m[1] if math.isfinite(m[1]) else 0.0)
+            ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, color=color, label=policy)
+        ax.axhline(1.8, color="k", lw=0.8, ls="--")
+        ax.set_title(f"{radio_name} radio" + (" (30 % loss, 1 s latency)" if radio_name == "degraded" else ""))
+        ax.set_xlabel("UAVs N")
+        ax.set_xticks(list(sizes))
+    axes[0].set_ylabel("t99 / LB (mean, 95 % CI)")
+    axes[0].legend()
+    fig.savefig(figs / "t99_over_lb.png", dpi=110)
+
+    same = sum(1 for j in twins if _same_trajectory(out, j))
+    L = ["# The policies side by side: coverage time against the lower bound", "",
+         f"`antiflock experiment policies` — {len(jobs) + len(twins)} runs, seeds 1…{seeds}, the paper's area "
+         f"({p.area_w:g} × {p.area_h:g} m, Rs = {p.Rs:g} m, v = {p.v:g} m/s, Rc = {p.Rc:g} m), missions of at "
+         f"most {duration_s:g} s, {(time.perf_counter() - t0) / 60:.1f} min (runs on disk are reused).", "",
+         "LB = L·W / (N · 2 Rs · v) is the time the swarm needs if every UAV sweeps a strip as wide as its "
+         "sensor over new ground from the first tick: " + ", ".join(f"N = {n}: {lower_bound(p, n):.1f} s"
+                                                                   for n in sizes) + ". "
+         "Each cell is the mean t99 / LB with its 95 % confidence interval (Student's t) over the seeds that "
+         "reached 99 % within the mission, and how many did; a policy that did not reach it in every run is "
+         "better than its mean says only about the runs that did.", "",
+         "| policy | radio | " + " | ".join(f"N = {n}" for n in sizes) + " |",
+         "|---|---|" + "---|" * len(sizes)]
+    for radio_name, _ in radios:
+        for policy in (*POLICIES, "sweep-safe"):
+            if (policy, sizes[0], radio_name) in table:
+                label = "sweep, safe = true" if policy == "sweep-safe" else policy
+                L.append(f"| {label} | {radio_name} | " + " | ".join(cell(policy, n, radio_name) for n in sizes)
+                         + " |")
+    L += ["", "Degraded: 30 % of deliveries lost (Bernoulli) and a constant 1 s latency (5 ticks).", "",
+          "## Comparisons", ""]
+    for radio_name, _ in radios:
+        for n in sizes:
+            L.append(f"- {radio_name}, N = {n}: sweep against antiflock {beyond('sweep', 'antiflock', n, radio_name)}"
+                     f"; against random {beyond('sweep', 'random', n, radio_name)}.")
+    for n in sizes:
+        a, b = table[("sweep", n, "ideal")][0], table[("sweep", n, "degraded")][0]
+        if a is not None and b is not None:
+            L.append(f"- sweep under the degraded radio, N = {n}: t99 / LB {b[0]:.2f} against {a[0]:.2f} "
+                     f"({100 * (b[0] / a[0] - 1):+.0f} %).")
+        s = table[("sweep-safe", n, "ideal")][0]
+        if a is not None and s is not None:
+            L.append(f"- sweep with safe = true, N = {n}: t99 / LB {s[0]:.2f} against {a[0]:.2f} "
+                     f"({100 * (s[0] / a[0] - 1):+.0f} %).")
+    safe_rows = [r for r in inproc if r["group"].startswith("sweep-safe")]
+    if safe_rows:
+        L += ["", f"Safe flight, over all {len(safe_rows)} sweep runs with safe = true: separation violations "
+                  f"**{sum(r['separation_violations'] for r in safe_rows)}**, time out of the area "
+                  f"**{sum(r['out_of_area_s'] for r in safe_rows):.1f} s**, obstacle entries "
+                  f"**{sum(r['obstacle_intrusions'] for r in safe_rows)}**."]
+    if twins:
+        L += ["", f"The distributed engine (one agent process per UAV over Zenoh, lockstep) flew {len(twins)} of "
+                  f"the sweep runs again: the same trajectory, byte for byte, in {same}/{len(twins)}."]
+    L += ["", "![t99 over LB](figures/t99_over_lb.png)", ""]
+    report = out / "report.md"
+    report.write_text("\n".join(L) + "\n")
+    return report
+
+
+def _same_trajectory(out: Path, job: Job) -> bool:
+    a = out / "runs" / job.run_id / "trajectory.csv"
+    b = out / "runs" / replace(job, engine="inproc").run_id / "trajectory.csv"
+    try:
+        return a.read_bytes() == b.read_bytes()
+    except OSError:
+        return False
