@@ -35,6 +35,7 @@ diameter D hops agrees within D + 3 ticks of the last change.
 from __future__ import annotations
 
 import math
+import numbers
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -106,8 +107,19 @@ class AgentStats:
     rejected_reasons: dict[str, int] = field(default_factory=dict)
 
 
-def _finite(v: Any) -> bool:
-    return type(v) in (int, float) and math.isfinite(v)
+BOUND = 1e9  # the largest coordinate a message carries (wire: target_x, target_y)
+
+
+def _number(v: Any, bound: float = math.inf) -> float | None:
+    """``v`` as a float if it is a real number (Python's or numpy's, not a bool) that is
+    finite and within ``bound``; else None."""
+    if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real):
+        return None
+    try:
+        f = float(v)
+    except (OverflowError, ValueError, TypeError):
+        return None
+    return f if math.isfinite(f) and abs(f) <= bound else None
 
 
 class AgentCore:
@@ -132,7 +144,14 @@ class AgentCore:
             name = getattr(cls, "name", "") or cls.__name__
         self.policy_name = name
         self.options = check_options(name, cls, options)
-        self.policy: Any = cls() if isinstance(policy, (str, type)) else policy
+        if isinstance(policy, (str, type)):
+            try:
+                self.policy: Any = cls()
+            except Exception as exc:  # the plug-in's own constructor
+                raise ConfigError("policy", f"policy {name!r}: {cls.__name__}() failed (a policy is built without "
+                                            f"arguments): {type(exc).__name__}: {str(exc)[:160]}") from None
+        else:
+            self.policy = policy
         self._seed = seed
         self._swarm = swarm
         self._restarted = restarted
@@ -242,19 +261,24 @@ class AgentCore:
                               self.options, self._swarm, tick, self._restarted))
         silent = self.silent_neighbours(tick) if self._safe_hold > self._hold else ()
         neighbours = self.neighbours(tick)
-        coverage = self.map.stamps.view()
-        coverage.flags.writeable = False
+        # read-only for good: a view of a read-only buffer cannot be made writeable again
+        coverage = np.frombuffer(self.map.stamps.data.toreadonly(), dtype=self.map.stamps.dtype)
         decision = self.policy.decide(Observation(tick, tick * self.params.T, pose.x, pose.y, pose.phi, neighbours,
                                                   coverage, silent))
         cmd = self._command(tick, pose, decision, neighbours + silent)
         return cmd, self._compose(tick, pose, cmd, self._payload(decision.payload))
 
-    def finish(self, reason: str) -> None:
-        """The run ended for this UAV: the policy's ``finish`` hook, once."""
+    def finish(self, reason: str) -> str | None:
+        """The run ended for this UAV: the policy's ``finish`` hook, once. An error of the
+        hook is returned as one line (the run's record is kept whatever it does)."""
         finish = getattr(self.policy, "finish", None)
         if self.started and finish is not None:
             self.started = False
-            finish(reason)
+            try:
+                finish(reason)
+            except Exception as exc:
+                return f"policy {self.policy_name!r}: finish() failed: {type(exc).__name__}: {str(exc)[:160]}"
+        return None
 
     def _command(self, tick: int, pose: Pose, d: Any, heard: tuple[Neighbour, ...]) -> Command:
         """The policy's decision as the turn rate flown (the control law for a heading or a
@@ -262,23 +286,31 @@ class AgentCore:
         p, who = self.params, f"policy {self.policy_name!r}"
         if type(d) is not Decision:
             raise PolicyError(f"{who}: decide() returned {type(d).__name__}, not a Decision")
-        target = d.target
-        if target is not None and not (isinstance(target, (tuple, list)) and len(target) == 2
-                                       and _finite(target[0]) and _finite(target[1])):
-            raise PolicyError(f"{who}: Decision.target must be a pair of finite numbers, got {target!r:.60}")
+        xy: tuple[float, float] | None = None
+        if d.target is not None:
+            try:
+                a, b = (_number(c, BOUND) for c in d.target)
+            except (TypeError, ValueError):
+                a = b = None
+            if a is None or b is None:
+                raise PolicyError(f"{who}: Decision.target must be a pair of finite numbers within ±{BOUND:g} m, "
+                                  f"got {d.target!r:.60}")
+            xy = (a, b)
         if d.w is not None:
-            if not _finite(d.w):
+            w0 = _number(d.w)
+            if w0 is None:
                 raise PolicyError(f"{who}: Decision.w must be a finite number, got {d.w!r:.40}")
-            w = max(-p.w_max, min(p.w_max, float(d.w)))
+            w = max(-p.w_max, min(p.w_max, w0))
         elif d.heading is not None:
-            if not _finite(d.heading):
-                raise PolicyError(f"{who}: Decision.heading must be a finite number, got {d.heading!r:.40}")
-            w = steer(p, pose.phi, float(d.heading))
-        elif target is not None:
-            w = steer_to(p, pose.x, pose.y, pose.phi, float(target[0]), float(target[1]))
+            h = _number(d.heading, 1e6)
+            if h is None:
+                raise PolicyError(f"{who}: Decision.heading must be a finite number (rad), got {d.heading!r:.40}")
+            w = steer(p, pose.phi, h)
+        elif xy is not None:
+            w = steer_to(p, pose.x, pose.y, pose.phi, xy[0], xy[1])
         else:
             raise PolicyError(f"{who}: the Decision steers by none of w, heading or target")
-        tx, ty = (float(target[0]), float(target[1])) if target is not None else (pose.x, pose.y)
+        tx, ty = xy if xy is not None else (pose.x, pose.y)
         if self.safety is not None:
             w = self.safety.filter(pose.x, pose.y, pose.phi, w, heard, tick)
             return Command(w, tx, ty, self.safety.side)
@@ -323,6 +355,15 @@ def check_policies(spec: MissionSpec) -> None:
     the area's centre, nothing heard) with a valid Decision. One ``ConfigError`` naming the
     policy and the problem."""
     names = {spec.policy_of(i): i for i in reversed(range(spec.max_uavs))}
+    origin: dict[str, str] = {}
+    for i, ev in enumerate(spec.events):
+        if ev.kind == "spawn" and ev.policy:
+            origin.setdefault(ev.policy, f"events[{i}].policy")
+    if len(spec.policies) > 1:
+        for i, name in reversed(list(enumerate(spec.policies))):
+            if name != spec.policies[0] or i == 0:
+                origin[name] = f"policies.{i}"
+    origin[spec.policies[0]] = "policy"
     unused = set(spec.policy_options) - set(names)
     if unused:
         name = sorted(unused)[0]
@@ -330,12 +371,15 @@ def check_policies(spec: MissionSpec) -> None:
                                             f"(it flies {', '.join(sorted(names))})")
     grid = Grid.from_params(spec.params)
     for name, uav in names.items():
-        core = AgentCore.for_mission(spec, uav, grid)
+        field_ = origin.get(name, "policy")
         p = spec.params
         try:
+            core = AgentCore.for_mission(spec, uav, grid)
             core.step(0, Pose(p.area_w / 2, p.area_h / 2, 0.0))
+        except ConfigError as exc:
+            raise ConfigError(field_ if exc.field == "policy" else exc.field, exc.reason) from None
         except PolicyError as exc:
-            raise ConfigError("policy", str(exc)) from None
+            raise ConfigError(field_, str(exc)) from None
         except Exception as exc:  # the policy's own bug, named before the run starts
-            raise ConfigError("policy", f"policy {name!r} failed its first decision: {type(exc).__name__}: "
-                                        f"{str(exc)[:200]}") from None
+            raise ConfigError(field_, f"policy {name!r} failed its first decision: {type(exc).__name__}: "
+                                      f"{str(exc)[:200]}") from None

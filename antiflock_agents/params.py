@@ -81,6 +81,8 @@ class Params:
             if hi is not None and value > hi:
                 raise ConfigError(f.name, f"must be <= {hi:g}, got {value:g}")
             object.__setattr__(self, f.name, float(value))
+        if not self.payload_cap.is_integer():
+            raise ConfigError("payload_cap", f"must be a whole number of bytes, got {self.payload_cap:g}")
         if self.cell > min(self.area_w, self.area_h):
             raise ConfigError("cell", f"must not exceed the area's sides, got {self.cell:g}")
         if 2 * self.layer >= min(self.area_w, self.area_h):

@@ -50,7 +50,7 @@ from .beacon import Beacon
 from .bus import BoundedQueue, LivelinessChange, Received, ZenohBus
 from .core import AgentCore, Pose
 from .coverage import encode_delta, max_encoded_delta
-from .errors import ClaimError, ConfigError, Interrupted, ProtocolError, RunError
+from .errors import ClaimError, ConfigError, Interrupted, PolicyError, ProtocolError, RunError
 from .geometry import Grid
 from .keys import RunKeys
 from .mission import MissionSpec
@@ -69,19 +69,21 @@ from .wire import (
     encode,
 )
 
-__all__ = ["EXIT_CLAIMED", "EXIT_NO_WORLD", "EXIT_OK", "EXIT_SIGNAL", "EXIT_WORLD_GONE", "AgentConfig",
+__all__ = ["EXIT_CLAIMED", "EXIT_NO_WORLD", "EXIT_OK", "EXIT_POLICY", "EXIT_SIGNAL", "EXIT_WORLD_GONE",
+           "AgentConfig",
            "core_from_scenario", "fetch_scenario", "remote_policies", "run_agent"]
 
 log = logging.getLogger("antiflock.agent")
-EXIT_OK, EXIT_WORLD_GONE, EXIT_NO_WORLD, EXIT_CLAIMED, EXIT_SIGNAL = 0, 3, 4, 5, 130
+EXIT_OK, EXIT_WORLD_GONE, EXIT_NO_WORLD, EXIT_CLAIMED, EXIT_POLICY, EXIT_SIGNAL = 0, 3, 4, 5, 6, 130
 MAX_SCENARIO_BYTES = 1024 * 1024
 
 
 class _Stop(Exception):
-    def __init__(self, code: int, why: str) -> None:
+    def __init__(self, code: int, why: str, end: str | None = None) -> None:
         super().__init__(why)
         self.code = code
         self.why = why
+        self.end = end  # the run's end reason, when the world ended it (the policy's finish hook gets it)
 
 
 MAX_RESENDS = 8  # answers to one tick sent again at most (a world that lost its link asks again)
@@ -300,7 +302,12 @@ class _Agent:
                         self.reject("radio: a beacon outside a tick in a lockstep run")
                 self.pending_radio = []
             t0 = time.perf_counter()
-            cmd, beacon = self.core.step(newest.tick, Pose(newest.x, newest.y, newest.phi), inbox)
+            try:
+                cmd, beacon = self.core.step(newest.tick, Pose(newest.x, newest.y, newest.phi), inbox)
+            except Exception as exc:  # the policy broke its contract or raised: this agent cannot go on
+                why = str(exc) if isinstance(exc, PolicyError) else (
+                    f"policy {self.core.policy_name!r} raised {type(exc).__name__}: {str(exc)[:160]}")
+                raise _Stop(EXIT_POLICY, f"stopped at tick {newest.tick}: {why}") from None
             self.step_s += time.perf_counter() - t0
             self.steps += 1
             self.last_tick = newest.tick
@@ -407,7 +414,7 @@ class _Agent:
             if st.tick < self.last_tick:  # the world ends at or after the last tick it sent
                 self.reject("status: ended at a tick older than one already seen")
                 return
-            raise _Stop(EXIT_OK, f"mission over at tick {st.tick}: {st.reason}")
+            raise _Stop(EXIT_OK, f"mission over at tick {st.tick}: {st.reason}", st.reason)
 
     async def _world_lost(self) -> None:
         """The world's token vanished. Either the world is gone, or this agent lost its
@@ -525,6 +532,11 @@ async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
             (log.info if code == EXIT_OK else log.error)("uav %d: %s", cfg.uav, first.why)
             if code != EXIT_OK:
                 print(f"antiflock agent {cfg.uav}: {first.why}", file=sys.stderr)
+            if code != EXIT_POLICY:
+                failed = agent.core.finish(first.end or first.why)
+                if failed:
+                    log.error("uav %d: %s", cfg.uav, failed)
+                    print(f"antiflock agent {cfg.uav}: {failed}", file=sys.stderr)
         if code != EXIT_CLAIMED:
             with contextlib.suppress(Exception):  # best effort: the world may be gone
                 agent.report()

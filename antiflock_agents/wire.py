@@ -22,6 +22,7 @@ from dataclasses import dataclass
 from typing import Any
 
 import msgpack
+import numpy as np
 
 from .beacon import Beacon
 from .errors import ProtocolError
@@ -166,7 +167,15 @@ def _beacon_list(b: Beacon) -> list[Any]:
 
 
 def _payload_problem(v: Any, depth: int) -> str | None:
-    if v is None or type(v) in (bool, int, str, bytes):
+    if v is None or type(v) in (bool, bytes):
+        return None
+    if type(v) is int:
+        return None if -2**63 <= v < 2**64 else "an integer outside msgpack's 64 bits"
+    if type(v) is str:
+        try:
+            v.encode("utf-8")
+        except UnicodeEncodeError:
+            return "a string that is not valid Unicode"
         return None
     if type(v) is float:
         return None if math.isfinite(v) else "a non-finite number"
@@ -182,11 +191,11 @@ def _payload_problem(v: Any, depth: int) -> str | None:
         for k, x in v.items():
             if type(k) not in (str, int):
                 return "a map key that is not a string or an integer"
-            why = _payload_problem(x, depth + 1)
+            why = _payload_problem(k, depth + 1) or _payload_problem(x, depth + 1)
             if why:
                 return why
         return None
-    return f"a value of type {type(v).__name__}"
+    return f"an unsupported type ({type(v).__name__})"
 
 
 def _no_ext(code: int, data: bytes) -> Any:
@@ -208,7 +217,20 @@ def decode_payload(data: bytes, cap: int) -> Any:
         raise ProtocolError(f"payload: not msgpack ({type(exc).__name__})", "payload: not msgpack") from None
     why = _payload_problem(v, 0)
     if why:
-        raise ProtocolError(f"payload: holds {why}", f"payload: holds {why.split(' of type')[0]}")
+        raise ProtocolError(f"payload: holds {why}", f"payload: holds {why.split(' (')[0]}")
+    return v
+
+
+def _plain(v: Any, depth: int = 0) -> Any:
+    """numpy scalars (what a grid or an argmin hands a policy) as the Python numbers they
+    are; containers walked, at most as deep as a payload may be."""
+    if isinstance(v, np.generic):
+        return v.item()
+    if depth < MAX_PAYLOAD_DEPTH:
+        if type(v) in (list, tuple):
+            return [_plain(x, depth + 1) for x in v]
+        if type(v) is dict:
+            return {_plain(k, depth + 1): _plain(x, depth + 1) for k, x in v.items()}
     return v
 
 
@@ -217,10 +239,15 @@ def encode_payload(value: Any, cap: int) -> bytes:
     will check them: :class:`ProtocolError` (reason ``payload: …``) if it cannot be sent."""
     if value is None:
         return b""
+    value = _plain(value)
     why = _payload_problem(value, 0)
     if why:
-        raise ProtocolError(f"payload: holds {why}", f"payload: holds {why.split(' of type')[0]}")
-    data: bytes = msgpack.packb(value, use_bin_type=True)
+        raise ProtocolError(f"payload: holds {why}", f"payload: holds {why.split(' (')[0]}")
+    try:
+        data: bytes = msgpack.packb(value, use_bin_type=True)
+    except (OverflowError, ValueError, TypeError) as exc:  # what the checks above did not foresee
+        raise ProtocolError(f"payload: not msgpack-able ({type(exc).__name__})", "payload: not msgpack-able") \
+            from None
     if len(data) > cap:
         raise ProtocolError(f"payload: {len(data)} bytes exceed the cap of {cap}", "payload: over the cap")
     return data

@@ -298,14 +298,14 @@ def cmd_policy_check(a: argparse.Namespace) -> int:
     """The conformance kit on one policy (deploy/conformance.py): the report on standard
     output, exit 0 when every property holds, 1 otherwise."""
     from .conformance import check_policy
-    from .settings import _option_text
+    from .settings import _option_default, _option_text
 
     options = {}
     for item in a.option or []:
         key, eq, value = item.partition("=")
         if not eq or not key.isidentifier():
             raise ConfigError("--option", f"must be KEY=VALUE, got {item!r:.60}")
-        options[key] = _option_text(value)
+        options[key] = _option_text(value, _option_default(a.name, key))
     report = check_policy(a.name, options=options, budget_ms=a.budget_ms)
     print(report.format())
     return 0 if report.ok else 1
@@ -327,7 +327,7 @@ def cmd_scenario_check(a: argparse.Namespace) -> int:
     bad = 0
     for path in a.files:
         try:
-            sc = load_scenario(path)
+            sc = load_scenario(path, load_policies=False)  # checking a file runs no code (policy check does)
         except ScenarioError as exc:
             print(str(exc), file=sys.stderr)
             bad += 1

@@ -30,6 +30,12 @@ under test, and fails with its name and what was seen:
     the median and 99th percentile of ``decide`` over every run, against a budget (p99).
 
 A property that needs a run the policy could not fly (it raised) fails with the error.
+
+What the kit cannot see: state shared between a policy's instances (module-level or class
+variables written at run time) — all its missions run in one process, where the UAVs'
+instances share such state as they would not across agent processes; and a policy that
+behaves differently only at sizes or in areas other than the kit's. A plug-in's own tests
+should fly it once on the distributed engine too (tests/test_example_plugin.py does).
 """
 
 from __future__ import annotations

@@ -346,7 +346,8 @@ def load_scenario(path: str | Path, *, load_policies: bool = True) -> Scenario:
             c.bad(key, f"must be a string, got {v!r}")
     options = raw.get("policy", {})
     if not isinstance(options, dict) or not all(isinstance(v, dict) for v in options.values()):
-        c.bad("policy", 'must hold one table of options per policy: [policy.NAME] (or [policy."pkg.mod:Class"])')
+        c.bad("policy", 'must hold one table of options per policy: [policy.NAME] (quote a name with dots or a '
+                        'colon: [policy."pkg.mod:Class"])')
         options = {}
     if c.problems:
         raise ScenarioError(name, c.problems)
@@ -362,5 +363,8 @@ def load_scenario(path: str | Path, *, load_policies: bool = True) -> Scenario:
         spec = replace(spec, events=events)  # checked against the final swarm and duration
         preflight(spec, policies=load_policies)
     except ConfigError as exc:
-        raise ScenarioError(name, [("uavs.policy" if exc.field == "policy" else exc.field, exc.reason)]) from None
+        field = exc.field
+        if field == "policy" or field.startswith("policies."):
+            field = f"uavs.{field}"
+        raise ScenarioError(name, [(field, exc.reason)]) from None
     return Scenario(spec, engine, clock, float(speed), str(raw.get("description", "")), name)

@@ -218,9 +218,32 @@ def parse_text(s: Setting, text: str) -> Any:
 Change = tuple[str, Any]
 
 
-def _option_text(text: Any) -> Any:
-    """A policy option written as text: true/false, an integer, a number, else the string."""
+def _option_default(policy: str, key: str) -> Any:
+    """The default of option ``key`` of ``policy`` (None when the class cannot be loaded
+    here or has no such option: the policy's own check names the problem later)."""
+    from antiflock_agents.errors import ConfigError as _Err
+    from antiflock_agents.policy import load_policy
+
+    try:
+        return getattr(load_policy(policy), "options", {}).get(key)
+    except _Err:
+        return None
+
+
+def _option_text(text: Any, default: Any = None) -> Any:
+    """A policy option written as text, read by its default's type when that is known (a
+    string option keeps the text as it is); else guessed: true/false, an integer, a number,
+    else the string."""
     t = str(text).strip()
+    if isinstance(default, str):
+        return str(text)
+    if isinstance(default, bool) and t.lower() not in ("true", "false"):
+        return t  # the policy's check says "must be bool"
+    if isinstance(default, float) and not isinstance(default, bool):
+        try:
+            return float(t)
+        except ValueError:
+            return t
     if t.lower() in ("true", "false"):
         return t.lower() == "true"
     for kind in (int, float):
@@ -246,7 +269,7 @@ def apply_settings(spec: MissionSpec, changes: Sequence[Change], *, parse: Calla
             pname, dot, key = name[7:].rpartition(".")
             if not dot or not pname or not key.isidentifier():
                 raise ConfigError(f"{where}{name}", "a policy option is named policy.NAME.OPTION")
-            value = _option_text(raw) if parse is parse_text else raw
+            value = _option_text(raw, _option_default(pname, key)) if parse is parse_text else raw
             options.setdefault(pname, {})[key] = value
             continue
         try:

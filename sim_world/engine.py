@@ -9,6 +9,7 @@ Deterministic for a given :class:`MissionSpec` (seeded; no clocks in the loop).
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -17,13 +18,15 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.core import AgentCore
-from antiflock_agents.errors import ConfigError, Interrupted
+from antiflock_agents.errors import ConfigError, Interrupted, PolicyError
 from antiflock_agents.mission import Event, MissionSpec
 
 from .metrics import GroundTruth, TickMetrics
 from .world import Answer, WorldSim
 
 __all__ = ["InprocEngine", "RunResult"]
+
+log = logging.getLogger("antiflock.engine")
 
 
 @dataclass(slots=True)
@@ -97,7 +100,15 @@ class InprocEngine:
             if i in sim.frozen or i not in self.agents:
                 continue  # a frozen agent computes nothing; its UAV holds its last command
             a = self.agents[i]
-            cmd, b = a.step(k, sim.pose(i), inbox.get(i, ()))
+            try:
+                cmd, b = a.step(k, sim.pose(i), inbox.get(i, ()))
+            except Exception as exc:  # its policy broke the contract or raised: the UAV is lost, as a
+                # distributed agent that stops on it (exit 6) loses its UAV; the run is not complete
+                why = str(exc) if isinstance(exc, PolicyError) else (
+                    f"policy {a.policy_name!r} raised {type(exc).__name__}: {str(exc)[:160]}")
+                self.dead_maps[i] = self.agents.pop(i).map.stamps.copy()
+                sim.fail(k, i, f"agent stopped: {why}", scripted=False)
+                continue
             answers[i] = Answer(cmd.w, cmd.target_x, cmd.target_y, b, a.map.known_cells())
         m, end = sim.end_tick(k, answers)
         if self.progress:
@@ -126,8 +137,10 @@ class InprocEngine:
                     reason = end
                     break
         finally:
-            for a in self.agents.values():
-                a.finish(reason)
+            for i, a in self.agents.items():
+                failed = a.finish(reason)
+                if failed:  # logged, as a distributed agent logs it; the run's record is kept whatever it does
+                    log.error("uav %d: %s", i, failed)
             sim.extra = {"keyframes_sent": sum(a.stats.keyframes_sent for a in self.agents.values())}
             maps = self.dead_maps | {i: a.map.stamps for i, a in self.agents.items()}
             summary = sim.finish(reason, dict(sorted(maps.items())))

@@ -5,9 +5,13 @@ each broken property on a policy broken in just that way."""
 
 from __future__ import annotations
 
+import json
 import math
 import random
+import subprocess
+import sys
 import time
+from pathlib import Path
 from typing import ClassVar
 
 import msgpack
@@ -98,6 +102,29 @@ class NanTurn(Policy):
 
 class NoDecide:
     name = "nodecide"
+
+
+class NeedsArg(Policy):
+    def __init__(self, speed: float) -> None:
+        self.speed = speed
+
+    def decide(self, obs: Observation) -> Decision:
+        return Decision(w=0.0)
+
+
+class Finisher(Policy):
+    """Writes a file when its run ends (its option ``dir``), or raises mid-run (``boom_at``)."""
+
+    options: ClassVar[dict] = {"dir": "", "boom_at": -1}
+
+    def decide(self, obs: Observation) -> Decision:
+        if obs.tick == self.ctx.options["boom_at"] and self.ctx.uav == 1:
+            raise KeyError("the policy's own bug")
+        return Decision(w=0.05)
+
+    def finish(self, reason: str) -> None:
+        if self.ctx.options["dir"]:
+            (Path(self.ctx.options["dir"]) / f"finished-{self.ctx.uav}").write_text(reason)
 
 
 class Exploding(Policy):
@@ -226,6 +253,7 @@ def test_an_entry_point_of_an_installed_package_names_a_policy(tmp_path, monkeyp
     (f"{HERE}:NoSteering", "steers by none of w, heading or target"),
     (f"{HERE}:NanTurn", "Decision.w must be a finite number"),
     (f"{HERE}:Exploding", "failed its first decision: ZeroDivisionError: the policy's own bug"),
+    (f"{HERE}:NeedsArg", "NeedsArg() failed (a policy is built without arguments): TypeError"),
 ])
 def test_a_wrong_first_decision_is_found_before_the_run(name, needle, capsys):
     with pytest.raises(ConfigError) as err:
@@ -291,12 +319,34 @@ def test_a_scenario_names_policies_per_uav_with_their_options(tmp_path):
         assert str(err.value).startswith(f"{f}: {key}: ")
 
 
+def test_a_policy_problem_names_where_the_policy_was_named(tmp_path):
+    f = tmp_path / "s.toml"
+    f.write_text(f'[uavs]\ncount = 2\n[uavs.policies]\n"1" = "{HERE}:NanTurn"\n')
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(f)
+    assert err.value.problems[0][0] == "uavs.policies.1"
+    f.write_text(f'[[events]]\nat = 5.0\nkind = "spawn"\npolicy = "{HERE}:NoSuch"\n')
+    with pytest.raises(ScenarioError) as err:
+        load_scenario(f)
+    assert err.value.problems[0][0] == "events[0].policy" and "has no 'NoSuch'" in err.value.problems[0][1]
+    assert main(["scenario", "check", str(f)]) == 0  # checking a file imports nothing; policy check does
+
+
+def test_payload_cap_is_whole_bytes():
+    with pytest.raises(ConfigError, match="payload_cap: must be a whole number of bytes"):
+        Params(payload_cap=0.5)
+    assert Params(payload_cap=0).payload_cap == 0
+
+
 def test_set_names_a_policy_option_on_the_command_line(tmp_path):
     out = tmp_path / "run"
     assert main(["run", "--engine", "inproc", "--policy", f"{HERE}:Straight", "--set",
                  f"policy.{HERE}:Straight.rate=0.07", "--duration", "4", "--quiet", "--no-plots",
                  "--out", str(out)]) == 0
     assert set(read_csv(out / "trajectory.csv")["w"]) == {0.07}
+    assert main(["run", "--engine", "inproc", "--policy", f"{HERE}:Straight", "--set",
+                 f"policy.{HERE}:Straight.label=123", "--duration", "2", "--quiet", "--no-plots",
+                 "--out", str(tmp_path / "label")]) == 0  # a string option keeps its text
     assert main(["run", "--engine", "inproc", "--policy", f"{HERE}:Straight", "--set",
                  f"policy.{HERE}:Straight.rate=nan", "--duration", "4", "--quiet", "--no-plots",
                  "--out", str(tmp_path / "bad")]) == 2
@@ -419,9 +469,59 @@ def test_the_observation_s_map_is_read_only():
             obs.coverage[0] = 99
             return Decision(w=0.0)
 
-    core = AgentCore(0, Params(), Grid.from_params(Params()), (), Scribbler)
-    with pytest.raises(ValueError, match="read-only"):
-        core.step(0, Pose(500.0, 500.0, 0.0))
+    class Unlocker(Policy):
+        def decide(self, obs: Observation) -> Decision:
+            obs.coverage.flags.writeable = True
+            return Decision(w=0.0)
+
+    for cls, needle in ((Scribbler, "read-only"), (Unlocker, "cannot set WRITEABLE flag")):
+        core = AgentCore(0, Params(), Grid.from_params(Params()), (), cls)
+        with pytest.raises(ValueError, match=needle):
+            core.step(0, Pose(500.0, 500.0, 0.0))
+
+
+def test_numpy_numbers_are_numbers_and_bounds_are_the_wire_s():
+    import numpy as np
+
+    class Numpy(Policy):
+        def decide(self, obs: Observation) -> Decision:
+            g = self.ctx.grid
+            cell = np.argmin(g.cx + g.cy)
+            return Decision(target=(g.cx[cell], g.cy[cell]), payload=[cell, np.float32(0.5), {"n": np.int8(3)}])
+
+    p, g = Params(), Grid.from_params(Params())
+    core = AgentCore(0, p, g, (), Numpy)
+    cmd, b = core.step(0, Pose(500.0, 500.0, 0.0))
+    assert (cmd.target_x, cmd.target_y) == (12.5, 12.5)
+    assert decode_payload(b.payload, 512) == [0, 0.5, {"n": 3}] and core.stats.payloads_refused == 0
+    for decision, needle in ((Decision(target=(2e9, 0.0)), "within ±1e+09 m"),
+                             (Decision(w=10**400), "Decision.w must be a finite number"),
+                             (Decision(w=True), "Decision.w must be a finite number"),
+                             (Decision(heading="north"), "Decision.heading must be a finite number"),
+                             (Decision(target=(1.0,)), "Decision.target must be a pair")):
+        class Odd(Policy):
+            def decide(self, obs: Observation, d: Decision = decision) -> Decision:
+                return d
+
+        with pytest.raises(PolicyError, match=needle.replace("(", r"\(").replace("+", r"\+")):
+            AgentCore(0, p, g, (), Odd).step(0, Pose(500.0, 500.0, 0.0))
+
+
+@pytest.mark.parametrize("value, reason", [
+    (2**70, "own payload: holds an integer outside msgpack's 64 bits"),
+    ({2**70: 1}, "own payload: holds an integer outside msgpack's 64 bits"),
+    ("\ud800", "own payload: holds a string that is not valid Unicode"),
+    (object(), "own payload: holds an unsupported type"),
+    ({"a": {1.5}}, "own payload: holds an unsupported type"),
+])
+def test_a_payload_that_cannot_be_encoded_is_refused_not_a_crash(value, reason):
+    class Sends(Policy):
+        def decide(self, obs: Observation) -> Decision:
+            return Decision(w=0.0, payload=value)
+
+    core = AgentCore(0, Params(), Grid.from_params(Params()), (), Sends)
+    _, b = core.step(0, Pose(500.0, 500.0, 0.0))
+    assert b.payload == b"" and core.stats.rejected_reasons == {reason: 1}
 
 
 # --- the safety filter wraps any policy -------------------------------------------------------
@@ -505,3 +605,37 @@ def test_a_policy_error_mid_run_names_the_policy():
         core.step(k, Pose(500.0, 500.0, 0.0))
     with pytest.raises(PolicyError, match="policy 'Later': decide\\(\\) returned NoneType, not a Decision"):
         core.step(3, Pose(500.0, 500.0, 0.0))
+
+
+@pytest.mark.integration
+@pytest.mark.parametrize("engine", ["inproc", "zenoh"])
+def test_finish_is_called_and_a_policy_error_mid_run_ends_the_run_honestly(tmp_path, engine):
+    """Both engines call ``finish`` with the run's end reason; a policy that raises mid-run
+    loses its UAV (the distributed agent exits 6 with one line) and the run is not complete."""
+    def run(name: str, **options: object) -> tuple[subprocess.CompletedProcess[str], dict]:
+        f = tmp_path / f"{name}.toml"
+        f.write_text(f'seed = 2\n[mission]\nduration = 6.0\nstop_coverage = false\n[uavs]\ncount = 2\n'
+                     f'policy = "{HERE}:Finisher"\n[policy."{HERE}:Finisher"]\n'
+                     + "".join(f"{k} = {json.dumps(v)}\n" for k, v in options.items()))
+        out = tmp_path / name
+        proc = subprocess.run([sys.executable, "-m", "deploy.cli", "run", str(f), "--engine", engine, "--out",
+                               str(out), "--quiet", "--no-plots"], capture_output=True, text=True, timeout=120)
+        return proc, json.loads((out / "summary.json").read_text())
+
+    marks = tmp_path / "marks"
+    marks.mkdir()
+    proc, s = run("clean", dir=str(marks))
+    assert proc.returncode == 0 and s["complete"], proc.stderr
+    assert sorted(p.name for p in marks.iterdir()) == ["finished-0", "finished-1"]
+    assert (marks / "finished-0").read_text() == "duration"
+    proc, s = run("boom", boom_at=10)
+    assert proc.returncode == 3 and not s["complete"], proc.stderr
+    lost = s["unscripted_losses"]
+    assert [x["uav"] for x in lost] == [1]
+    if engine == "inproc":
+        assert lost[0]["tick"] == 10 and "raised KeyError" in lost[0]["reason"]
+    else:
+        assert s["agent_exit_codes"]["agent-1"] == 6 and s["agent_exit_codes"]["agent-0"] == 0
+        log = (tmp_path / "boom" / "logs" / "agent-1.log").read_text()
+        assert "stopped at tick 10: policy 'tests.test_policy_api:Finisher' raised KeyError" in log
+        assert "Traceback" not in log
