@@ -141,7 +141,8 @@ class InprocEngine:
                 failed = a.finish(reason)
                 if failed:  # logged, as a distributed agent logs it; the run's record is kept whatever it does
                     log.error("uav %d: %s", i, failed)
-            sim.extra = {"keyframes_sent": sum(a.stats.keyframes_sent for a in self.agents.values())}
+            sim.extra = {"keyframes_sent": sum(a.stats.keyframes_sent for a in self.agents.values()),
+                         "payloads_refused": sum(a.stats.payloads_refused for a in self.agents.values())}
             maps = self.dead_maps | {i: a.map.stamps for i, a in self.agents.items()}
             summary = sim.finish(reason, dict(sorted(maps.items())))
         return RunResult(summary, _stack(sim.trajectory), _stack(sim.commands), self.agents, sim.truth, self.out)

@@ -834,6 +834,9 @@ class _World:
             "answer_ms_p50": {str(i): round(float(np.percentile(ms, 50)), 3)
                               for i, ms in sorted(self.answer_ms.items()) if ms},
             "agents": {str(i): t for i, t in sorted(self.agent_telemetry.items())},
+            # custom payloads the agents' policies could not send, as of their last telemetry
+            "payloads_refused": sum(n for t in self.agent_telemetry.values()
+                                    for r, n in t["rejected_reasons"].items() if r.startswith("beacon: own payload")),
             "agent_states": {str(i): s for i, s in roster.states().items()},
         }
 

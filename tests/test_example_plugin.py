@@ -90,7 +90,7 @@ async def test_both_engines_fly_it_identically_with_its_payload_through_the_radi
     # the announcements travelled in the beacons: bytes beyond what the same swarm sends without them
     resolved = json.loads((out / "scenario.json").read_text())
     assert resolved["policies"] == ["claims"] and resolved["policy_options"] == {"claims": {"keep_out": 250.0}}
-    assert s["bytes_per_uav_s"] > 0
+    assert s["bytes_per_uav_s"] > 0 and s["payloads_refused"] == 0
 
 
 def test_the_worked_example_in_the_docs_is_the_example_s_code():

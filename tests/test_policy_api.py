@@ -390,6 +390,9 @@ def test_a_payload_the_policy_cannot_send_is_refused_and_counted():
     core = AgentCore(0, p.replace(payload_cap=2000), g, (), f"{HERE}:Straight", options={"size": 600})
     _, b = core.step(0, Pose(500.0, 500.0, 0.0))
     assert len(b.payload) > 600 and core.stats.payloads_refused == 0  # the cap is the mission's parameter
+    s = InprocEngine(MissionSpec(uavs=2, policies=(f"{HERE}:Straight", "antiflock"),
+                                 policy_options={f"{HERE}:Straight": {"size": 600}}, **SHORT)).run().summary
+    assert s["payloads_refused"] == s["ticks"]  # one refused every tick, by UAV 0, and in the summary
 
 
 def test_a_received_bad_payload_reaches_the_policy_as_none_and_is_counted():
