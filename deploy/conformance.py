@@ -2,7 +2,7 @@
 
 ``antiflock policy check NAME`` and, from a user's own tests, :func:`assert_conforms`
 (``check_policy`` returns the :class:`Report`). Each property is checked by flying small
-missions in the single-process engine (a 600 m square, a few UAVs, 60 s) with the policy
+missions in the single-process engine (a 600 m square, a few UAVs, 30 s) with the policy
 under test, and fails with its name and what was seen:
 
 ``first decision``
@@ -13,7 +13,7 @@ under test, and fails with its name and what was seen:
     a third run, with Python's and numpy's global generators seeded differently and the
     clocks of ``time`` moved and running at another rate, gives the same decisions too.
 ``no neighbours``
-    a lone UAV flies a minute and senses new ground.
+    a lone UAV flies 30 s and senses new ground (over 40 % of the square).
 ``stale and silent neighbours``
     neighbours heard late (a 1 s radio latency, 30 % loss), one frozen for 10 s and one
     killed, and one speaking another policy's payloads (any shape the schema allows).
@@ -22,8 +22,7 @@ under test, and fails with its name and what was seen:
     flown since the start.
 ``a UAV at the area's edge``
     a lone UAV starting in a corner, heading out, is back inside, and outside for at most
-    twice the time of a full-rate U-turn (2π / w_max: 31 s at the paper's values) in two
-    minutes.
+    twice the time of a full-rate U-turn (2π / w_max: 31 s at the paper's values) in 90 s.
 ``payload within the cap``
     no payload was refused (over ``params.payload_cap``, or not sendable) in any run.
 ``decision time``
@@ -117,7 +116,7 @@ _CHATTER = "deploy.conformance:Chatter"
 
 
 def _mission(name: str, options: Mapping[str, Any] | None, params: Params, **kw: Any) -> MissionSpec:
-    base: dict[str, Any] = {"params": params, "uavs": 3, "seed": 7, "duration_s": 60.0, "stop_coverage": None,
+    base: dict[str, Any] = {"params": params, "uavs": 3, "seed": 7, "duration_s": 30.0, "stop_coverage": None,
                             "policies": (name,), "policy_options": {name: dict(options)} if options else {}}
     base.update(kw)
     return MissionSpec(**base)
@@ -130,6 +129,7 @@ class _Flown:
     refused: int  # payloads refused, over the UAVs flying the policy under test
     trajectory: np.ndarray
     times: list[float]
+    stopped: str | None = None  # a UAV of the policy under test lost because its policy failed
 
 
 def _fly(spec: MissionSpec, under_test: str) -> _Flown:
@@ -169,7 +169,9 @@ def _fly(spec: MissionSpec, under_test: str) -> _Flown:
     eng._tick = tick  # type: ignore[method-assign]
     result = eng.run()
     refused = sum(a.stats.payloads_refused for a in result.agents.values() if a.policy_name == under_test)
-    return _Flown(decisions, result.summary, refused, result.trajectory, times)
+    stopped = next((f"UAV {x['uav']} at tick {x['tick']}: {x['reason']}" for x in result.summary["unscripted_losses"]
+                    if x["reason"].startswith("agent stopped")), None)
+    return _Flown(decisions, result.summary, refused, result.trajectory, times, stopped)
 
 
 @contextlib.contextmanager
@@ -256,7 +258,7 @@ def check_policy(policy: str, *, options: Mapping[str, Any] | None = None, param
         except Exception as exc:  # the policy's own error, reported as the property it breaks
             return _error(exc)
         flown.append(f)
-        return f
+        return f.stopped or f  # a policy that raised or broke the contract loses its UAV: the property fails
 
     with _seeded(1):
         a = fly(base)
@@ -284,19 +286,19 @@ def check_policy(policy: str, *, options: Mapping[str, Any] | None = None, param
     else:
         grew = alone.summary["coverage_final"] > 0.4
         add(CheckResult("no neighbours", grew, "" if grew else
-                        f"a lone UAV covered only {alone.summary['coverage_final']:.0%} of the area in 60 s"))
+                        f"a lone UAV covered only {alone.summary['coverage_final']:.0%} of the area in 30 s"))
 
     stale = fly(replace(base, uavs=4, policies=(policy, policy, policy, _CHATTER),
                         radio=RadioConfig(latency="constant", latency_ms=1000.0, loss=0.3),
-                        events=(Event(10.0, "freeze", 1), Event(20.0, "thaw", 1), Event(30.0, "kill", 2))))
+                        events=(Event(5.0, "freeze", 1), Event(15.0, "thaw", 1), Event(20.0, "kill", 2))))
     add(CheckResult("stale and silent neighbours", not isinstance(stale, str),
                     stale if isinstance(stale, str) else ""))
 
-    restart = fly(replace(base, events=(Event(30.0, "restart", 0),)))
+    restart = fly(replace(base, events=(Event(15.0, "restart", 0),)))
     add(CheckResult("restart from an empty map", not isinstance(restart, str),
                     restart if isinstance(restart, str) else ""))
 
-    edge = fly(replace(base, uavs=1, duration_s=120.0, initial=((5.0, 5.0, -3 * math.pi / 4),)))
+    edge = fly(replace(base, uavs=1, duration_s=90.0, initial=((5.0, 5.0, -3 * math.pi / 4),)))
     if isinstance(edge, str):
         add(CheckResult("a UAV at the area's edge", False, edge))
     else:
@@ -308,8 +310,8 @@ def check_policy(policy: str, *, options: Mapping[str, Any] | None = None, param
         ok = back and out_s <= allowed
         add(CheckResult("a UAV at the area's edge", ok, "" if ok else
                         (f"not back inside within {allowed:.0f} s" if not back else
-                         f"outside the area {out_s:.0f} s of two minutes (at most {allowed:.0f} s: twice a "
-                         f"full-rate U-turn)")))
+                         f"outside the area {out_s:.0f} s of 90 (at most {allowed:.0f} s: twice a full-rate "
+                         f"U-turn)")))
 
     refused = sum(f.refused for f in flown)
     add(CheckResult("payload within the cap", refused == 0, "" if refused == 0 else
