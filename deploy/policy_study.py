@@ -12,7 +12,6 @@ overlap, and repeats a few runs on the distributed engine to show the same traje
 from __future__ import annotations
 
 import math
-import time
 from collections.abc import Sequence
 from dataclasses import replace
 from pathlib import Path
@@ -63,7 +62,6 @@ def _fmt(m: tuple[float, float] | None) -> str:
 
 def policies_report(out: Path, *, seeds: int = 10, workers: int = 2, sizes: Sequence[int] = SIZES,
                     distributed: bool = True, duration_s: float = 1200.0) -> Path:
-    t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     S = list(range(1, seeds + 1))
     base = MissionSpec(duration_s=duration_s, name="policies")
@@ -133,6 +131,7 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int = 2, sizes: Sequ
                     es.append(m[1] if math.isfinite(m[1]) else 0.0)
             ax.errorbar(xs, ys, yerr=es, marker="o", capsize=3, color=color, label=policy)
         ax.axhline(1.8, color="k", lw=0.8, ls="--")
+        ax.set_yscale("log")
         ax.set_title(f"{radio_name} radio" + (" (30 % loss, 1 s latency)" if radio_name == "degraded" else ""))
         ax.set_xlabel("UAVs N")
         ax.set_xticks(list(sizes))
@@ -144,7 +143,8 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int = 2, sizes: Sequ
     L = ["# The policies side by side: coverage time against the lower bound", "",
          f"`antiflock experiment policies` — {len(jobs) + len(twins)} runs, seeds 1…{seeds}, the paper's area "
          f"({p.area_w:g} × {p.area_h:g} m, Rs = {p.Rs:g} m, v = {p.v:g} m/s, Rc = {p.Rc:g} m), missions of at "
-         f"most {duration_s:g} s, {(time.perf_counter() - t0) / 60:.1f} min (runs on disk are reused).", "",
+         f"most {duration_s:g} s; the runs took {sum(r['wall_s'] or 0 for r in rows) / 60:.1f} min of wall time, "
+         f"summed over runs ({workers} at a time; runs on disk are reused).", "",
          "LB = L·W / (N · 2 Rs · v) is the time the swarm needs if every UAV sweeps a strip as wide as its "
          "sensor over new ground from the first tick: " + ", ".join(f"N = {n}: {lower_bound(p, n):.1f} s"
                                                                    for n in sizes) + ". "
@@ -160,7 +160,23 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int = 2, sizes: Sequ
                 L.append(f"| {label} | {radio_name} | " + " | ".join(cell(policy, n, radio_name) for n in sizes)
                          + " |")
     L += ["", "Degraded: 30 % of deliveries lost (Bernoulli) and a constant 1 s latency (5 ticks).", "",
-          "## Comparisons", ""]
+          "Time out of the area, mean over the runs (s; the paper's boundary processing keeps `antiflock` "
+          "inside most of the time, safe flight keeps any policy inside):", "",
+          "| policy | radio | " + " | ".join(f"N = {n}" for n in sizes) + " |",
+          "|---|---|" + "---|" * len(sizes)]
+    for radio_name, _ in radios:
+        for policy in (*POLICIES, "sweep-safe"):
+            if (policy, sizes[0], radio_name) in table:
+                label = "sweep, safe = true" if policy == "sweep-safe" else policy
+                outs = [float(np.mean([r["out_of_area_s"] for r in inproc
+                                       if r["group"] == f"{policy}-n{n}-{radio_name}"] or [math.nan]))
+                        for n in sizes]
+                L.append(f"| {label} | {radio_name} | " + " | ".join(f"{o:.1f}" for o in outs) + " |")
+    met = [n for n in sizes if (m := table[("sweep", n, "ideal")][0]) is not None and m[0] <= 1.8]
+    L += ["", "## Comparisons", "",
+          f"- The goal `sweep` was built for — mean t99 ≤ 1.8 × LB at every N — is met at "
+          f"{', '.join(f'N = {n}' for n in met) if met else 'no N'} of {', '.join(str(n) for n in sizes)} "
+          f"(ideal radio; the dashed line in the figure)."]
     for radio_name, _ in radios:
         for n in sizes:
             L.append(f"- {radio_name}, N = {n}: sweep against antiflock {beyond('sweep', 'antiflock', n, radio_name)}"
