@@ -226,6 +226,10 @@ class SweepPolicy(Policy):
                                        1 if int(r["dir"]) >= 0 else -1, bool(r["sw"]), float(r["cost"]))
         for j in [j for j, kn in self.known.items() if obs.tick - kn.tick > self.forget]:
             del self.known[j]
+        limit = 4 * max(self.ctx.swarm, 1) + 64  # a peer inventing ids cannot make the auction slow
+        if len(self.known) > limit:
+            for j, _ in sorted(self.known.items(), key=lambda kv: (kv[1].tick, -kv[0]))[:len(self.known) - limit]:
+                del self.known[j]
 
     def _payload(self, obs: Observation) -> list[Any]:
         cap = max(0, (self.ctx.payload_cap - 16) // _ENTRY.itemsize)

@@ -642,3 +642,22 @@ def test_finish_is_called_and_a_policy_error_mid_run_ends_the_run_honestly(tmp_p
         log = (tmp_path / "boom" / "logs" / "agent-1.log").read_text()
         assert "stopped at tick 10: policy 'tests.test_policy_api:Finisher' raised KeyError" in log
         assert "Traceback" not in log
+
+
+def test_sweep_keeps_a_bounded_table_whatever_its_neighbours_claim():
+    """A neighbour announcing ever new UAV ids in its payload cannot grow sweep's table of
+    the others (and with it the cost of its auction) without bound."""
+    import numpy as np
+
+    from antiflock_agents.sweep import _ENTRY, _TAG
+
+    p, g = Params(), Grid.from_params(Params())
+    core = AgentCore(0, p, g, (), "sweep", swarm=5)
+    for k in range(60):
+        rows = np.zeros(30, dtype=_ENTRY)
+        rows["id"] = np.arange(100 + 30 * k, 130 + 30 * k)
+        rows["task"] = -1
+        fake = Beacon(1, k, 1000.0, 1000.0, 0.0, k + 1, k == 0, (), b"\x01" + msgpack.packb([80, 80, [], [], []]),
+                      0.0, 0, encode_payload([_TAG, rows.tobytes()], 512))
+        core.step(k + 1, Pose(900.0, 1000.0, 0.0), [fake])
+    assert len(core.policy.known) == 4 * 5 + 64  # it filled up to the bound, and no further
