@@ -6,9 +6,9 @@ says by how much: not yet by the margin it was built for).
 The area is cut into ``m`` parallel lanes along its longer side, ``m = ceil(short side /
 (2 Rs))``, so that a UAV flying a lane's centre line senses the whole lane; each lane is
 cut into ``k`` segments (``k`` grows with the swarm: about ``tasks_per_uav`` segments per
-UAV). A segment is a *task*; every cell of the grid belongs to exactly one task, and a task
-is open while the UAV's own coverage map (its own sensing and its neighbours' map deltas)
-has cells of it never seen.
+UAV, none shorter than the sensor's diameter). A segment is a *task*; every cell of the
+grid belongs to exactly one task, and a task is open while the UAV's own coverage map (its
+own sensing and its neighbours' map deltas) has cells of it never seen.
 
 **What a UAV knows of the others.** The payload carries a small table of UAVs — the
 sender itself and the freshest others it knows — each with its position, heading, task,
@@ -94,7 +94,7 @@ class SweepPolicy(Policy):
     name: ClassVar[str] = "sweep"
     options: ClassVar[dict[str, Any]] = {
         "lookahead": 80.0,  # m: pure-pursuit look-ahead along the lane (at least)
-        "tasks_per_uav": 2.0,  # segments per UAV of the swarm (at least one per lane)
+        "tasks_per_uav": 3.0,  # segments per UAV of the swarm (at least one per lane, none shorter than 2 Rs)
         "min_open": 3,  # tasks with fewer open cells wait for the end
         "turn_weight": 1.0,  # × turn radius × angle: the turning part of a task's cost
         "claims": True,  # announce the task in the payload and respect the others' claims
@@ -125,8 +125,9 @@ class SweepPolicy(Policy):
         along = (np.arange(n_along) + 0.5) * g.cell  # cell centres along the lanes
         across = (np.arange(n_across) + 0.5) * g.cell
         m = max(1, math.ceil(short / (2.0 * p.Rs) - 1e-9))
+        # segments: about tasks_per_uav per UAV, none shorter than the sensor's diameter
         k = max(1, min(math.ceil(ctx.options["tasks_per_uav"] * max(ctx.swarm, 1) / m),
-                       max(1, int(long_side // (2.0 * ctx.options["lookahead"])))))
+                       max(1, int(long_side // max(2.0 * p.Rs, 2.0 * ctx.options["lookahead"])))))
         self.m, self.k = m, k
         width = short / m
         self.lane_at = (np.arange(m) + 0.5) * width  # lane centre lines (across coordinate)
