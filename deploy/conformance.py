@@ -175,12 +175,24 @@ def _fly(spec: MissionSpec, under_test: str) -> _Flown:
 
 
 @contextlib.contextmanager
+def _seeded(seed: int) -> Iterator[None]:
+    """Python's and numpy's global generators seeded with ``seed``, put back afterwards."""
+    state, np_state = random.getstate(), np.random.get_state()
+    try:
+        random.seed(seed)
+        np.random.seed(seed)
+        yield
+    finally:
+        random.setstate(state)
+        np.random.set_state(np_state)
+
+
+@contextlib.contextmanager
 def _other_world(seed: int) -> Iterator[None]:
     """Global generators seeded with ``seed``, and the clocks of ``time`` moved by a day and
     running at 0.37 s a call: a policy that reads them decides differently."""
     names = ("time", "time_ns", "monotonic", "monotonic_ns", "perf_counter", "perf_counter_ns")
     saved = {n: getattr(time, n) for n in names}
-    state, np_state = random.getstate(), np.random.get_state()
     calls = [0]
 
     def fake(ns: bool) -> Callable[[], float | int]:
@@ -190,31 +202,14 @@ def _other_world(seed: int) -> Iterator[None]:
             return int(t * 1e9) if ns else t
         return clock
 
-    try:
-        random.seed(seed)
-        np.random.seed(seed)
-        for n in names:
-            setattr(time, n, fake(n.endswith("_ns")))
-        yield
-    finally:
-        for n, f in saved.items():
-            setattr(time, n, f)
-        random.setstate(state)
-        np.random.set_state(np_state)
-
-
-def _seeded(seed: int) -> contextlib.AbstractContextManager[None]:
-    @contextlib.contextmanager
-    def ctx() -> Iterator[None]:
-        state, np_state = random.getstate(), np.random.get_state()
+    with _seeded(seed):
         try:
-            random.seed(seed)
-            np.random.seed(seed)
+            for n in names:
+                setattr(time, n, fake(n.endswith("_ns")))
             yield
         finally:
-            random.setstate(state)
-            np.random.set_state(np_state)
-    return ctx()
+            for n, f in saved.items():
+                setattr(time, n, f)
 
 
 def _error(exc: BaseException) -> str:
@@ -260,25 +255,21 @@ def check_policy(policy: str, *, options: Mapping[str, Any] | None = None, param
         flown.append(f)
         return f.stopped or f  # a policy that raised or broke the contract loses its UAV: the property fails
 
+    def same_decisions(name: str, x: _Flown | str, y: _Flown | str, differ: str) -> None:
+        if isinstance(x, str) or isinstance(y, str):
+            add(CheckResult(name, False, x if isinstance(x, str) else str(y)))
+        else:
+            same = x.decisions == y.decisions
+            add(CheckResult(name, same, "" if same else f"{differ}: {_first_difference(x.decisions, y.decisions)}"))
+
     with _seeded(1):
         a = fly(base)
     with _seeded(1):
         b = fly(base)
-    if isinstance(a, str) or isinstance(b, str):
-        add(CheckResult("deterministic for a seed", False, a if isinstance(a, str) else str(b)))
-    else:
-        same = a.decisions == b.decisions
-        add(CheckResult("deterministic for a seed", same, "" if same else "two runs differ: "
-                        + _first_difference(a.decisions, b.decisions)))
+    same_decisions("deterministic for a seed", a, b, "two runs differ")
     with _other_world(2):
         c = fly(base)
-    if isinstance(a, str) or isinstance(c, str):
-        add(CheckResult("no wall clock or global random state", False, a if isinstance(a, str) else str(c)))
-    else:
-        same = a.decisions == c.decisions
-        add(CheckResult("no wall clock or global random state", same, "" if same else
-                        "another global seed and clock change its decisions: "
-                        + _first_difference(a.decisions, c.decisions)))
+    same_decisions("no wall clock or global random state", a, c, "another global seed and clock change its decisions")
 
     alone = fly(replace(base, uavs=1, initial=((100.0, 300.0, 0.0),)))
     if isinstance(alone, str):

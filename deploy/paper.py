@@ -23,7 +23,7 @@ from antiflock_agents.params import Params
 from .experiment import Job, mean_curves, run_jobs, write_rows
 from .plots import _draw_obstacles, figure, plot_run
 
-__all__ = ["comms_report", "paper_report", "safety_report"]
+__all__ = ["comms_report", "paper_report", "safety_report", "same_trajectory"]
 
 SIZES = (2, 3, 5, 8, 10, 15, 20)
 BASE = MissionSpec(duration_s=2400.0, name="paper")
@@ -320,7 +320,7 @@ def safety_report(out: Path, *, seeds: int = 10, workers: int = 2, distributed: 
     write_rows(rows, out / "results.csv")
     inproc = [r for r in rows if r["engine"] == "inproc"]
     zenoh = [r for r in rows if r["engine"] == "zenoh"]
-    same = sum(1 for j in jobs if j.engine == "zenoh" and _same_trajectory(out, j))
+    same = sum(1 for j in jobs if j.engine == "zenoh" and same_trajectory(out, j))
 
     def mean_t99(g: str) -> float | None:
         return _mean(inproc, g, "t99_free_s")
@@ -383,7 +383,8 @@ def safety_report(out: Path, *, seeds: int = 10, workers: int = 2, distributed: 
     return report
 
 
-def _same_trajectory(out: Path, job: Job) -> bool:
+def same_trajectory(out: Path, job: Job) -> bool:
+    """A distributed run's trajectory equals, byte for byte, its single-process twin's."""
     a = out / "runs" / job.run_id / "trajectory.csv"
     b = out / "runs" / replace(job, engine="inproc").run_id / "trajectory.csv"
     try:

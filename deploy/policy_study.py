@@ -12,7 +12,7 @@ overlap, and repeats a few runs on the distributed engine to show the same traje
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from pathlib import Path
 
@@ -22,6 +22,7 @@ from antiflock_agents.mission import MissionSpec, RadioConfig
 from antiflock_agents.params import Params
 
 from .experiment import Job, run_jobs, write_rows
+from .paper import same_trajectory
 from .plots import figure
 
 __all__ = ["POLICIES", "lower_bound", "mean_ci", "policies_report"]
@@ -139,7 +140,7 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int = 2, sizes: Sequ
     axes[0].legend()
     fig.savefig(figs / "t99_over_lb.png", dpi=110)
 
-    same = sum(1 for j in twins if _same_trajectory(out, j))
+    same = sum(1 for j in twins if same_trajectory(out, j))
     L = ["# The policies side by side: coverage time against the lower bound", "",
          f"`antiflock experiment policies` — {len(jobs) + len(twins)} runs, seeds 1…{seeds}, the paper's area "
          f"({p.area_w:g} × {p.area_h:g} m, Rs = {p.Rs:g} m, v = {p.v:g} m/s, Rc = {p.Rc:g} m), missions of at "
@@ -153,25 +154,24 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int = 2, sizes: Sequ
          "better than its mean says only about the runs that did.", "",
          "| policy | radio | " + " | ".join(f"N = {n}" for n in sizes) + " |",
          "|---|---|" + "---|" * len(sizes)]
-    for radio_name, _ in radios:
-        for policy in (*POLICIES, "sweep-safe"):
-            if (policy, sizes[0], radio_name) in table:
-                label = "sweep, safe = true" if policy == "sweep-safe" else policy
-                L.append(f"| {label} | {radio_name} | " + " | ".join(cell(policy, n, radio_name) for n in sizes)
-                         + " |")
+
+    def rows_of(value: Callable[[str, int, str], str]) -> list[str]:
+        """One table row per (radio, policy) studied: ``value(policy, n, radio)`` per swarm size."""
+        return [f"| {'sweep, safe = true' if policy == 'sweep-safe' else policy} | {radio_name} | "
+                + " | ".join(value(policy, n, radio_name) for n in sizes) + " |"
+                for radio_name, _ in radios for policy in (*POLICIES, "sweep-safe")
+                if (policy, sizes[0], radio_name) in table]
+
+    def out_of_area(policy: str, n: int, radio_name: str) -> str:
+        sel = [r["out_of_area_s"] for r in inproc if r["group"] == f"{policy}-n{n}-{radio_name}"]
+        return f"{float(np.mean(sel)) if sel else math.nan:.1f}"
+
+    L += rows_of(cell)
     L += ["", "Degraded: 30 % of deliveries lost (Bernoulli) and a constant 1 s latency (5 ticks).", "",
           "Time out of the area, mean over the runs (s; the paper's boundary processing keeps `antiflock` "
           "inside most of the time, safe flight keeps any policy inside):", "",
           "| policy | radio | " + " | ".join(f"N = {n}" for n in sizes) + " |",
-          "|---|---|" + "---|" * len(sizes)]
-    for radio_name, _ in radios:
-        for policy in (*POLICIES, "sweep-safe"):
-            if (policy, sizes[0], radio_name) in table:
-                label = "sweep, safe = true" if policy == "sweep-safe" else policy
-                outs = [float(np.mean([r["out_of_area_s"] for r in inproc
-                                       if r["group"] == f"{policy}-n{n}-{radio_name}"] or [math.nan]))
-                        for n in sizes]
-                L.append(f"| {label} | {radio_name} | " + " | ".join(f"{o:.1f}" for o in outs) + " |")
+          "|---|---|" + "---|" * len(sizes), *rows_of(out_of_area)]
     met = [n for n in sizes if (m := table[("sweep", n, "ideal")][0]) is not None and m[0] <= 1.8]
     L += ["", "## Comparisons", "",
           f"- The goal `sweep` was built for — mean t99 ≤ 1.8 × LB at every N — is met at "
@@ -204,11 +204,3 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int = 2, sizes: Sequ
     report.write_text("\n".join(L) + "\n")
     return report
 
-
-def _same_trajectory(out: Path, job: Job) -> bool:
-    a = out / "runs" / job.run_id / "trajectory.csv"
-    b = out / "runs" / replace(job, engine="inproc").run_id / "trajectory.csv"
-    try:
-        return a.read_bytes() == b.read_bytes()
-    except OSError:
-        return False

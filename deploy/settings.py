@@ -221,12 +221,11 @@ Change = tuple[str, Any]
 def _option_default(policy: str, key: str) -> Any:
     """The default of option ``key`` of ``policy`` (None when the class cannot be loaded
     here or has no such option: the policy's own check names the problem later)."""
-    from antiflock_agents.errors import ConfigError as _Err
     from antiflock_agents.policy import load_policy
 
     try:
         return getattr(load_policy(policy), "options", {}).get(key)
-    except _Err:
+    except ConfigError:
         return None
 
 
