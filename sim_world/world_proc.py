@@ -91,6 +91,7 @@ __all__ = ["EXIT_INCOMPLETE", "WorldConfig", "run_world"]
 log = logging.getLogger("antiflock.world")
 EXIT_INCOMPLETE = 3  # the run ended, but not by its own end condition or not as its scenario says
 STALL_S = 1.0  # this process not running for longer than this is a stall (SIGSTOP, starvation)
+REANNOUNCE_S = 0.5  # while final reports are missing, "ended" is sent again this often
 AFTER_STALL_S = 5.0  # token losses reported this soon after a stall may be this world's own lost link
 
 
@@ -772,9 +773,24 @@ class _World:
             self.reports.get_nowait()
             self.rejected.add("report: sent before the mission ended")
         self.announce_end(reason)
-        maps: dict[int, np.ndarray] = {}
         sim = self.world
         expect = {i for i, v in self.roster.views.items() if v.token and i not in sim.frozen and i < sim.x.size}
+
+        async def again() -> None:  # an agent whose queue was full (or a lossy link) missed it
+            while True:
+                await asyncio.sleep(REANNOUNCE_S)
+                self.announce_end(reason)
+
+        async with asyncio.TaskGroup() as tg:
+            repeater = tg.create_task(again())
+            try:
+                return await self._take_reports(expect)
+            finally:
+                repeater.cancel()
+
+    async def _take_reports(self, expect: set[int]) -> dict[int, np.ndarray]:
+        maps: dict[int, np.ndarray] = {}
+        sim = self.world
         g = sim.grid
         try:
             async with asyncio.timeout(self.cfg.report_grace_s):
