@@ -44,7 +44,7 @@ import numpy as np
 
 from .api import Context, Decision, Neighbour, Observation, steer, steer_to
 from .beacon import Beacon
-from .coverage import CoverageMap, decode_delta, encode_delta
+from .coverage import CoverageMap, Delta, DeltaDecoder, encode_delta
 from .errors import ConfigError, DeltaDecodeError, PolicyError, ProtocolError
 from .geometry import Grid, Obstacle
 from .params import Params
@@ -130,12 +130,15 @@ class AgentCore:
 
     def __init__(self, uav: int, params: Params, grid: Grid, obstacles: Sequence[Obstacle],
                  policy: str | type | Any = "antiflock", seed: int = 0, *,
-                 options: Mapping[str, Any] | None = None, swarm: int = 1, restarted: bool = False) -> None:
+                 options: Mapping[str, Any] | None = None, swarm: int = 1, restarted: bool = False,
+                 decoder: DeltaDecoder | None = None) -> None:
         self.uav = uav
         self.params = params
         self.grid = grid
         self.obstacles = tuple(obstacles)
         self.map = CoverageMap(grid.nx, grid.ny)
+        # cores of one process may share a decoder: a beacon heard by many is decoded once
+        self._decoder = decoder if decoder is not None else DeltaDecoder(grid.nx, grid.ny, capacity=256)
         if isinstance(policy, str):
             cls: type = load_policy(policy)
             name = policy
@@ -169,11 +172,12 @@ class AgentCore:
 
     @classmethod
     def for_mission(cls, spec: MissionSpec, uav: int, grid: Grid | None = None, *,
-                    restarted: bool = False) -> AgentCore:
+                    restarted: bool = False, decoder: DeltaDecoder | None = None) -> AgentCore:
         """The core of UAV ``uav`` of a mission: its policy and options from the scenario."""
         name = spec.policy_of(uav)
         return cls(uav, spec.params, grid if grid is not None else Grid.from_params(spec.params), spec.obstacles,
-                   name, spec.seed, options=spec.policy_options.get(name), swarm=spec.uavs, restarted=restarted)
+                   name, spec.seed, options=spec.policy_options.get(name), swarm=spec.uavs, restarted=restarted,
+                   decoder=decoder)
 
     # -- inbound ---------------------------------------------------------------------
 
@@ -187,21 +191,27 @@ class AgentCore:
 
     def receive(self, tick: int, beacon: Beacon) -> None:
         """Merge one delivered beacon. Malformed content is counted and dropped."""
+        delta = self._accept(tick, beacon)
+        if delta is not None:
+            self.map.merge(delta)
+
+    def _accept(self, tick: int, beacon: Beacon) -> Delta | None:
+        """Check one beacon and take what it says of its sender; its map delta, to merge
+        (None: nothing to merge)."""
         if beacon.sender == self.uav:
-            return
+            return None
         if not beacon.tick < tick:  # a radio delay is at least one tick
             self._reject("beacon: sent at or after the tick it arrives")
-            return
+            return None
         try:
-            delta = decode_delta(beacon.delta, self.grid.nx, self.grid.ny)
+            delta, newest = self._decoder.decode(beacon.delta)
         except DeltaDecodeError as exc:
             self._reject(f"delta: {exc.reason}")
-            return
-        if delta.stamps.size and int(delta.stamps.max()) > beacon.tick + 1:  # a cell seen after it was sent
+            return None
+        if newest > beacon.tick + 1:  # a cell seen after it was sent
             self._reject("delta: stamps after the beacon's tick")
-            return
+            return None
         self.stats.beacons_heard += 1
-        self.map.merge(delta)
         payload = None
         if beacon.payload:
             try:
@@ -229,6 +239,7 @@ class AgentCore:
                 peer.synced_seq = None  # a gap, or the peer restarted: ask again
         if self.uav in beacon.resync:
             self._keyframe_due = True
+        return delta
 
     # -- one tick ------------------------------------------------------------------------
 
@@ -248,8 +259,12 @@ class AgentCore:
                      if (lo is None or lo <= tick - p.heard_tick) and tick - p.heard_tick < hi)
 
     def step(self, tick: int, pose: Pose, inbox: Iterable[Beacon] = ()) -> tuple[Command, Beacon]:
+        deltas = []
         for b in sorted(inbox, key=lambda b: (b.sender, b.seq)):
-            self.receive(tick, b)
+            d = self._accept(tick, b)
+            if d is not None:
+                deltas.append(d)
+        self.map.merge_many(deltas)
         for j in [j for j, p in self.peers.items() if tick - p.heard_tick > self._forget]:
             del self.peers[j]
         self.map.mark(self.grid.disk_indices(pose.x, pose.y, self.params.Rs), tick + 1)

@@ -15,9 +15,11 @@ full maps. A full map is ``delta_since(0)`` (a *keyframe*).
 Encoding (``encode_delta``): cells marked in one tick share one stamp and form a
 disk, so cells are grouped by stamp and each group is written as row runs
 ``(row step, first column, length)``. All integers go through msgpack, which stores
-small numbers in one byte. Very fragmented deltas (keyframes of a long mission) are
-also tried as a zlib-compressed dense grid, and the smaller form is sent. The first
-byte names the form. ``decode_delta`` validates everything and raises
+small numbers in one byte. A delta of many cells (the relays of a dense swarm, keyframes
+of a long mission) is sent dense instead: each cell's age against the delta's newest
+stamp, in one, two or four bytes, zlib-compressed (a fragmented delta whose runs come
+out large is tried that way too, and the smaller form is sent). The first byte names the
+form. ``decode_delta`` validates everything and raises
 :class:`DeltaDecodeError`.
 """
 
@@ -25,7 +27,7 @@ from __future__ import annotations
 
 import hashlib
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import msgpack
 import numpy as np
@@ -33,10 +35,10 @@ import numpy.typing as npt
 
 from .errors import DeltaDecodeError
 
-__all__ = ["FORMAT_DENSE", "FORMAT_RUNS", "CoverageMap", "Delta", "decode_delta", "encode_delta"]
+__all__ = ["FORMAT_AGES", "FORMAT_RUNS", "CoverageMap", "Delta", "DeltaDecoder", "decode_delta", "encode_delta"]
 
 FORMAT_RUNS = 0x01
-FORMAT_DENSE = 0x02
+FORMAT_AGES = 0x03
 STAMP_MAX = 2**32 - 1
 _DENSE_TRY_BYTES = 1024  # only try the dense form when the runs form exceeds this
 
@@ -50,6 +52,18 @@ class Delta:
 
     indices: IntArray
     stamps: StampArray
+    _grid: StampArray | None = field(default=None, compare=False, repr=False)
+
+    def as_grid(self, size: int) -> StampArray:
+        """The delta as a dense, read-only array of ``size`` stamps (0: not in it); made
+        once per delta (a delta shared by many receivers is spread once)."""
+        g = self._grid
+        if g is None or g.size != size:
+            g = np.zeros(size, dtype=np.uint32)
+            g[self.indices] = self.stamps
+            g.setflags(write=False)
+            object.__setattr__(self, "_grid", g)
+        return g
 
     def __len__(self) -> int:
         return int(self.indices.size)
@@ -126,6 +140,30 @@ class CoverageMap:
             raise ValueError("delta does not fit this map")
         return self._raise(delta.indices, delta.stamps)
 
+    def merge_many(self, deltas: list[Delta]) -> int:
+        """Merge several deltas at once (the same map as merging them one by one, in any
+        order: max is commutative). Returns cells raised."""
+        deltas = [d for d in deltas if len(d)]
+        if len(deltas) <= 1:
+            return self.merge(deltas[0]) if deltas else 0
+        inc = np.zeros(self.stamps.size, dtype=np.uint32)
+        for d in deltas:
+            if int(d.indices[-1]) >= inc.size:
+                raise ValueError("delta does not fit this map")
+            if len(d) > inc.size // 16:  # a large delta: element-wise max over the whole grid is cheaper
+                np.maximum(inc, d.as_grid(inc.size), out=inc)
+            else:
+                cur = inc[d.indices]
+                np.maximum(cur, d.stamps, out=cur)
+                inc[d.indices] = cur
+        up = np.flatnonzero(inc > self.stamps)
+        if not up.size:
+            return 0
+        self.version += 1
+        self.stamps[up] = inc[up]
+        self._cell_version[up] = self.version
+        return int(up.size)
+
     def merge_map(self, other: CoverageMap) -> int:
         return self.merge(other.full())
 
@@ -159,46 +197,65 @@ class CoverageMap:
 
 
 def _encode_runs(delta: Delta, nx: int, ny: int) -> bytes:
-    order = np.lexsort((delta.indices, delta.stamps))
-    i = delta.indices[order]
-    s = delta.stamps[order]
+    i, s = delta.indices, delta.stamps
+    n = i.size
+    if n > 1 and s.min() != s.max():  # group by stamp; indices are sorted, so a stable sort keeps them so
+        order = np.argsort(s, kind="stable")
+        i, s = i[order], s[order]
     row = i // nx
     col = i - row * nx
-    n = i.size
-    new_group = np.ones(n, dtype=bool)
-    new_group[1:] = s[1:] != s[:-1]
-    new_run = new_group.copy()
-    new_run[1:] |= (i[1:] != i[:-1] + 1) | (row[1:] != row[:-1])
+    new_group = np.empty(n, dtype=bool)
+    new_run = np.empty(n, dtype=bool)
+    if n:
+        new_group[0] = new_run[0] = True
+        np.not_equal(s[1:], s[:-1], out=new_group[1:])
+        np.not_equal(i[1:], i[:-1] + 1, out=new_run[1:])
+        new_run[1:] |= row[1:] != row[:-1]
+        new_run |= new_group
     starts = np.flatnonzero(new_run)
-    lengths = np.diff(np.append(starts, n))
+    ends = np.empty(starts.size, dtype=np.int64)
+    ends[:-1] = starts[1:]
+    ends[-1:] = n
     run_row = row[starts]
-    run_group = np.cumsum(new_group)[starts] - 1
     first_in_group = new_group[starts]
-    drow = run_row.copy()
-    drow[1:] = np.where(first_in_group[1:], run_row[1:], run_row[1:] - run_row[:-1])
-    group_stamps = s[new_group]
-    nruns = np.bincount(run_group, minlength=group_stamps.size)
-    runs = np.column_stack((drow, col[starts], lengths)).ravel()
-    body = msgpack.packb([ny, nx, group_stamps.tolist(), nruns.tolist(), runs.tolist()])
+    runs = np.empty((starts.size, 3), dtype=np.int64)
+    runs[:, 0] = run_row
+    runs[1:, 0] -= np.where(first_in_group[1:], 0, run_row[:-1])
+    runs[:, 1] = col[starts]
+    runs[:, 2] = ends - starts
+    group_first = np.flatnonzero(first_in_group)  # the first run of each group
+    nruns = np.diff(np.append(group_first, starts.size))
+    body = msgpack.packb([ny, nx, s[new_group].tolist(), nruns.tolist(), runs.ravel().tolist()])
     return bytes([FORMAT_RUNS]) + body
 
 
-def _encode_dense(delta: Delta, nx: int, ny: int) -> bytes:
-    grid = np.zeros(nx * ny, dtype="<u4")
-    grid[delta.indices] = delta.stamps
-    # byte-plane shuffle makes the slowly varying stamps compress well
-    planes = grid.view(np.uint8).reshape(-1, 4).T.copy()
-    body = msgpack.packb([ny, nx, zlib.compress(planes.tobytes(), 6)])
-    return bytes([FORMAT_DENSE]) + body
+def _encode_ages(delta: Delta, nx: int, ny: int) -> bytes:
+    """The dense form: every cell's age against the delta's newest stamp (1 for the newest,
+    0 for "not in the delta"), in the fewest bytes that hold the oldest, byte planes
+    shuffled, zlib-compressed."""
+    top = int(delta.stamps.max())
+    ages = np.zeros(nx * ny, dtype=np.uint32)
+    ages[delta.indices] = (top + 1) - delta.stamps.astype(np.int64)  # in [1, top]
+    oldest = top + 1 - int(delta.stamps.min())
+    width = 1 if oldest < 1 << 8 else 2 if oldest < 1 << 16 else 4
+    if width == 1:
+        raw = ages.astype(np.uint8).tobytes()
+    else:  # byte planes: all first bytes, then all second bytes, …
+        raw = ages.astype(f"<u{width}").view(np.uint8).reshape(-1, width).T.tobytes()
+    body = msgpack.packb([ny, nx, top, width, zlib.compress(raw, 6)])
+    return bytes([FORMAT_AGES]) + body
 
 
 def encode_delta(delta: Delta, nx: int, ny: int) -> bytes:
-    """Lossless, compact binary form of ``delta`` for an ``nx``×``ny`` grid."""
+    """Lossless, compact binary form of ``delta`` for an ``nx``×``ny`` grid: row runs, or
+    the dense form for a delta of many cells (or whose runs come out large)."""
     if len(delta) and int(delta.indices[-1]) >= nx * ny:
         raise ValueError("delta does not fit the grid")
+    if len(delta) > (nx * ny) // 8:
+        return _encode_ages(delta, nx, ny)
     runs = _encode_runs(delta, nx, ny)
     if len(runs) > _DENSE_TRY_BYTES:
-        dense = _encode_dense(delta, nx, ny)
+        dense = _encode_ages(delta, nx, ny)
         if len(dense) < len(runs):
             return dense
     return runs
@@ -244,19 +301,30 @@ def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1
     if not isinstance(body, list) or len(body) < 2 or body[0] != ny or body[1] != nx:
         raise DeltaDecodeError(f"grid mismatch: expected header [{ny}, {nx}, ...]", "grid mismatch")
     size = nx * ny
-    if form == FORMAT_DENSE:
-        if len(body) != 3 or not isinstance(body[2], bytes):
-            raise DeltaDecodeError("dense delta: expected [ny, nx, bytes]")
+    if form == FORMAT_AGES:
+        if len(body) != 5 or not isinstance(body[4], bytes):
+            raise DeltaDecodeError("dense delta: expected [ny, nx, top, width, bytes]")
+        top, width = body[2], body[3]
+        if type(top) is not int or not 1 <= top <= STAMP_MAX:
+            raise DeltaDecodeError(f"dense delta: top stamp not an integer in [1, {STAMP_MAX}]",
+                                   "dense delta: bad top stamp")
+        if type(width) is not int or width not in (1, 2, 4):
+            raise DeltaDecodeError("dense delta: width not 1, 2 or 4")
         try:
-            raw = zlib.decompressobj().decompress(body[2], 4 * size + 1)
+            raw = zlib.decompressobj().decompress(body[4], width * size + 1)
         except zlib.error as exc:
             raise DeltaDecodeError(f"dense delta: {exc}", "dense delta: zlib error") from None
-        if len(raw) != 4 * size:
+        if len(raw) != width * size:
             raise DeltaDecodeError("dense delta: wrong size")
-        planes = np.frombuffer(raw, dtype=np.uint8).reshape(4, size)
-        grid = np.ascontiguousarray(planes.T).view("<u4").ravel().astype(np.uint32)
-        idx = np.flatnonzero(grid).astype(np.int64)
-        return Delta(idx, grid[idx])
+        if width == 1:
+            ages = np.frombuffer(raw, dtype=np.uint8)
+        else:
+            ages = np.frombuffer(raw, dtype=np.uint8).reshape(width, size).T.copy().view(f"<u{width}").ravel()
+        idx = np.flatnonzero(ages).astype(np.int64)
+        a = ages[idx].astype(np.int64)
+        if a.size and int(a.max()) > top:
+            raise DeltaDecodeError("dense delta: an age older than the first tick", "dense delta: bad age")
+        return Delta(idx, (top + 1 - a).astype(np.uint32))
     if form != FORMAT_RUNS:
         raise DeltaDecodeError(f"unknown delta format 0x{form:02x}", "unknown delta format")
     if len(body) != 5:
@@ -297,3 +365,37 @@ def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1
     if idx.size > 1 and (idx[1:] == idx[:-1]).any():
         raise DeltaDecodeError("a cell appears twice")
     return Delta(idx.astype(np.int64), st)
+
+
+class DeltaDecoder:
+    """:func:`decode_delta` for one grid, remembering what it decoded: the same bytes heard
+    by many receivers (every UAV of the single-process engine shares one decoder) are
+    decoded once. The arrays it returns are read-only; a malformed delta is remembered as
+    its error. Bounded: past ``capacity`` entries it forgets everything."""
+
+    __slots__ = ("_memo", "capacity", "max_bytes", "nx", "ny")
+
+    def __init__(self, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1024, capacity: int = 4096) -> None:
+        self.nx, self.ny, self.max_bytes, self.capacity = nx, ny, max_bytes, capacity
+        self._memo: dict[bytes, tuple[Delta, int] | tuple[str, str]] = {}
+
+    def decode(self, data: bytes) -> tuple[Delta, int]:
+        """The delta and its largest stamp (0 when empty); raises :class:`DeltaDecodeError`."""
+        if not isinstance(data, bytes):
+            data = bytes(data) if isinstance(data, (bytearray, memoryview)) else data
+        hit = self._memo.get(data) if isinstance(data, bytes) else None
+        if hit is None:
+            try:
+                d = decode_delta(data, self.nx, self.ny, max_bytes=self.max_bytes)
+                d.indices.setflags(write=False)
+                d.stamps.setflags(write=False)
+                hit = (d, int(d.stamps.max()) if d.stamps.size else 0)
+            except DeltaDecodeError as exc:
+                hit = (str(exc), exc.reason)
+            if isinstance(data, bytes):
+                if len(self._memo) >= self.capacity:
+                    self._memo.clear()
+                self._memo[data] = hit
+        if isinstance(hit[0], str):  # a fresh error each time (a raised one would grow its traceback)
+            raise DeltaDecodeError(hit[0], hit[1])
+        return hit

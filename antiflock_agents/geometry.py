@@ -9,7 +9,7 @@ inside and the nearest point on its surface (eq. 7 reads p_o as that point).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -40,6 +40,9 @@ class Grid:
     cell: float
     cx: FloatArray  # flat (ny*nx,) cell-centre x
     cy: FloatArray  # flat (ny*nx,) cell-centre y
+    # the last disks asked for (the world and an in-process agent ask for the same one)
+    _disks: dict[tuple[float, float, float], npt.NDArray[np.intp]] = field(
+        default_factory=dict, compare=False, repr=False)
 
     @classmethod
     def from_params(cls, p: Params) -> Grid:
@@ -58,7 +61,18 @@ class Grid:
         return self.nx * self.ny
 
     def disk_indices(self, x: float, y: float, radius: float) -> npt.NDArray[np.intp]:
-        """Flat indices of the cells whose centre is strictly within ``radius`` (eq. 2)."""
+        """Flat indices of the cells whose centre is strictly within ``radius`` (eq. 2);
+        a read-only array."""
+        key = (x, y, radius)
+        hit = self._disks.get(key)
+        if hit is None:
+            if len(self._disks) >= 1024:
+                self._disks.clear()
+            hit = self._disks[key] = self._disk(x, y, radius)
+            hit.setflags(write=False)
+        return hit
+
+    def _disk(self, x: float, y: float, radius: float) -> npt.NDArray[np.intp]:
         c0 = max(0, math.floor((x - radius) / self.cell - 0.5))
         c1 = min(self.nx - 1, math.ceil((x + radius) / self.cell - 0.5))
         r0 = max(0, math.floor((y - radius) / self.cell - 0.5))

@@ -95,19 +95,26 @@ def select_target(params: Params, grid: Grid, stamps: npt.NDArray[np.uint32], ti
     """Eqs. 12–14: the flat index of the next target cell."""
     ws = _workspace(grid.size)
     _benefit_into(ws, params, grid, stamps, tick, px, py, prev_target[0], prev_target[1])
-    d2, lam, cand, tmpb, a, b = ws.d2, ws.lam, ws.cand, ws.tmpb, ws.a, ws.b
+    d2, lam, cand, tmpb = ws.d2, ws.lam, ws.cand, ws.tmpb
     rs2 = params.Rs * params.Rs
     np.greater(d2, rs2, out=cand)
     if excluded is not None:
         np.logical_and(cand, ~excluded, out=cand)
-    for qx, qy in neighbours:
-        np.subtract(grid.cx, qx, out=a)
-        np.multiply(a, a, out=a)
-        np.subtract(grid.cy, qy, out=b)
-        np.multiply(b, b, out=b)
-        np.add(a, b, out=a)
-        np.greater_equal(a, d2, out=tmpb)
-        np.logical_and(cand, tmpb, out=cand)
+    if neighbours:
+        # each neighbour tested only on the cells still candidates, nearest first (they
+        # remove the most): the same float arithmetic per cell, so the same set
+        idx = np.flatnonzero(cand)
+        for qx, qy in sorted(neighbours, key=lambda q: (q[0] - px) ** 2 + (q[1] - py) ** 2):
+            if not idx.size:
+                break
+            ex = grid.cx[idx] - qx
+            ey = grid.cy[idx] - qy
+            ex *= ex
+            ey *= ey
+            ex += ey
+            idx = idx[ex >= d2[idx]]
+        cand.fill(False)
+        cand[idx] = True
     if not cand.any():
         np.greater(d2, rs2, out=cand)
         if excluded is not None:

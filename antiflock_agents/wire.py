@@ -56,7 +56,9 @@ __all__ = [
     "encode_payload",
 ]
 
-SCHEMA_VERSION = 4  # 4: beacons carry a custom payload; 3: messages name the sending (or bound) process by its Zenoh id
+# 5: a dense delta is sent as ages (form 0x03); 4: beacons carry a custom payload; 3: messages
+# name the sending (or bound) process by its Zenoh id
+SCHEMA_VERSION = 5
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 MAX_PAYLOAD = 8 * 1024 * 1024  # any msgpack message

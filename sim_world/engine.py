@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.core import AgentCore
+from antiflock_agents.coverage import DeltaDecoder
 from antiflock_agents.errors import ConfigError, Interrupted, PolicyError
 from antiflock_agents.mission import Event, MissionSpec
 
@@ -59,6 +60,8 @@ class InprocEngine:
         self.out = out
         self.progress = progress
         self.sim = WorldSim(spec, out, "inproc")
+        # one decoder for every in-process agent: a beacon heard by many is decoded once
+        self.decoder = DeltaDecoder(self.sim.grid.nx, self.sim.grid.ny, capacity=2 * spec.max_uavs + 64)
         self.agents = {i: self._new_agent(i) for i in range(spec.uavs)}
         self.dead_maps: dict[int, np.ndarray] = {}
 
@@ -67,7 +70,7 @@ class InprocEngine:
         return self.sim.truth
 
     def _new_agent(self, i: int, restarted: bool = False) -> AgentCore:
-        return AgentCore.for_mission(self.spec, i, self.sim.grid, restarted=restarted)
+        return AgentCore.for_mission(self.spec, i, self.sim.grid, restarted=restarted, decoder=self.decoder)
 
     def _inject(self, k: int, ev: Event) -> None:
         """Process events, carried out on the in-process agents exactly as the launcher's

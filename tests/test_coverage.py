@@ -4,10 +4,11 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from antiflock_agents.coverage import (
-    FORMAT_DENSE,
+    FORMAT_AGES,
     FORMAT_RUNS,
     CoverageMap,
     Delta,
+    DeltaDecoder,
     decode_delta,
     encode_delta,
 )
@@ -129,8 +130,40 @@ def test_fragmented_map_uses_dense_form_and_roundtrips():
     m = CoverageMap(g.nx, g.ny)
     m.merge(Delta.from_cells(np.arange(g.size), rng.integers(1, 5000, g.size)))
     blob = encode_delta(m.full(), g.nx, g.ny)
-    assert blob[0] == FORMAT_DENSE
+    assert blob[0] == FORMAT_AGES
     assert decode_delta(blob, g.nx, g.ny) == m.full()
+
+
+@pytest.mark.parametrize("oldest", [1, 255, 256, 65535, 65536, 2**32 - 2])
+def test_dense_form_roundtrips_at_every_width(oldest):
+    """Ages in one, two or four bytes: the form takes the fewest that hold the oldest."""
+    rng = np.random.default_rng(oldest)
+    top = 2**32 - 1 if oldest > 65536 else oldest + 7
+    cells = rng.choice(NX * NY, NX * NY // 4, replace=False)
+    stamps = rng.integers(top + 1 - oldest, top + 1, cells.size, endpoint=False).astype(np.uint32)
+    stamps[0], stamps[1] = top, top + 1 - oldest
+    d = Delta.from_cells(cells, stamps)
+    blob = encode_delta(d, NX, NY)
+    assert blob[0] == FORMAT_AGES
+    assert decode_delta(blob, NX, NY) == d
+
+
+def test_dense_form_rejects_ages_beyond_its_top_and_bad_headers():
+    import zlib
+
+    import msgpack
+    ages = np.zeros(NX * NY, np.uint8)
+    ages[3] = 9
+    raw = zlib.compress(ages.tobytes())
+    for body, match in (([NY, NX, 8, 1, raw], "older than the first tick"),
+                        ([NY, NX, 0, 1, raw], "top stamp"), ([NY, NX, 2**32, 1, raw], "top stamp"),
+                        ([NY, NX, 9.0, 1, raw], "top stamp"), ([NY, NX, 9, 3, raw], "width"),
+                        ([NY, NX, 9, 2, raw], "wrong size"), ([NY, NX, 9, 1, b"junk"], "decompressing"),
+                        ([NY, NX, 9, 1], "expected")):
+        with pytest.raises(DeltaDecodeError, match=match):
+            decode_delta(bytes([FORMAT_AGES]) + msgpack.packb(body), NX, NY)
+    assert decode_delta(bytes([FORMAT_AGES]) + msgpack.packb([NY, NX, 9, 1, raw]), NX, NY) == \
+        Delta(np.array([3]), np.array([1], np.uint32))
 
 
 @pytest.mark.parametrize("blob", [
@@ -176,3 +209,36 @@ def test_decode_rejects_non_integer_fields(runs):
     blob = b"\x01" + msgpack.packb([NY, NX, [5], [1], runs])
     with pytest.raises(DeltaDecodeError, match="runs"):
         decode_delta(blob, NX, NY)
+
+
+@given(st.lists(deltas(), max_size=6), maps())
+def test_merge_many_is_merging_one_by_one(ds, start):
+    """Small deltas go cell by cell, large ones (over 1/16 of the grid) as a dense max:
+    either way the map, and the cells its next delta holds, equal one-by-one merges."""
+    a, b = start.copy(), start.copy()
+    va, vb = a.version, b.version
+    raised = sum(a.merge(d) for d in ds)
+    assert b.merge_many(list(ds)) == len(np.flatnonzero(a.stamps != start.stamps)) <= raised
+    assert a == b
+    assert a.delta_since(va) == b.delta_since(vb)
+
+
+def test_a_shared_decoder_decodes_each_message_once_and_hands_out_read_only_arrays():
+    m = CoverageMap(NX, NY)
+    m.mark(np.arange(20), 7)
+    blob = encode_delta(m.full(), NX, NY)
+    dec = DeltaDecoder(NX, NY, capacity=2)
+    d1, newest = dec.decode(blob)
+    d2, _ = dec.decode(bytes(blob))  # equal bytes, another object
+    assert d1 is d2 and newest == 7 and d1 == m.full()
+    with pytest.raises(ValueError):
+        d1.stamps[0] = 1  # shared by every receiver: nobody may change it
+    for junk in (b"\x01\xc1", b"\x01\xc1"):  # a malformed one is remembered, and raises each time
+        with pytest.raises(DeltaDecodeError, match="not msgpack") as err:
+            dec.decode(junk)
+        assert err.value.reason == "not msgpack"
+    other = encode_delta(Delta(np.array([3]), np.array([9], np.uint32)), NX, NY)
+    dec.decode(other)  # past its capacity it forgets, and decodes again
+    assert len(dec._memo) <= 2
+    d3, _ = dec.decode(blob)
+    assert d3 == d1

@@ -62,3 +62,22 @@ def test_falls_back_when_no_candidate():
     nbrs = [(1000.0 + dx, 1000.0 + dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy]
     cell = select_target(P, G, stamps, 200, 1000.0, 1000.0, 0.0, (1000.0, 1000.0), nbrs)
     assert math.hypot(G.cx[cell] - 1000, G.cy[cell] - 1000) > P.Rs
+
+
+def test_the_candidate_set_is_the_cells_no_nearer_any_neighbour():
+    """The neighbours are tested on the shrinking set of candidates: the same cells as
+    testing every neighbour on the whole grid (eq. 13), whatever their number and order."""
+    rng = np.random.default_rng(7)
+    for _ in range(40):
+        px, py = rng.uniform(0, 2000, 2)
+        nbrs = [tuple(q) for q in rng.uniform(0, 2000, (int(rng.integers(1, 25)), 2))]
+        stamps = rng.integers(0, 90, G.size).astype(np.uint32)
+        d2 = (G.cx - px) ** 2 + (G.cy - py) ** 2
+        cand = d2 > P.Rs**2
+        for qx, qy in nbrs:
+            cand &= (G.cx - qx) * (G.cx - qx) + (G.cy - qy) * (G.cy - qy) >= d2
+        if not cand.any():
+            continue
+        lam, _ = benefit(P, G, stamps, 100, px, py, px, py)
+        cell = select_target(P, G, stamps, 100, px, py, 0.5, (px, py), nbrs)
+        assert cand[cell] and lam[cell] == lam[cand].max()
