@@ -110,6 +110,21 @@ async def test_equivalence_with_inproc_over_300_ticks(tmp_path, pg):
                                                 round(float(r["w"]), 5))
 
 
+@pytest.mark.long
+async def test_fifty_agent_processes_fly_the_inproc_trajectory(tmp_path, pg):
+    """A dense swarm (its deltas relayed in the dense form, a shared decoder in the
+    single-process engine): 50 agent processes in lockstep give the same trajectory."""
+    spec = MissionSpec(uavs=50, seed=5, duration_s=12.0, stop_coverage=None)  # 61 ticks
+    async with asyncio.timeout(240):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        run.start_all()
+        assert await run.wait_world(200) == 0
+        s = run.summary()
+        assert s["ticks"] == 61 and s["complete"]
+        assert trajectory(run.out) == inproc_trajectory(spec, tmp_path)
+
+
 async def test_sigkill_marks_uav_failed_and_the_rest_go_on(tmp_path, pg):
     spec = MissionSpec(seed=2, duration_s=60.0, stop_coverage=None)
     async with asyncio.timeout(150):
