@@ -25,14 +25,16 @@ name, so a plug-in must be installed wherever its UAVs run.
 from __future__ import annotations
 
 import importlib
-import importlib.metadata
 import math
 import re
 from collections.abc import Mapping
-from typing import Any, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
 import numpy.typing as npt
+
+if TYPE_CHECKING:
+    import importlib.metadata
 
 from .api import Context, Decision, Observation, Policy
 from .control import (
@@ -146,6 +148,8 @@ def policy_name_problem(name: Any) -> str | None:
 
 
 def _entry_points() -> dict[str, importlib.metadata.EntryPoint]:
+    import importlib.metadata  # here: 25 ms of every agent's start-up, needed only for a plug-in
+
     return {ep.name: ep for ep in importlib.metadata.entry_points(group=ENTRY_POINTS)}
 
 

@@ -121,6 +121,11 @@ def live_processes(marker: str) -> list[tuple[int, str]]:
     return found
 
 
+# what every child gets unless the environment says otherwise: numpy's BLAS on one thread (an
+# agent multiplies no matrices; a pool of BLAS threads per process costs start-up CPU)
+CHILD_DEFAULTS = {"OPENBLAS_NUM_THREADS": "1"}
+
+
 def python_cmd(*args: str) -> list[str]:
     """Run the antiflock CLI with this interpreter (works in a venv and uninstalled)."""
     return [sys.executable, "-m", "deploy.cli", *args]
@@ -210,7 +215,8 @@ class ProcessGroup:
             popen = subprocess.Popen(
                 list(argv), stdin=subprocess.DEVNULL, stdout=subprocess.PIPE if pipe_stdout else log, stderr=log,
                 start_new_session=True,
-                env={**{k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}, **self.env, **(env or {}),
+                env={**CHILD_DEFAULTS, **{k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}, **self.env,
+                     **(env or {}),
                      "PYTHONUNBUFFERED": "1", PARENT_ENV: str(os.getpid())})
         child = Child(name, popen, log_path, log)
         self.children.append(child)
