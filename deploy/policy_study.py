@@ -24,6 +24,7 @@ from antiflock_agents.params import Params
 from .experiment import Job, run_jobs, write_rows
 from .paper import same_trajectory
 from .plots import figure
+from .stats import mean_ci
 
 __all__ = ["POLICIES", "lower_bound", "mean_ci", "policies_report"]
 
@@ -31,28 +32,9 @@ POLICIES = ("antiflock", "random", "sweep")
 SIZES = (5, 10, 20)
 DEGRADED = RadioConfig(latency="constant", latency_ms=1000.0, loss=0.3)
 
-# two-sided 95 % quantiles of Student's t for 1…30 degrees of freedom (beyond: 1.96)
-_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
-         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
-         2.045, 2.042)
-
-
 def lower_bound(p: Params, n: int) -> float:
     """LB = L·W / (N · 2 Rs · v), seconds."""
     return p.area_w * p.area_h / (n * 2.0 * p.Rs * p.v)
-
-
-def mean_ci(values: Sequence[float]) -> tuple[float, float] | None:
-    """The mean and the half-width of its 95 % confidence interval (Student's t); None
-    without values, an infinite half-width with one."""
-    v = [float(x) for x in values]
-    if not v:
-        return None
-    if len(v) == 1:
-        return v[0], math.inf
-    df = len(v) - 1
-    t = _T975[df - 1] if df <= len(_T975) else 1.96
-    return float(np.mean(v)), t * float(np.std(v, ddof=1)) / math.sqrt(len(v))
 
 
 def _fmt(m: tuple[float, float] | None) -> str:
