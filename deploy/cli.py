@@ -11,7 +11,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import NoReturn
 
-from antiflock_agents.errors import AntiflockError, ScenarioError
+from antiflock_agents.errors import AntiflockError, ConfigError, ScenarioError
 from antiflock_agents.mission import LIMITS
 from antiflock_agents.policy import BUILTIN
 
@@ -75,6 +75,14 @@ def _number(lo: float, hi: float, *, integer: bool = False, lo_open: bool = Fals
 
     parse.__name__ = "integer" if integer else "number"
     return parse
+
+def _cluster(text: str) -> str:
+    from .cluster import check_address
+
+    try:
+        return check_address(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(exc.reason) from None
 
 def _run_id(text: str) -> str:
     from antiflock_agents.keys import valid_run_id
@@ -208,10 +216,14 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("spec", help="experiment file (TOML), or 'paper', 'comms', 'safety' or 'policies' for the "
                                  "built-in studies")
     ex.add_argument("--out", help="output directory (default runs/experiment-<name>); rerun to resume")
-    ex.add_argument("--workers", type=_number(1, 256, integer=True),
-                    help="parallel single-process runs (default 2)")
+    ex.add_argument("--workers", type=_number(1, 4096, integer=True),
+                    help="runs at a time (default: 2 single-process runs, distributed ones one at a time; comms: "
+                         "1; an experiment file: its workers; with --cluster: as many as the cluster takes)")
+    ex.add_argument("--cluster", type=_cluster, metavar="tcp://HOST:PORT",
+                    help="run on the workers of this Dask scheduler (needs the extra antiflock[cluster]; "
+                         "docs/scenarios.md#experiments)")
     ex.add_argument("--seeds", type=_number(1, 10_000, integer=True),
-                    help="paper, safety, policies / comms: seeds per point (default 10 / 3)")
+                    help="paper, safety, policies / comms: seeds per point (default 10 / 20)")
     ex.add_argument("--table1-runs", type=_number(1, 10_000, integer=True), default=50,
                     help="paper: runs per Table 1 column (default 50)")
     ex.add_argument("--no-distributed", action="store_true",

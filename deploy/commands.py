@@ -23,7 +23,6 @@ from antiflock_agents.params import Params
 from sim_world.recording import write_json_atomic
 
 from .environment import run_async
-from .progress import Progress
 from .scenario import Scenario, load_scenario
 
 __all__ = ["cmd_agent", "cmd_experiment", "cmd_host", "cmd_monitor", "cmd_params", "cmd_policy_check",
@@ -57,6 +56,7 @@ def cmd_run(a: argparse.Namespace) -> int:
 
     from .launcher import run_distributed
     from .plots import plot_run
+    from .progress import Progress
     from .scenario import preflight
 
     cp = None
@@ -338,37 +338,54 @@ def cmd_scenario_check(a: argparse.Namespace) -> int:
     return 1 if bad else 0
 
 def cmd_experiment(a: argparse.Namespace) -> int:
-    from .experiment import load_experiment, run_experiment
-    from .paper import comms_report, paper_report
+    """An experiment file or a built-in study, here or on a Dask cluster (``--cluster``).
+    Runs that fail are listed and the command exits 1, after every other run was carried
+    out (:class:`~deploy.experiment.SweepFailed`); running it again retries them."""
+    from .experiment import load_experiment, raise_failures, run_experiment
+
+    if a.cluster is not None:  # before anything runs: the extra is installed
+        from .cluster import require_distributed
+
+        require_distributed()
+
+    def workers(default: int) -> int | None:
+        """--workers, else the local default; on a cluster, as many as it takes."""
+        return a.workers if a.workers is not None else (None if a.cluster else default)
 
     if a.spec in ("paper", "comms", "safety", "policies"):
         out = Path(a.out or f"runs/experiment-{a.spec}")
         if a.spec == "policies":
             from .policy_study import policies_report
 
-            report = policies_report(out, seeds=a.seeds or 10, workers=a.workers or 2,
-                                     distributed=not a.no_distributed)
+            report = policies_report(out, seeds=a.seeds or 10, workers=workers(2),
+                                     distributed=not a.no_distributed, cluster=a.cluster)
         elif a.spec == "safety":
             from .paper import safety_report
 
-            report = safety_report(out, seeds=a.seeds or 10, workers=a.workers or 2,
-                                   distributed=not a.no_distributed)
+            report = safety_report(out, seeds=a.seeds or 10, workers=workers(2),
+                                   distributed=not a.no_distributed, cluster=a.cluster)
         elif a.spec == "paper":
-            report = paper_report(out, seeds=a.seeds or 10, workers=a.workers or 2,
-                                  table1_runs=a.table1_runs, distributed=not a.no_distributed)
+            from .paper import paper_report
+
+            report = paper_report(out, seeds=a.seeds or 10, workers=workers(2),
+                                  table1_runs=a.table1_runs, distributed=not a.no_distributed, cluster=a.cluster)
         else:
-            report = comms_report(out, seeds=a.seeds or 3)
+            from .paper import comms_report
+
+            report = comms_report(out, seeds=a.seeds or 20, workers=workers(1), cluster=a.cluster)
         print(str(report))
         return 0
     exp = load_experiment(a.spec)
     out = Path(a.out or f"runs/experiment-{exp.name}")
-    rows, lines = run_experiment(exp, out, a.workers or exp.workers)
+    rows, lines = run_experiment(exp, out, a.workers, cluster=a.cluster)
     engines = sorted({j.engine for j in exp.jobs})
-    print(f"antiflock: {len(rows)} runs (engine {', '.join(engines)}) → {out}/results.csv, {out}/coverage.png",
-          file=sys.stderr)
+    where = f" on {a.cluster}" if a.cluster else ""
+    print(f"antiflock: {len(rows)} runs (engine {', '.join(engines)}){where} → {out}/results.csv, "
+          f"{out}/coverage.png", file=sys.stderr)
     for line in lines:
         print(f"  {line}", file=sys.stderr)
     print(str(out / "results.csv"))
+    raise_failures(rows)
     return 0
 
 def _web(a: argparse.Namespace) -> int:

@@ -14,34 +14,41 @@ An experiment file (TOML, docs/scenarios.md#experiments)::
 
 Every run writes its own directory under ``OUT/runs/``; a run whose ``summary.json`` is
 finished is kept and skipped when the experiment is started again, so an interrupted
-experiment resumes where it stopped. ``OUT/results.csv`` has one row per run and
-``OUT/coverage.png`` the mean AC(t) per grid point.
+experiment resumes where it stopped. A run that fails is recorded as failed
+(``failed.json``: the reason and ``failure.log``, which holds the traceback) and the others go
+on; starting the experiment again retries it. ``OUT/results.csv`` has one row per run (a
+failed one says ``failed`` and why) and ``OUT/coverage.png`` the mean AC(t) per grid point.
+With a Dask scheduler's address the runs go to its workers (deploy/cluster.py).
 """
 
 from __future__ import annotations
 
 import concurrent.futures as cf
+import contextlib
 import csv
+import datetime as _dt
 import itertools
 import json
 import multiprocessing
-import sys
-from collections.abc import Sequence
+import traceback
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from antiflock_agents.errors import ConfigError
+from antiflock_agents.errors import ConfigError, RunError
 from antiflock_agents.mission import MissionSpec
-from sim_world.recording import read_csv
+from sim_world.recording import read_csv, write_json_atomic
 
+from .progress import bar, note
 from .scenario import ScenarioError, load_scenario, read_toml
 from .settings import apply_settings, canonical
+from .stats import fmt_ci
 
-__all__ = ["ExperimentSpec", "Job", "apply_overrides", "job_row", "load_experiment", "mean_curves", "run_experiment",
-           "run_jobs"]
+__all__ = ["ExperimentSpec", "Job", "Outcome", "SweepFailed", "apply_overrides", "attempt", "failures", "job_row",
+           "load_experiment", "mean_curves", "raise_failures", "record", "run_experiment", "run_jobs"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -69,6 +76,7 @@ class ExperimentSpec:
     workers: int
     path: str = ""
     grid: dict[str, list[Any]] = field(default_factory=dict)
+    workers_set: bool = False  # the file gave ``workers`` (else ``workers`` is the default)
 
 
 def apply_overrides(spec: MissionSpec, overrides: Sequence[tuple[str, Any]]) -> MissionSpec:
@@ -91,23 +99,42 @@ def _coverage_at(metrics: dict[str, np.ndarray], times: Sequence[float]) -> dict
     return out
 
 
+ROW_KEYS = ("uavs", "ticks", "sim_time_s", "wall_s", "coverage_final", "t90_s", "t95_s", "t99_s", "t95_free_s",
+            "t99_free_s", "out_of_area_s", "min_separation_m", "separation_violations", "obstacle_intrusions",
+            "time_in_obstacles_s", "messages_sent", "messages_delivered", "messages_dropped", "bytes_per_uav_s",
+            "uavs_failed")
+
+
 def job_row(job: Job, run_dir: Path) -> dict[str, Any]:
-    s = json.loads((run_dir / "summary.json").read_text())
-    m = read_csv(run_dir / "metrics.csv")
+    """The results row of one run: what it was, ``status`` (``ok`` or ``failed``), and its
+    metrics — or, for a failed run, ``failure`` (the reason), ``failure_log`` and no metrics."""
     row: dict[str, Any] = {"group": job.group, "seed": job.seed, "engine": job.engine, "run": job.run_id}
     row.update({k: v for k, v in job.overrides if not isinstance(v, (list, tuple))})
-    for k in ("uavs", "ticks", "sim_time_s", "wall_s", "coverage_final", "t90_s", "t95_s", "t99_s",
-              "t95_free_s", "t99_free_s", "out_of_area_s", "min_separation_m", "separation_violations",
-              "obstacle_intrusions",
-              "time_in_obstacles_s", "messages_sent", "messages_delivered", "messages_dropped", "bytes_per_uav_s",
-              "uavs_failed"):
+    bad = failure(run_dir)
+    if bad is None and not _done(run_dir):  # not carried out: e.g. the sweep was interrupted before it
+        bad = {"reason": "no finished summary.json", "log": ""}
+    row.update(status="ok" if bad is None else "failed", failure=bad["reason"] if bad else "",
+               failure_log=bad["log"] if bad else "")
+    metrics = [*ROW_KEYS, "instantaneous_mean", *(f"ac_{t:g}s" for t in job.coverage_at)]
+    if bad is not None:
+        return row | dict.fromkeys(metrics)
+    s = json.loads((run_dir / "summary.json").read_text())
+    m = read_csv(run_dir / "metrics.csv")
+    for k in ROW_KEYS:
         row[k] = s.get(k)
     row["instantaneous_mean"] = float(np.mean(m["instantaneous"])) if m["instantaneous"].size else None
     row.update(_coverage_at(m, job.coverage_at))
     return row
 
 
+FAILED = "failed.json"
+FAILURE_LOG = "failure.log"
+
+
 def _done(run_dir: Path) -> bool:
+    """The run finished (its ``summary.json`` says so) and did not fail after that."""
+    if (run_dir / FAILED).exists():
+        return False
     try:
         return bool(json.loads((run_dir / "summary.json").read_text()).get("finished"))
     except (OSError, ValueError):
@@ -115,7 +142,7 @@ def _done(run_dir: Path) -> bool:
 
 
 def run_job(job: Job, root: str) -> str:
-    """Run one job into ``root/runs/<id>``; returns that directory. Top-level for the pool."""
+    """Run one job into ``root/runs/<id>``; returns that directory. Raises what the run raises."""
     from sim_world.engine import InprocEngine
 
     from .launcher import run_distributed
@@ -135,56 +162,155 @@ def run_job(job: Job, root: str) -> str:
     return str(run_dir)
 
 
-class _Bar:
-    def __init__(self, total: int, label: str) -> None:
-        self.total, self.label, self.n = total, label, 0
-        self.tty = sys.stderr.isatty()
-        self.show()
+@dataclass(frozen=True, slots=True)
+class Outcome:
+    """How one attempt at a job ended: ``reason`` (one line) and ``detail`` (the traceback)
+    are empty when it succeeded."""
 
-    def step(self) -> None:
-        self.n += 1
-        self.show()
+    run_id: str
+    reason: str = ""
+    detail: str = ""
 
-    def show(self) -> None:
-        width = 30
-        filled = int(width * self.n / max(self.total, 1))
-        line = f"{self.label} [{'#' * filled}{'.' * (width - filled)}] {self.n}/{self.total}"
-        if self.tty:
-            sys.stderr.write("\r" + line)
-            if self.n == self.total:
-                sys.stderr.write("\n")
-        elif self.n == self.total or self.n % max(1, self.total // 10) == 0:
-            sys.stderr.write(line + "\n")
-        sys.stderr.flush()
+    @property
+    def ok(self) -> bool:
+        return not self.reason
 
 
-def run_jobs(jobs: Sequence[Job], root: Path, workers: int, label: str = "runs") -> list[dict[str, Any]]:
-    """Run every job (skipping finished ones) with at most ``workers`` in parallel; returns rows."""
+def one_line(exc: BaseException, limit: int = 300) -> str:
+    """An exception as one bounded line: its type and the first line of its message."""
+    text = str(exc).strip().splitlines()
+    line = f"{type(exc).__name__}: {text[0]}" if text else type(exc).__name__
+    return line if len(line) <= limit else line[: limit - 1] + "…"
+
+
+def attempt(job: Job, root: str) -> Outcome:
+    """Run one job; an error of the run becomes a failed :class:`Outcome` (the sweep goes on).
+    Top-level: the process pool and the cluster's workers call it. Ctrl-C is not caught."""
+    try:
+        run_job(job, root)
+    except Exception as exc:  # any failure of one run is that run's, recorded, not the sweep's
+        return Outcome(job.run_id, one_line(exc), traceback.format_exc())
+    return Outcome(job.run_id)
+
+
+def record(run_dir: Path, outcome: Outcome) -> None:
+    """Write a failed attempt's ``failed.json`` (the reason, the log's path) and its log
+    (``failure.log``: the traceback) into the run directory."""
+    run_dir.mkdir(parents=True, exist_ok=True)
+    log = run_dir / FAILURE_LOG
+    log.write_text(outcome.detail or outcome.reason + "\n")
+    write_json_atomic(run_dir / FAILED, {"run": outcome.run_id, "reason": outcome.reason, "log": str(log),
+                                         "time": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds")})
+
+
+def failure(run_dir: Path) -> dict[str, Any] | None:
+    """The ``failed.json`` of a run directory, if the run failed (a damaged one still says so)."""
+    try:
+        raw = (run_dir / FAILED).read_text()
+    except OSError:
+        return None
+    try:
+        info = json.loads(raw)
+    except ValueError:
+        info = None
+    if not isinstance(info, dict):
+        return {"reason": "failed.json is damaged", "log": str(run_dir / FAILURE_LOG)}
+    return {"reason": str(info.get("reason", ""))[:300], "log": str(info.get("log", run_dir / FAILURE_LOG))}
+
+
+def _clear(run_dir: Path) -> None:
+    """A run about to be attempted again: its earlier failure is no longer its record."""
+    for name in (FAILED, FAILURE_LOG):
+        with contextlib.suppress(OSError):  # absent (or no directory yet)
+            (run_dir / name).unlink()
+
+
+class SweepFailed(RunError):
+    """Some runs of an experiment failed (the others were carried out); rerun to retry them."""
+
+    def __init__(self, failed: Sequence[dict[str, Any]], total: int) -> None:
+        self.failed = list(failed)
+        lines = [f"  {r['run']}: {r['failure']} (log: {r['failure_log']})" for r in self.failed]
+        super().__init__(f"{len(self.failed)} of {total} runs failed; run the same command again to retry "
+                         f"them (the others are kept):\n" + "\n".join(lines))
+
+
+def failures(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [r for r in rows if r.get("status") == "failed"]
+
+
+def raise_failures(rows: Sequence[dict[str, Any]]) -> None:
+    """:class:`SweepFailed` if any row is of a failed run."""
+    bad = failures(rows)
+    if bad:
+        raise SweepFailed(bad, len(rows))
+
+
+def _pool(workers: int) -> cf.ProcessPoolExecutor:
+    # spawn, never fork: a forked child of a process with Zenoh threads can hang
+    return cf.ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"))
+
+
+def _run_local(jobs: Sequence[Job], root: Path, workers: int, done: Callable[[Outcome], None]) -> None:
+    """Every job here, at most ``workers`` at a time (in this process when 1)."""
+    if workers <= 1 or len(jobs) <= 1:
+        for j in jobs:
+            done(attempt(j, str(root)))
+        return
+    pool = _pool(min(workers, len(jobs)))
+    try:
+        futs = {pool.submit(attempt, j, str(root)): j for j in jobs}
+        for f in cf.as_completed(futs):
+            try:
+                out = f.result()
+            except Exception as exc:  # the pool itself failed (a worker process died): this run's failure
+                out = Outcome(futs[f].run_id, one_line(exc), "".join(traceback.format_exception(exc)))
+            done(out)
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def run_jobs(jobs: Sequence[Job], root: Path, workers: int | None, label: str = "runs", *,
+             distributed_workers: int = 1, cluster: str | None = None) -> list[dict[str, Any]]:
+    """Run every job not finished yet, and return one row per job (failed runs included:
+    ``status`` is ``failed``, ``failure`` says why). A failed run does not stop the others.
+
+    Locally: at most ``workers`` single-process runs at a time, then the distributed runs
+    ``distributed_workers`` at a time (each is already N + 2 processes). ``cluster``: a Dask
+    scheduler's address (``tcp://HOST:PORT``): every run goes there, at most ``workers`` at a
+    time (None: as many as the cluster takes), and comes back as files (deploy/cluster.py)."""
     root.mkdir(parents=True, exist_ok=True)
     todo = [j for j in jobs if not _done(root / "runs" / j.run_id)]
-    bar = _Bar(len(jobs), label)
-    bar.n = len(jobs) - len(todo)
-    bar.show()
-    inproc = [j for j in todo if j.engine == "inproc"]
-    distributed = [j for j in todo if j.engine != "inproc"]
-    if inproc:
-        if workers <= 1:
-            for j in inproc:
-                run_job(j, str(root))
-                bar.step()
+    for j in todo:
+        _clear(root / "runs" / j.run_id)
+    progress = bar(len(jobs), label, initial=len(jobs) - len(todo))
+    failed = 0
+
+    def done(out: Outcome) -> None:
+        nonlocal failed
+        if not out.ok:
+            failed += 1
+            run_dir = root / "runs" / out.run_id
+            try:
+                record(run_dir, out)
+                where = f"log: {run_dir / FAILURE_LOG}"
+            except OSError as exc:  # the run directory itself is the trouble: its row still says failed
+                where = f"not recorded: {one_line(exc)}"
+            note(progress, f"{label}: {out.run_id} failed: {out.reason} ({where})")
+            progress.set_postfix_str(f"{failed} failed", refresh=False)
+        progress.update(1)
+
+    try:
+        if cluster is not None:
+            from .cluster import run_on_cluster
+
+            run_on_cluster(todo, root, cluster, workers, done)
         else:
-            # spawn, never fork: a forked child of a process with Zenoh threads can hang
-            ctx = multiprocessing.get_context("spawn")
-            with cf.ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                futs = [pool.submit(run_job, j, str(root)) for j in inproc]
-                for f in cf.as_completed(futs):
-                    f.result()
-                    bar.step()
-    for j in distributed:  # each distributed run is already N + 2 processes: one at a time
-        run_job(j, str(root))
-        bar.step()
-    rows = [job_row(j, root / "runs" / j.run_id) for j in jobs]
-    return rows
+            _run_local([j for j in todo if j.engine == "inproc"], root, workers or 1, done)
+            _run_local([j for j in todo if j.engine != "inproc"], root, distributed_workers, done)
+    finally:
+        progress.close()
+    return [job_row(j, root / "runs" / j.run_id) for j in jobs]
 
 
 def write_rows(rows: Sequence[dict[str, Any]], path: Path) -> None:
@@ -199,30 +325,43 @@ def write_rows(rows: Sequence[dict[str, Any]], path: Path) -> None:
 
 def mean_curves(root: Path, jobs: Sequence[Job], t_max: float,
                 step: float = 1.0) -> tuple[np.ndarray, dict[str, np.ndarray]]:
-    """The common time grid, and the mean AC(t) per group on it (a finished run holds its last value)."""
+    """The common time grid, and the mean AC(t) per group on it (a finished run holds its last
+    value; failed runs are left out)."""
     grid = np.arange(0.0, t_max + 1e-9, step)
     curves: dict[str, list[np.ndarray]] = {}
     for j in jobs:
+        if not _done(root / "runs" / j.run_id):
+            continue
         m = read_csv(root / "runs" / j.run_id / "metrics.csv")
         curves.setdefault(j.group, []).append(np.interp(grid, m["t"], m["coverage"]))
     return grid, {g: np.mean(c, axis=0) for g, c in curves.items()}
 
 
-def run_experiment(exp: ExperimentSpec, out: Path, workers: int) -> tuple[list[dict[str, Any]], list[str]]:
+def run_experiment(exp: ExperimentSpec, out: Path, workers: int | None = None,
+                   cluster: str | None = None) -> tuple[list[dict[str, Any]], list[str]]:
     """Run (or resume) an experiment into ``out``: results.csv, coverage.png; returns the rows
-    and a line per grid point (runs, how many reached 99 %, mean t99)."""
+    and a line per grid point (runs, failed runs, how many reached 99 %, mean t99 with its 95 %
+    interval; :func:`raise_failures` lists the failed runs). ``workers``: runs at a time
+    (default: the file's ``workers``; on a cluster without either, as many as it takes),
+    distributed runs too when the file's engine is zenoh."""
     from .plots import plot_coverage_curves
 
-    rows = run_jobs(exp.jobs, out, workers, label=exp.name)
+    if workers is None and (cluster is None or exp.workers_set):
+        workers = exp.workers
+    rows = run_jobs(exp.jobs, out, workers, label=exp.name, distributed_workers=workers or 1, cluster=cluster)
     write_rows(rows, out / "results.csv")
-    t, curves = mean_curves(out, exp.jobs, max(r["sim_time_s"] for r in rows))
-    plot_coverage_curves(out / "coverage.png", f"{exp.name}: mean cumulative coverage", t, curves)
+    ok = [r for r in rows if r["status"] == "ok"]
+    if ok:
+        t, curves = mean_curves(out, exp.jobs, max(r["sim_time_s"] for r in ok))
+        plot_coverage_curves(out / "coverage.png", f"{exp.name}: mean cumulative coverage", t, curves)
     lines = []
     for g in dict.fromkeys(r["group"] for r in rows):
         sel = [r for r in rows if r["group"] == g]
         t99 = [r["t99_s"] for r in sel if r["t99_s"] is not None]
-        mean = f"{sum(t99) / len(t99):.1f} s" if t99 else "—"
-        lines.append(f"{g}: {len(sel)} runs, {len(t99)} reached 99 %, mean t99 {mean}")
+        bad = len(failures(sel))
+        ci = f" (95 % CI, Student's t, n = {len(t99)})" if t99 else ""
+        lines.append(f"{g}: {len(sel)} runs{f' ({bad} failed)' if bad else ''}, {len(t99)} reached 99 %, "
+                     f"mean t99 {fmt_ci(t99, 1, ' s')}{ci}")
     return rows, lines
 
 
@@ -286,4 +425,5 @@ def load_experiment(path: str | Path) -> ExperimentSpec:
                 raise ScenarioError(str(path), [(f"grid ({label})", str(exc))]) from None
             for seed in seeds:
                 jobs.append(Job(label, scen_path, overrides, seed, engine, coverage_at=tuple(cov_at)))
-    return ExperimentSpec(str(raw.get("name", path.stem)), tuple(jobs), int(workers), str(path), dict(grid))
+    return ExperimentSpec(str(raw.get("name", path.stem)), tuple(jobs), int(workers), str(path), dict(grid),
+                          "workers" in raw)

@@ -20,7 +20,7 @@ import numpy as np
 from antiflock_agents.mission import PAPER_OBSTACLES, Event, MissionSpec
 from antiflock_agents.params import Params
 
-from .experiment import Job, mean_curves, run_jobs, write_rows
+from .experiment import Job, mean_curves, raise_failures, run_jobs, write_rows
 from .plots import _draw_obstacles, figure, plot_run
 
 __all__ = ["comms_report", "paper_report", "safety_report", "same_trajectory"]
@@ -48,8 +48,8 @@ def _fmt(v: float | None, unit: str = "", nd: int = 1) -> str:
     return "—" if v is None else f"{v:.{nd}f}{unit}"
 
 
-def paper_report(out: Path, *, seeds: int = 10, table1_runs: int = 50, workers: int = 2,
-                 distributed: bool = True) -> Path:
+def paper_report(out: Path, *, seeds: int = 10, table1_runs: int = 50, workers: int | None = 2,
+                 distributed: bool = True, cluster: str | None = None) -> Path:
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     S = list(range(1, seeds + 1))
@@ -66,8 +66,9 @@ def paper_report(out: Path, *, seeds: int = 10, table1_runs: int = 50, workers: 
     if distributed:
         jobs += _jobs("antiflock-n5", replace(BASE, uavs=5), [1, 2, 3], engine="zenoh")
         jobs += _jobs("failures-n5", failures, [1], engine="zenoh")
-    rows = run_jobs(jobs, out, workers, label="paper")
+    rows = run_jobs(jobs, out, workers, label="paper", cluster=cluster)
     write_rows(rows, out / "results.csv")
+    raise_failures(rows)
     inproc = [r for r in rows if r["engine"] == "inproc"]
     figs = out / "figures"
     figs.mkdir(exist_ok=True)
@@ -218,7 +219,8 @@ LOSSES = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9)
 LATENCIES_MS = (200.0, 500.0, 1000.0, 2000.0)
 
 
-def comms_report(out: Path, *, seeds: int = 3, engine: str = "zenoh") -> Path:
+def comms_report(out: Path, *, seeds: int = 20, engine: str = "zenoh", workers: int | None = 1,
+                 cluster: str | None = None) -> Path:
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     S = list(range(1, seeds + 1))
@@ -229,8 +231,9 @@ def comms_report(out: Path, *, seeds: int = 3, engine: str = "zenoh") -> Path:
     for ms in LATENCIES_MS[1:]:
         jobs += _jobs(f"latency={ms:g}ms", replace(base, radio=replace(base.radio, latency="constant",
                                                                          latency_ms=ms)), S, engine)
-    rows = run_jobs(jobs, out, 1, label="comms")
+    rows = run_jobs(jobs, out, workers, label="comms", distributed_workers=workers or 1, cluster=cluster)
     write_rows(rows, out / "results.csv")
+    raise_failures(rows)
     figs = out / "figures"
     figs.mkdir(exist_ok=True)
     fig, (a1, a2) = figure(1, 2, figsize=(10, 4))
@@ -277,7 +280,8 @@ def _coverable_fraction(spec: MissionSpec | None = None) -> float:
     return float(GroundTruth(spec.params, Grid.from_params(spec.params), spec.obstacles, spec.uavs).max_coverage)
 
 
-def safety_report(out: Path, *, seeds: int = 10, workers: int = 2, distributed: bool = True) -> Path:
+def safety_report(out: Path, *, seeds: int = 10, workers: int | None = 2, distributed: bool = True,
+                  cluster: str | None = None) -> Path:
     """``antiflock experiment safety``: faithful against safe from the same starts (5 UAVs with
     the §4.3 obstacles, 5/10/20 without), the safe runs with the ideal radio repeated on the
     distributed engine, and the safe policy at 20 UAVs against radio loss and latency."""
@@ -316,8 +320,9 @@ def safety_report(out: Path, *, seeds: int = 10, workers: int = 2, distributed: 
         jobs += _jobs(g, replace(BASE, uavs=n_radio, params=Params(safe=True),
                                  radio=replace(BASE.radio, latency="constant", latency_ms=ms)), S,
                        coverage_at=(320.0,))
-    rows = run_jobs(jobs, out, workers, label="safety")
+    rows = run_jobs(jobs, out, workers, label="safety", cluster=cluster)
     write_rows(rows, out / "results.csv")
+    raise_failures(rows)
     inproc = [r for r in rows if r["engine"] == "inproc"]
     zenoh = [r for r in rows if r["engine"] == "zenoh"]
     same = sum(1 for j in jobs if j.engine == "zenoh" and same_trajectory(out, j))

@@ -21,7 +21,7 @@ import numpy as np
 from antiflock_agents.mission import MissionSpec, RadioConfig
 from antiflock_agents.params import Params
 
-from .experiment import Job, run_jobs, write_rows
+from .experiment import Job, raise_failures, run_jobs, write_rows
 from .paper import same_trajectory
 from .plots import figure
 from .stats import mean_ci
@@ -43,8 +43,8 @@ def _fmt(m: tuple[float, float] | None) -> str:
     return f"{m[0]:.2f} ± {m[1]:.2f}" if math.isfinite(m[1]) else f"{m[0]:.2f}"
 
 
-def policies_report(out: Path, *, seeds: int = 10, workers: int = 2, sizes: Sequence[int] = SIZES,
-                    distributed: bool = True, duration_s: float = 1200.0) -> Path:
+def policies_report(out: Path, *, seeds: int = 10, workers: int | None = 2, sizes: Sequence[int] = SIZES,
+                    distributed: bool = True, duration_s: float = 1200.0, cluster: str | None = None) -> Path:
     out.mkdir(parents=True, exist_ok=True)
     S = list(range(1, seeds + 1))
     base = MissionSpec(duration_s=duration_s, name="policies")
@@ -64,8 +64,9 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int = 2, sizes: Sequ
         for n in sizes[:1]:
             spec = replace(base, uavs=n, policies=("sweep",))
             twins = [Job(f"sweep-n{n}-ideal", "", (), s, "zenoh", spec) for s in S[:2]]
-    rows = run_jobs([*jobs, *twins], out, workers, label="policies")
+    rows = run_jobs([*jobs, *twins], out, workers, label="policies", cluster=cluster)
     write_rows(rows, out / "results.csv")
+    raise_failures(rows)
     inproc = [r for r in rows if r["engine"] == "inproc"]
 
     def ratios(group: str, n: int) -> tuple[list[float], int]:

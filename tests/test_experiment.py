@@ -112,3 +112,78 @@ def test_the_policies_study_writes_its_report(tmp_path):
         assert row in text
     assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 7 * 2
     assert (tmp_path / "figures" / "t99_over_lb.png").stat().st_size > 1000
+
+
+def test_a_run_that_fails_is_recorded_the_others_complete_and_a_rerun_retries_it(tmp_path):
+    """One grid point's scenario file disappears after the experiment was checked: its runs
+    fail at run time (in the pool's processes), the other point's runs complete."""
+    from deploy.experiment import SweepFailed, raise_failures, run_experiment
+
+    doomed = tmp_path / "doomed.toml"
+    doomed.write_text(SCEN.read_text())
+    e = load_experiment(exp_file(tmp_path, f"""
+        seeds = 2
+        scenarios = ["SCEN", "{doomed}"]
+        [grid]
+        duration = [8.0]
+    """))
+    doomed.rename(tmp_path / "moved.toml")
+    out = tmp_path / "out"
+    rows, lines = run_experiment(e, out, workers=2)
+    bad = [r for r in rows if r["status"] == "failed"]
+    assert len(rows) == 4 and [r["seed"] for r in bad] == [1, 2] and all(r["group"].startswith("doomed") for r in bad)
+    for r in bad:
+        run_dir = out / "runs" / r["run"]
+        info = json.loads((run_dir / "failed.json").read_text())
+        assert info["reason"] == r["failure"] and "doomed.toml" in info["reason"] and "\n" not in info["reason"]
+        assert info["log"] == r["failure_log"] == str(run_dir / "failure.log")
+        assert "Traceback" in Path(info["log"]).read_text() and r["ticks"] is None
+    good = [r for r in rows if r["status"] == "ok"]
+    assert sorted(r["ticks"] for r in good) == [41, 41] and all(r["failure"] == "" for r in good)
+    csv_rows = (out / "results.csv").read_text().splitlines()
+    assert len(csv_rows) == 5 and sum(",failed," in x for x in csv_rows) == 2
+    assert any("(2 failed)" in line for line in lines)
+    with pytest.raises(SweepFailed) as ei:
+        raise_failures(rows)
+    assert ei.value.exit_code == 1 and "2 of 4 runs failed" in str(ei.value)
+    assert all(r["run"] in str(ei.value) and r["failure_log"] in str(ei.value) for r in bad)
+    # the file is back: a rerun retries the failed runs only and keeps the finished ones
+    kept = {r["run"]: (out / "runs" / r["run"] / "summary.json").stat().st_mtime_ns for r in good}
+    (tmp_path / "moved.toml").rename(doomed)
+    rows, _ = run_experiment(e, out, workers=1)
+    assert [r["status"] for r in rows] == ["ok"] * 4 and sorted(r["ticks"] for r in rows) == [41] * 4
+    assert {r: (out / "runs" / r / "summary.json").stat().st_mtime_ns for r in kept} == kept
+    assert not any((out / "runs" / r["run"] / "failed.json").exists() for r in rows)
+
+
+def test_the_cli_lists_a_failed_run_finishes_the_others_and_exits_1(tmp_path, capsys, monkeypatch):
+    import deploy.experiment as ex
+
+    p = exp_file(tmp_path, """
+        seeds = 3
+        scenarios = ["SCEN"]
+        [grid]
+        duration = [8.0]
+    """)
+    real = ex.run_job
+
+    def flaky(job, root):  # an injected failure of seed 2, in this process (--workers 1)
+        if job.seed == 2:
+            raise RuntimeError("the disk is full\nsecond line")
+        return real(job, root)
+
+    monkeypatch.setattr(ex, "run_job", flaky)
+    out = tmp_path / "out"
+    assert main(["experiment", str(p), "--out", str(out), "--workers", "1"]) == 1
+    cap = capsys.readouterr()
+    assert cap.out.strip() == str(out / "results.csv")  # written, with every run
+    assert "1 of 3 runs failed" in cap.err and "RuntimeError: the disk is full" in cap.err
+    assert "second line" not in cap.err  # the reason is one line; the whole message is in the log
+    assert "second line" in (out / "runs" / "paper-baseline__duration=8.0__s2__inproc" / "failure.log").read_text()
+    assert str(out / "runs" / "paper-baseline__duration=8.0__s2__inproc" / "failure.log") in cap.err
+    assert "Traceback (most recent call last)" not in cap.err  # the traceback is in the log, not here
+    text = (out / "results.csv").read_text()
+    assert text.count(",ok,") == 2 and text.count(",failed,RuntimeError: the disk is full,") == 1
+    monkeypatch.setattr(ex, "run_job", real)
+    assert main(["experiment", str(p), "--out", str(out), "--workers", "1"]) == 0  # retried
+    assert (out / "results.csv").read_text().count(",ok,") == 3
