@@ -304,7 +304,8 @@ def run_jobs(jobs: Sequence[Job], root: Path, workers: int | None, label: str = 
         if cluster is not None:
             from .cluster import run_on_cluster
 
-            run_on_cluster(todo, root, cluster, workers, done)
+            if todo:  # nothing left to do needs no cluster
+                run_on_cluster(todo, root, cluster, workers, done)
         else:
             _run_local([j for j in todo if j.engine == "inproc"], root, workers or 1, done)
             _run_local([j for j in todo if j.engine != "inproc"], root, distributed_workers, done)

@@ -31,9 +31,6 @@ from .zharness import leftover_pids, leftovers, wait_gone
 
 SCEN = Path(__file__).parent.parent / "deploy" / "scenarios" / "paper-baseline.toml"
 
-pytest.importorskip("distributed", reason="the cluster extra (antiflock[cluster]) is not installed")
-
-
 def exp_file(tmp_path: Path) -> Path:
     """Four short single-process runs (30 s simulated, about half a second each)."""
     p = tmp_path / "exp.toml"
@@ -60,11 +57,13 @@ def local_rows(tmp_path: Path) -> list[dict[str, str]]:
     return rows_of(out / "results.csv")
 
 
-async def until(cond: Callable[[], object], what: str) -> object:
-    """Until ``cond()`` is true (a file, a line): checked every 20 ms, bounded by the test's timeout."""
+async def until(cond: Callable[[], object], what: str, cl: Cluster | None = None) -> object:
+    """Until ``cond()`` is true (a file, a line): checked every 20 ms, bounded by the test's
+    timeout; a process of ``cl`` that exits meanwhile fails the test at once, with its log."""
     while not (v := cond()):
+        for name, p in (cl.procs.items() if cl else ()):
+            assert p.poll() is None, f"{name} exited ({p.returncode}) before {what}:\n{cl.log(name)[-3000:]}"
         await asyncio.sleep(0.02)
-    assert v, what
     return v
 
 
@@ -102,7 +101,7 @@ async def dask_cluster(tmp_path: Path, workers: int = 2) -> AsyncIterator[Cluste
     try:
         cl.start("scheduler", [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
                                "--port", "0", "--no-dashboard", "--scheduler-file", str(cl.tmp / "scheduler.json")])
-        cl.address = str(await until(cl.scheduler_address, "the scheduler file"))
+        cl.address = str(await until(cl.scheduler_address, "the scheduler file", cl))
         for i in range(workers):
             cl.worker_tmp(i).mkdir()
             cl.start(f"worker-{i}", [sys.executable, "-m", "distributed.cli.dask_worker", cl.address,
@@ -110,7 +109,7 @@ async def dask_cluster(tmp_path: Path, workers: int = 2) -> AsyncIterator[Cluste
                                      "--name", f"w{i}", "--local-directory", str(cl.tmp / f"worker-{i}-space"),
                                      "--death-timeout", "60"], env={"TMPDIR": str(cl.worker_tmp(i))})
         for i in range(workers):
-            await until(lambda i=i: "Registered to" in cl.log(f"worker-{i}"), f"worker {i} registered")
+            await until(lambda i=i: "Registered to" in cl.log(f"worker-{i}"), f"worker {i} registered", cl)
         yield cl
     finally:
         for p in cl.procs.values():
@@ -177,7 +176,7 @@ async def test_a_worker_killed_mid_sweep_loses_no_run(tmp_path):
                             return i + 1
                     return None
 
-                victim = int(str(await until(busy, "a worker running a run"))) - 1
+                victim = int(str(await until(busy, "a worker running a run", cl))) - 1
                 os.kill(cl.procs[f"worker-{victim}"].pid, signal.SIGKILL)
                 assert cl.procs[f"worker-{victim}"].wait(timeout=10) == -signal.SIGKILL
                 rc, _, err = await task
