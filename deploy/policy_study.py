@@ -5,8 +5,9 @@ a degraded one, and the new policy with safe flight on.
 The lower bound of the time to cover the area is LB = L·W / (N · 2 Rs · v): every UAV
 sweeping a strip as wide as its sensor, never over covered ground, from the first tick. The
 report gives mean t99 / LB per policy and swarm size with a 95 % interval (Student's t over
-the seeds that reached 99 %, and how many did), says where two policies' intervals do not
-overlap, and repeats a few runs on the distributed engine to show the same trajectories.
+the seeds that reached 99 %, and how many did), says which differences are beyond the noise
+(Welch's t-test, deploy/stats.py), and repeats a few runs on the distributed engine to show
+the same trajectories.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from antiflock_agents.params import Params
 from .experiment import Job, raise_failures, run_jobs, write_rows
 from .paper import same_trajectory
 from .plots import figure
-from .stats import mean_ci
+from .stats import METHOD, mean_ci, welch
 
 __all__ = ["POLICIES", "lower_bound", "mean_ci", "policies_report"]
 
@@ -75,6 +76,7 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int | None = 2, size
         return [r["t99_s"] / lb for r in sel if r.get("t99_s") is not None], len(sel)
 
     table: dict[tuple[str, int, str], tuple[tuple[float, float] | None, int, int]] = {}
+    samples: dict[tuple[str, int, str], list[float]] = {}
     for radio_name, _ in radios:
         for policy in (*POLICIES, "sweep-safe"):
             if policy == "sweep-safe" and radio_name != "ideal":
@@ -82,21 +84,22 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int | None = 2, size
             for n in sizes:
                 vals, total = ratios(f"{policy}-n{n}-{radio_name}", n)
                 table[(policy, n, radio_name)] = (mean_ci(vals), len(vals), total)
+                samples[(policy, n, radio_name)] = vals
 
     def cell(policy: str, n: int, radio_name: str) -> str:
         m, reached, total = table[(policy, n, radio_name)]
         return f"{_fmt(m)} ({reached}/{total})"
 
-    def beyond(a: str, b: str, n: int, radio_name: str) -> str:
-        ma, mb = table[(a, n, radio_name)][0], table[(b, n, radio_name)][0]
-        if ma is None or mb is None or not (math.isfinite(ma[1]) and math.isfinite(mb[1])):
+    def beyond(a: tuple[str, int, str], b: tuple[str, int, str]) -> str:
+        """Welch's test of mean t99 / LB of ``a`` against ``b``: lower / higher beyond the
+        noise, or within it."""
+        w = welch(samples[a], samples[b])
+        if w is None:
             return "—"
-        lo_a, hi_a, lo_b, hi_b = ma[0] - ma[1], ma[0] + ma[1], mb[0] - mb[1], mb[0] + mb[1]
-        if hi_a < lo_b:
-            return f"lower, beyond the intervals ({ma[0]:.2f} vs {mb[0]:.2f})"
-        if hi_b < lo_a:
-            return f"higher, beyond the intervals ({ma[0]:.2f} vs {mb[0]:.2f})"
-        return f"within the intervals ({ma[0]:.2f} vs {mb[0]:.2f})"
+        ma, mb = float(np.mean(samples[a])), float(np.mean(samples[b]))
+        side = "lower" if w.diff < 0 else "higher"
+        verdict = f"{side}, beyond the noise" if w.beyond else "within the noise"
+        return f"{verdict} ({ma:.2f} vs {mb:.2f}, p = {w.p:.2g})"
 
     figs = out / "figures"
     figs.mkdir(exist_ok=True)
@@ -133,8 +136,8 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int | None = 2, size
          "sensor over new ground from the first tick: " + ", ".join(f"N = {n}: {lower_bound(p, n):.1f} s"
                                                                    for n in sizes) + ". "
          "Each cell is the mean t99 / LB with its 95 % confidence interval (Student's t) over the seeds that "
-         "reached 99 % within the mission, and how many did; a policy that did not reach it in every run is "
-         "better than its mean says only about the runs that did.", "",
+         "reached 99 % within the mission, and how many did (n / runs); a policy that did not reach it in every "
+         "run is better than its mean says only about the runs that did.", "", METHOD, "",
          "| policy | radio | " + " | ".join(f"N = {n}" for n in sizes) + " |",
          "|---|---|" + "---|" * len(sizes)]
 
@@ -162,17 +165,20 @@ def policies_report(out: Path, *, seeds: int = 10, workers: int | None = 2, size
           f"(ideal radio; the dashed line in the figure)."]
     for radio_name, _ in radios:
         for n in sizes:
-            L.append(f"- {radio_name}, N = {n}: sweep against antiflock {beyond('sweep', 'antiflock', n, radio_name)}"
-                     f"; against random {beyond('sweep', 'random', n, radio_name)}.")
+            L.append(f"- {radio_name}, N = {n}: sweep against antiflock "
+                     f"{beyond(('sweep', n, radio_name), ('antiflock', n, radio_name))}; against random "
+                     f"{beyond(('sweep', n, radio_name), ('random', n, radio_name))}.")
     for n in sizes:
         a, b = table[("sweep", n, "ideal")][0], table[("sweep", n, "degraded")][0]
         if a is not None and b is not None:
             L.append(f"- sweep under the degraded radio, N = {n}: t99 / LB {b[0]:.2f} against {a[0]:.2f} "
-                     f"({100 * (b[0] / a[0] - 1):+.0f} %).")
+                     f"({100 * (b[0] / a[0] - 1):+.0f} %; "
+                     f"{beyond(('sweep', n, 'degraded'), ('sweep', n, 'ideal'))}).")
         s = table[("sweep-safe", n, "ideal")][0]
         if a is not None and s is not None:
             L.append(f"- sweep with safe = true, N = {n}: t99 / LB {s[0]:.2f} against {a[0]:.2f} "
-                     f"({100 * (s[0] / a[0] - 1):+.0f} %).")
+                     f"({100 * (s[0] / a[0] - 1):+.0f} %; "
+                     f"{beyond(('sweep-safe', n, 'ideal'), ('sweep', n, 'ideal'))}).")
     safe_rows = [r for r in inproc if r["group"].startswith("sweep-safe")]
     if safe_rows:
         L += ["", f"Safe flight, over all {len(safe_rows)} sweep runs with safe = true: separation violations "

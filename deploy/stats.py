@@ -15,7 +15,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-__all__ = ["ALPHA", "T975", "Welch", "compare", "fmt_ci", "mean_ci", "t975", "t_cdf", "t_ppf", "welch"]
+__all__ = ["ALPHA", "METHOD", "T975", "Welch", "compare", "covers", "fmt_ci", "mean_ci", "t975", "t_cdf", "t_ppf",
+           "welch"]
 
 #: two-sided 95 % quantiles of Student's t for 1…30 degrees of freedom (a printed table)
 T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -24,6 +25,12 @@ T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2
 
 #: the level of every comparison in the reports (two-sided)
 ALPHA = 0.05
+
+#: how every report states its statistics
+METHOD = ("Means are given with their 95 % confidence interval, mean ± half-width (Student's t with n − 1 degrees "
+          "of freedom, over the n runs of the cell, n stated beside it). A comparison of two means is Welch's "
+          "t-test (two-sided, unequal variances): a difference is *beyond the noise* when p < 0.05, else *within "
+          "the noise*.")
 
 
 def _betacf(a: float, b: float, x: float) -> float:
@@ -125,6 +132,14 @@ def fmt_ci(values: Sequence[float], nd: int = 1, unit: str = "", scale: float = 
     if not math.isfinite(m[1]):
         return f"{m[0]:.{nd}f}{unit}"
     return f"{m[0]:.{nd}f} ± {m[1]:.{nd}f}{unit}"
+
+
+def covers(values: Sequence[float], x: float) -> str:
+    """Whether ``x`` (a published value) lies inside the 95 % interval of ``values``' mean."""
+    m = mean_ci(values)
+    if m is None or not math.isfinite(m[1]):
+        return "no interval"
+    return "inside our interval" if abs(x - m[0]) <= m[1] else "outside our interval"
 
 
 @dataclass(frozen=True, slots=True)

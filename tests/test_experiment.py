@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import textwrap
 from pathlib import Path
 
@@ -112,6 +113,75 @@ def test_the_policies_study_writes_its_report(tmp_path):
         assert row in text
     assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 7 * 2
     assert (tmp_path / "figures" / "t99_over_lb.png").stat().st_size > 1000
+    assert "Welch's t-test" in text and "95 % confidence interval" in text
+    # 60 s is too short for 99 %: no cell has an interval, and no comparison can be made
+    assert "| antiflock | ideal | — (0/2) |" in text and "sweep against antiflock —; against random —." in text
+
+
+def _interval(text: str) -> re.Pattern[str]:
+    """``text`` with MEAN for a mean ± half-width, INT for one in whole numbers."""
+    return re.compile(text.replace("MEAN", r"\d+\.\d+ ± \d+\.\d+").replace("INT", r"\d+ ± \d+"))
+
+
+def test_the_paper_report_gives_intervals_counts_and_welch_comparisons(tmp_path):
+    from deploy.paper import paper_report
+
+    report = paper_report(tmp_path, seeds=2, table1_runs=3, workers=2, distributed=False, sizes=(2, 5),
+                          duration_s=40.0, obstacles_s=40.0, failure_times=(10.0, 20.0))
+    text = report.read_text()
+    assert "Welch's t-test" in text and "95 % confidence interval" in text
+    assert _interval(r"\| Table 1: out-of-area time without boundary processing \| 77.55 s \| MEAN s \(n = 3\); "
+                     r"77.55 s (inside|outside) our interval \|").search(text), text
+    assert _interval(r"\| Table 1: with boundary processing \| 12.16 s \| MEAN s \(n = 3\)").search(text)
+    assert re.search(r"with − without: [+−]\d+\.\d+ s, p = [\d.e-]+: (beyond|within) the noise", text)
+    assert _interval(r"AC at 40 s with three obstacles \| 95.36 % \| MEAN % \(n = 2\)").search(text)
+    # per swarm size: 40 s reach no 99 % — no t99 —, but coverage and out-of-area have intervals
+    assert _interval(r"\| 5 \| 0/2 \| — \| — \| — \| MEAN \| MEAN \|").search(text), text
+    assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 2 * 2 + 2 + 1 + 3 + 2 + 1
+    for f in ("fig2_coverage_vs_n", "fig3_instantaneous_vs_n", "fig4_task_time_vs_n", "fig9_failure_maps"):
+        assert (tmp_path / "figures" / f"{f}.png").stat().st_size > 1000
+
+
+def _small(area: float, uavs: int):
+    """A mission small enough that 99 % is reached within a second of wall time."""
+    from dataclasses import replace
+
+    from antiflock_agents.mission import MissionSpec
+    from antiflock_agents.params import Params
+
+    return replace(MissionSpec(), uavs=uavs, params=Params(area_w=area, area_h=area))
+
+
+def test_the_comms_report_compares_every_radio_with_the_ideal_one(tmp_path):
+    from deploy.paper import comms_report
+
+    report = comms_report(tmp_path, seeds=2, engine="inproc", workers=2, losses=(0.0, 0.9),
+                          latencies_ms=(200.0, 2000.0), duration_s=150.0, base=_small(400.0, 2))
+    text = report.read_text()
+    assert "2 UAVs, a 400 m × 400 m area, 2 seeds per point" in text and "Welch's t-test" in text
+    assert _interval(r"\| loss=0 \| 2/2 \| MEAN \| MEAN \| INT \| 0 % \| \(the reference\) \|").search(text), text
+    welch_cell = r"[+−]\d+\.\d s, p = [\d.e-]+: (beyond|within) the noise"
+    assert _interval(rf"\| loss=0.9 \| 2/2 \| MEAN \| MEAN \| INT \| 9\d % \| {welch_cell} \|").search(text), text
+    assert _interval(rf"\| latency=2000ms \| 2/2 \| MEAN \| MEAN \| INT \| 0 % \| {welch_cell} \|").search(text)
+    assert re.search(r"Beyond the noise against the ideal radio \(t99\): (none|[a-z0-9=., ]+)\.", text)
+    assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 3 * 2
+    assert (tmp_path / "figures" / "comms.png").stat().st_size > 1000
+
+
+def test_the_safety_report_gives_intervals_and_the_cost_of_safety_by_welch(tmp_path):
+    from deploy.paper import safety_report
+
+    report = safety_report(tmp_path, seeds=2, workers=2, distributed=False, cases=(("n2", 2, False),), n_radio=2,
+                           losses=(0.0, 0.5), latencies_ms=(), duration_s=150.0, base=_small(500.0, 2))
+    text = report.read_text()
+    assert "Welch's t-test" in text and "95 % confidence interval" in text
+    welch_cell = r"[+−]\d+\.\d s, p = [\d.e-]+: (beyond|within) the noise"
+    assert _interval(rf"\| n2-safe \| 2/2 \| MEAN \| MEAN \| MEAN % \| 0 \| 0.0 \| \d+\.\d \| 0 \| "
+                     rf"vs n2-faithful: {welch_cell} \|").search(text), text
+    assert _interval(r"\| n2-faithful \| 2/2 \| MEAN \| MEAN \| MEAN % \|").search(text)
+    assert re.search(rf"\| loss=0.5 \| 2/2 \|.*\| vs loss=0: {welch_cell} \|", text)
+    assert re.search(rf"n2: [+−]\d+\.\d % \({welch_cell}\)", text)
+    assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 2 * 2 + 2 * 2
 
 
 def test_a_run_that_fails_is_recorded_the_others_complete_and_a_rerun_retries_it(tmp_path):
