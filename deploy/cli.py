@@ -216,7 +216,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("spec", help="experiment file (TOML), or 'paper', 'comms', 'safety' or 'policies' for the "
                                  "built-in studies")
     ex.add_argument("--out", help="output directory (default runs/experiment-<name>); rerun to resume")
-    ex.add_argument("--workers", type=_number(1, 4096, integer=True),
+    ex.add_argument("--workers", type=_number(1, 256, integer=True),
                     help="runs at a time (default: 2 single-process runs, distributed ones one at a time; comms: "
                          "1; an experiment file: its workers; with --cluster: as many as the cluster takes)")
     ex.add_argument("--cluster", type=_cluster, metavar="tcp://HOST:PORT",

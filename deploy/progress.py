@@ -64,11 +64,14 @@ class Progress:
         self.bar: tqdm | None = None
 
     def _show(self, coverage: float, postfix: str) -> None:
-        if self.bar is None:
-            self.bar = bar(round(100 * self.target, 2), "  AC", unit="%", stream=self.stream, interval=10.0,
+        total = round(100 * self.target, 2)
+        if self.bar is None:  # its first line shows the first tick
+            self.bar = bar(total, "  AC", initial=min(100 * coverage, total), unit="%", stream=self.stream,
+                           interval=10.0, postfix=postfix,
                            bar_format="{desc} {n:6.2f} % of {total:g} %{postfix}  |{bar:20}|")
+            return
         self.bar.set_postfix_str(postfix, refresh=False)
-        self.bar.update(min(100 * coverage, self.bar.total) - self.bar.n)
+        self.bar.update(min(100 * coverage, total) - self.bar.n)
 
     def __call__(self, m: TickMetrics) -> None:
         self._show(m.coverage, f"t={m.t:7.1f} s, inst={100 * m.instantaneous:5.1f} %, alive={m.alive}")
