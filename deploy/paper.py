@@ -204,7 +204,7 @@ def paper_report(out: Path, *, seeds: int = 10, table1_runs: int = 50, workers: 
           f"{failure_times[1]:g} s:", "",
           "![Fig. 8](figures/fig8_failure_trajectories.png)", "", "![Fig. 9](figures/fig9_failure_maps.png)", ""]
     L += ["## Per swarm size", "", f"Seeds 1…{seeds}; each time is the mean ± 95 % CI over the runs that reached "
-          "the level (n: the runs reaching 99 %).", "",
+          "that level (the second column counts those that reached 99 %), the other columns over all runs.", "",
           "| N | runs reaching 99 % (n) | t90 (s) | t95 (s) | t99 (s) | instantaneous coverage (%) | "
           "out-of-area (s) |", "|---|---|---|---|---|---|---|"]
     for n in sizes:
