@@ -162,16 +162,22 @@ def run_on_cluster(jobs: Sequence[Job], root: Path, address: str, workers: int |
         raise RunError(f"--cluster {address}: no Dask scheduler answered within {timeout_s:g} s "
                        f"({one_line(exc, 160)})") from None
     token = secrets.token_hex(4)
-    queue = iter([_shippable(j) for j in jobs])
+    queue = iter(jobs)
     running: dict[str, tuple[Job, Any]] = {}
     ac = distributed.as_completed(loop=client.loop)
 
     def submit() -> None:
-        j = next(queue, None)
-        if j is not None:
-            f = client.submit(remote_attempt, j, key=f"antiflock-{j.run_id}-{token}", pure=False)
+        """The next job that can be sent; one whose scenario cannot be read here fails here."""
+        for j in queue:
+            try:
+                shipped = _shippable(j)
+            except Exception as exc:  # the scenario file is gone or broken: this run's failure
+                done(Outcome(j.run_id, one_line(exc), "".join(traceback.format_exception(exc))))
+                continue
+            f = client.submit(remote_attempt, shipped, key=f"antiflock-{j.run_id}-{token}", pure=False)
             running[f.key] = (j, f)
             ac.add(f)
+            return
 
     try:
         for _ in range(workers if workers is not None else len(jobs)):

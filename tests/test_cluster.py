@@ -135,8 +135,24 @@ async def sweep(argv: list[str]) -> tuple[int, str, str]:
             await proc.wait()
 
 
+# two runs that fail, through the Python API on the cluster: sys.argv = [TMP, ADDRESS]; prints their rows
+_FAILING = """
+import json, sys
+from dataclasses import replace
+from pathlib import Path
+from antiflock_agents.mission import MissionSpec
+from antiflock_agents.params import Params
+from deploy.experiment import Job, run_jobs
+tmp, address = Path(sys.argv[1]), sys.argv[2]
+crowded = replace(MissionSpec(), uavs=5, duration_s=30.0, params=Params(area_w=400.0, area_h=400.0, safe=True))
+jobs = [Job("gone", str(tmp / "gone.toml"), (), 1), Job("crowded", "", (), 1, "inproc", crowded)]
+rows = run_jobs(jobs, tmp / "failing", None, "failing", cluster=address)
+print(json.dumps([{k: r[k] for k in ("status", "failure", "failure_log")} for r in rows]))
+"""
+
+
 @pytest.mark.integration
-async def test_a_sweep_on_a_dask_cluster_gives_the_local_rows_and_resumes(tmp_path):
+async def test_a_sweep_on_a_dask_cluster_gives_the_local_rows_resumes_and_records_failures(tmp_path):
     async with asyncio.timeout(90):
         expected = local_rows(tmp_path)
         exp, out = exp_file(tmp_path), tmp_path / "cluster-out"
@@ -158,6 +174,14 @@ async def test_a_sweep_on_a_dask_cluster_gives_the_local_rows_and_resumes(tmp_pa
             assert {r.name: (r / "summary.json").stat().st_mtime_ns for r in runs[1:]} == kept
             assert json.loads((runs[0] / "summary.json").read_text())["finished"] is True
             assert rows_of(out / "results.csv") == expected
+            # failures: a scenario file gone (found here), a mission that cannot start (on a worker)
+            rc, stdout, err = await sweep([sys.executable, "-c", _FAILING, str(tmp_path), cl.address])
+            assert rc == 0, err
+            gone, crowded = json.loads(stdout)
+            assert gone["status"] == crowded["status"] == "failed"
+            assert "gone.toml" in gone["failure"] and "cannot place 5 UAVs" in crowded["failure"]
+            log = Path(crowded["failure_log"]).read_text()
+            assert "Traceback" in log and "on worker host" in log
 
 
 @pytest.mark.integration
