@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import textwrap
 from pathlib import Path
 
@@ -112,3 +113,147 @@ def test_the_policies_study_writes_its_report(tmp_path):
         assert row in text
     assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 7 * 2
     assert (tmp_path / "figures" / "t99_over_lb.png").stat().st_size > 1000
+    assert "Welch's t-test" in text and "95 % confidence interval" in text
+    # 60 s is too short for 99 %: no cell has an interval, and no comparison can be made
+    assert "| antiflock | ideal | — (0/2) |" in text and "sweep against antiflock —; against random —." in text
+
+
+def _interval(text: str) -> re.Pattern[str]:
+    """``text`` with MEAN for a mean ± half-width, INT for one in whole numbers."""
+    return re.compile(text.replace("MEAN", r"\d+\.\d+ ± \d+\.\d+").replace("INT", r"\d+ ± \d+"))
+
+
+def test_the_paper_report_gives_intervals_counts_and_welch_comparisons(tmp_path):
+    from deploy.paper import paper_report
+
+    report = paper_report(tmp_path, seeds=2, table1_runs=3, workers=2, distributed=False, sizes=(2, 5),
+                          duration_s=40.0, obstacles_s=40.0, failure_times=(10.0, 20.0))
+    text = report.read_text()
+    assert "Welch's t-test" in text and "95 % confidence interval" in text
+    assert _interval(r"\| Table 1: out-of-area time without boundary processing \| 77.55 s \| MEAN s \(n = 3\); "
+                     r"77.55 s (inside|outside) our interval \|").search(text), text
+    assert _interval(r"\| Table 1: with boundary processing \| 12.16 s \| MEAN s \(n = 3\)").search(text)
+    assert re.search(r"with − without: [+−]\d+\.\d+ s, p = [\d.e-]+: (beyond|within) the noise", text)
+    assert _interval(r"AC at 40 s with three obstacles \| 95.36 % \| MEAN % \(n = 2\)").search(text)
+    # per swarm size: 40 s reach no 99 % — no t99 —, but coverage and out-of-area have intervals
+    assert _interval(r"\| 5 \| 0/2 \| — \| — \| — \| MEAN \| MEAN \|").search(text), text
+    assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 2 * 2 + 2 + 1 + 3 + 2 + 1
+    for f in ("fig2_coverage_vs_n", "fig3_instantaneous_vs_n", "fig4_task_time_vs_n", "fig9_failure_maps"):
+        assert (tmp_path / "figures" / f"{f}.png").stat().st_size > 1000
+
+
+def _small(area: float, uavs: int):
+    """A mission small enough that 99 % is reached within a second of wall time."""
+    from dataclasses import replace
+
+    from antiflock_agents.mission import MissionSpec
+    from antiflock_agents.params import Params
+
+    return replace(MissionSpec(), uavs=uavs, params=Params(area_w=area, area_h=area))
+
+
+def test_the_comms_report_compares_every_radio_with_the_ideal_one(tmp_path):
+    from deploy.paper import comms_report
+
+    report = comms_report(tmp_path, seeds=2, engine="inproc", workers=2, losses=(0.0, 0.9),
+                          latencies_ms=(200.0, 2000.0), duration_s=150.0, base=_small(400.0, 2))
+    text = report.read_text()
+    assert "2 UAVs, a 400 m × 400 m area, 2 seeds per point" in text and "Welch's t-test" in text
+    assert _interval(r"\| loss=0 \| 2/2 \| MEAN \| MEAN \| INT \| 0 % \| \(the reference\) \|").search(text), text
+    welch_cell = r"[+−]\d+\.\d s, p = [\d.e-]+: (beyond|within) the noise"
+    assert _interval(rf"\| loss=0.9 \| 2/2 \| MEAN \| MEAN \| INT \| 9\d % \| {welch_cell} \|").search(text), text
+    assert _interval(rf"\| latency=2000ms \| 2/2 \| MEAN \| MEAN \| INT \| 0 % \| {welch_cell} \|").search(text)
+    assert re.search(r"Beyond the noise against the ideal radio \(t99\): (none|[a-z0-9=., ]+)\.", text)
+    assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 3 * 2
+    assert (tmp_path / "figures" / "comms.png").stat().st_size > 1000
+
+
+def test_the_safety_report_gives_intervals_and_the_cost_of_safety_by_welch(tmp_path):
+    from deploy.paper import safety_report
+
+    report = safety_report(tmp_path, seeds=2, workers=2, distributed=False, cases=(("n2", 2, False),), n_radio=2,
+                           losses=(0.0, 0.5), latencies_ms=(), duration_s=150.0, base=_small(500.0, 2))
+    text = report.read_text()
+    assert "Welch's t-test" in text and "95 % confidence interval" in text
+    welch_cell = r"[+−]\d+\.\d s, p = [\d.e-]+: (beyond|within) the noise"
+    assert _interval(rf"\| n2-safe \| 2/2 \| MEAN \| MEAN \| MEAN % \| 0 \| 0.0 \| \d+\.\d \| 0 \| "
+                     rf"vs n2-faithful: {welch_cell} \|").search(text), text
+    assert _interval(r"\| n2-faithful \| 2/2 \| MEAN \| MEAN \| MEAN % \|").search(text)
+    assert re.search(rf"\| loss=0.5 \| 2/2 \|.*\| vs loss=0: {welch_cell} \|", text)
+    assert re.search(rf"n2: [+−]\d+\.\d % \({welch_cell}\)", text)
+    assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 2 * 2 + 2 * 2
+
+
+def test_a_run_that_fails_is_recorded_the_others_complete_and_a_rerun_retries_it(tmp_path):
+    """One grid point's scenario file disappears after the experiment was checked: its runs
+    fail at run time (in the pool's processes), the other point's runs complete."""
+    from deploy.experiment import SweepFailed, raise_failures, run_experiment
+
+    doomed = tmp_path / "doomed.toml"
+    doomed.write_text(SCEN.read_text())
+    e = load_experiment(exp_file(tmp_path, f"""
+        seeds = 2
+        scenarios = ["SCEN", "{doomed}"]
+        [grid]
+        duration = [8.0]
+    """))
+    doomed.rename(tmp_path / "moved.toml")
+    out = tmp_path / "out"
+    rows, lines = run_experiment(e, out, workers=2)
+    bad = [r for r in rows if r["status"] == "failed"]
+    assert len(rows) == 4 and [r["seed"] for r in bad] == [1, 2] and all(r["group"].startswith("doomed") for r in bad)
+    for r in bad:
+        run_dir = out / "runs" / r["run"]
+        info = json.loads((run_dir / "failed.json").read_text())
+        assert info["reason"] == r["failure"] and "doomed.toml" in info["reason"] and "\n" not in info["reason"]
+        assert info["log"] == r["failure_log"] == str(run_dir / "failure.log")
+        assert "Traceback" in Path(info["log"]).read_text() and r["ticks"] is None
+    good = [r for r in rows if r["status"] == "ok"]
+    assert sorted(r["ticks"] for r in good) == [41, 41] and all(r["failure"] == "" for r in good)
+    csv_rows = (out / "results.csv").read_text().splitlines()
+    assert len(csv_rows) == 5 and sum(",failed," in x for x in csv_rows) == 2
+    assert any("(2 failed)" in line for line in lines)
+    with pytest.raises(SweepFailed) as ei:
+        raise_failures(rows)
+    assert ei.value.exit_code == 1 and "2 of 4 runs failed" in str(ei.value)
+    assert all(r["run"] in str(ei.value) and r["failure_log"] in str(ei.value) for r in bad)
+    # the file is back: a rerun retries the failed runs only and keeps the finished ones
+    kept = {r["run"]: (out / "runs" / r["run"] / "summary.json").stat().st_mtime_ns for r in good}
+    (tmp_path / "moved.toml").rename(doomed)
+    rows, _ = run_experiment(e, out, workers=1)
+    assert [r["status"] for r in rows] == ["ok"] * 4 and sorted(r["ticks"] for r in rows) == [41] * 4
+    assert {r: (out / "runs" / r / "summary.json").stat().st_mtime_ns for r in kept} == kept
+    assert not any((out / "runs" / r["run"] / "failed.json").exists() for r in rows)
+
+
+def test_the_cli_lists_a_failed_run_finishes_the_others_and_exits_1(tmp_path, capsys, monkeypatch):
+    import deploy.experiment as ex
+
+    p = exp_file(tmp_path, """
+        seeds = 3
+        scenarios = ["SCEN"]
+        [grid]
+        duration = [8.0]
+    """)
+    real = ex.run_job
+
+    def flaky(job, root):  # an injected failure of seed 2, in this process (--workers 1)
+        if job.seed == 2:
+            raise RuntimeError("the disk is full\nsecond line")
+        return real(job, root)
+
+    monkeypatch.setattr(ex, "run_job", flaky)
+    out = tmp_path / "out"
+    assert main(["experiment", str(p), "--out", str(out), "--workers", "1"]) == 1
+    cap = capsys.readouterr()
+    assert cap.out.strip() == str(out / "results.csv")  # written, with every run
+    assert "1 of 3 runs failed" in cap.err and "RuntimeError: the disk is full" in cap.err
+    assert "second line" not in cap.err  # the reason is one line; the whole message is in the log
+    assert "second line" in (out / "runs" / "paper-baseline__duration=8.0__s2__inproc" / "failure.log").read_text()
+    assert str(out / "runs" / "paper-baseline__duration=8.0__s2__inproc" / "failure.log") in cap.err
+    assert "Traceback (most recent call last)" not in cap.err  # the traceback is in the log, not here
+    text = (out / "results.csv").read_text()
+    assert text.count(",ok,") == 2 and text.count(",failed,RuntimeError: the disk is full,") == 1
+    monkeypatch.setattr(ex, "run_job", real)
+    assert main(["experiment", str(p), "--out", str(out), "--workers", "1"]) == 0  # retried
+    assert (out / "results.csv").read_text().count(",ok,") == 3
