@@ -57,6 +57,8 @@ class Params:
     safe: bool = field(default=False, metadata={"doc": "keep an escape turning circle clear (wraps any policy)"})
     clearance: float = _f(10.0, 0.0, doc="safe: minimum distance kept from obstacles, m")
     separation: float = _f(30.0, 0.0, doc="minimum pair distance; closer is a separation violation, m")
+    duplicate_window: float = _f(60.0, 0.0, doc="duplicated coverage (a metric, docs/outputs.md): a cell entering a "
+                                                "sensor disk that a UAV sensed this recently is sensed again, s")
     safe_hold: float = _f(3.0, 0.0, doc="safe: how long a silent neighbour still counts, its margin growing, s")
     # agent runtime
     payload_cap: float = _f(512.0, 0.0, 65536.0, doc="largest custom payload a UAV may broadcast per tick, bytes "

@@ -83,6 +83,7 @@ def build_summary(spec: MissionSpec, truth: GroundTruth, *, engine: str, ticks: 
         "time_in_obstacles_s": round(float(truth.obstacle_ticks.sum()) * spec.params.T, 6),
         "separation_violations": truth.separation_violations,
         "separation_m": spec.params.separation,
+        **truth.run_metrics(),
     }
     summary.update(extra)
     return summary
@@ -316,6 +317,7 @@ class WorldSim:
         measured, self._measured = self._measured, None
         m = measured[1] if measured is not None and measured[0] == k else self.truth.update(k, self.x, self.y,
                                                                                              self.alive)
+        self.truth.map_staleness([a.known for a in answers.values() if a.known >= 0])
         for i in m.entered_obstacle:
             self.event(k, "obstacle_entry", uav=i, x=float(self.x[i]), y=float(self.y[i]))
         for i in m.left_area:
