@@ -50,7 +50,7 @@ from .geometry import Grid, Obstacle
 from .params import Params
 from .policy import check_options, load_policy
 from .safety import SafetyFilter
-from .wire import decode_payload, encode_payload
+from .wire import AGE_OVERFLOW, decode_payload, encode_payload
 
 if TYPE_CHECKING:
     from .mission import MissionSpec
@@ -105,6 +105,10 @@ class AgentStats:
     bytes_sent: int = 0
     payloads_refused: int = 0  # own payloads that could not be sent
     rejected_reasons: dict[str, int] = field(default_factory=dict)
+    # ages (ticks since sent) of the neighbour poses each decision was given (Observation.neighbours):
+    # counts of ages 0 … AGE_OVERFLOW − 1, then one bin of older ones; and the exact sum of the ages
+    neighbour_ages: list[int] = field(default_factory=lambda: [0] * (AGE_OVERFLOW + 1))
+    neighbour_age_sum: int = 0
 
 
 BOUND = 1e9  # the largest coordinate a message carries (wire: target_x, target_y)
@@ -276,12 +280,24 @@ class AgentCore:
                               self.options, self._swarm, tick, self._restarted))
         silent = self.silent_neighbours(tick) if self._safe_hold > self._hold else ()
         neighbours = self.neighbours(tick)
+        if neighbours:
+            self._count_ages(neighbours)
         # read-only for good: a view of a read-only buffer cannot be made writeable again
         coverage = np.frombuffer(self.map.stamps.data.toreadonly(), dtype=self.map.stamps.dtype)
         decision = self.policy.decide(Observation(tick, tick * self.params.T, pose.x, pose.y, pose.phi, neighbours,
                                                   coverage, silent))
         cmd = self._command(tick, pose, decision, neighbours + silent)
         return cmd, self._compose(tick, pose, cmd, self._payload(decision.payload))
+
+    def _count_ages(self, neighbours: tuple[Neighbour, ...]) -> None:
+        """Add the ages of the poses a decision is given to ``stats`` (a tick stepped back
+        in a test would give a negative age: counted as 0)."""
+        hist, total = self.stats.neighbour_ages, 0
+        for n in neighbours:
+            a = n.age_ticks if n.age_ticks > 0 else 0
+            hist[a if a < AGE_OVERFLOW else AGE_OVERFLOW] += 1
+            total += a
+        self.stats.neighbour_age_sum += total
 
     def finish(self, reason: str) -> str | None:
         """The run ended for this UAV: the policy's ``finish`` hook, once. An error of the

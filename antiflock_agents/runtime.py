@@ -472,10 +472,14 @@ class _Agent:
         self.tel_pub.put(json.dumps(self.telemetry()).encode())
 
     def report(self) -> None:
-        m = self.core.map
+        m, s = self.core.map, self.core.stats
         blob = encode_delta(m.full(), m.nx, m.ny)
+        ages = list(s.neighbour_ages)
+        while ages and ages[-1] == 0:
+            ages.pop()
         self.bus.put(self.keys.report(self.cfg.uav),
-                     encode(ReportMsg(self.cfg.uav, max(self.last_tick, 0), m.digest(), blob, self.zid)), MSGPACK)
+                     encode(ReportMsg(self.cfg.uav, max(self.last_tick, 0), m.digest(), blob, self.zid, tuple(ages),
+                                      s.neighbour_age_sum)), MSGPACK)
         self.publish_telemetry()
 
 

@@ -29,6 +29,7 @@ from .errors import ProtocolError
 from .keys import valid_host, valid_zid
 
 __all__ = [
+    "AGE_OVERFLOW",
     "JSON",
     "MAX_PAYLOAD",
     "MAX_TELEMETRY",
@@ -56,9 +57,10 @@ __all__ = [
     "encode_payload",
 ]
 
-# 5: a dense delta is sent as ages (form 0x03); 4: beacons carry a custom payload; 3: messages
-# name the sending (or bound) process by its Zenoh id
-SCHEMA_VERSION = 5
+# 6: the final report carries the agent's neighbour-age histogram; 5: a dense delta is sent as
+# ages (form 0x03); 4: beacons carry a custom payload; 3: messages name the sending (or bound)
+# process by its Zenoh id
+SCHEMA_VERSION = 6
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 MAX_PAYLOAD = 8 * 1024 * 1024  # any msgpack message
@@ -70,6 +72,7 @@ MAX_TELEMETRY = 16 * 1024  # one agent's JSON telemetry
 MAX_REASONS = 64  # rejected_reasons entries an agent may report
 MAX_CUSTOM = 65536  # a beacon's custom payload on the wire (the mission's params.payload_cap is the real cap)
 MAX_PAYLOAD_DEPTH = 16  # nesting of a custom payload
+AGE_OVERFLOW = 256  # neighbour-age histograms: one bin per age 0 … 255 ticks, then one for older poses
 
 T_TICK, T_COMMAND, T_STATUS, T_REPORT, T_RADIO = "tick", "cmd", "status", "report", "radio"
 T_SUP, T_SUP_REPLY = "sup", "supr"
@@ -119,13 +122,17 @@ class StatusMsg:
 
 @dataclass(frozen=True, slots=True)
 class ReportMsg:
-    """Agent → world, once at exit: its final coverage map (an encoded full-map delta)."""
+    """Agent → world, once at exit: its final coverage map (an encoded full-map delta) and the
+    ages of the neighbour poses its decisions were given (``AgentStats.neighbour_ages`` without
+    its trailing zeros, and their exact sum)."""
 
     uav: int
     tick: int
     digest: str
     map: bytes
     agent: str
+    ages: tuple[int, ...] = ()
+    age_sum: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -270,7 +277,8 @@ def encode(msg: TickMsg | CommandMsg | StatusMsg | ReportMsg | RadioMsg | Superv
     elif isinstance(msg, SupervisorReply):
         body = [SCHEMA_VERSION, T_SUP_REPLY, msg.req, msg.ok, msg.detail, msg.host, msg.supervisor]
     elif isinstance(msg, ReportMsg):
-        body = [SCHEMA_VERSION, T_REPORT, msg.uav, msg.tick, msg.digest, msg.map, msg.agent]
+        body = [SCHEMA_VERSION, T_REPORT, msg.uav, msg.tick, msg.digest, msg.map, msg.agent, list(msg.ages),
+                msg.age_sum]
     elif isinstance(msg, RadioMsg):
         body = [SCHEMA_VERSION, T_RADIO, msg.uav, _beacon_list(msg.beacon), msg.world]
     else:  # local misuse
@@ -403,13 +411,32 @@ def decode_status(data: bytes) -> StatusMsg:
 
 def decode_report(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV,
                   max_bytes: int = MAX_PAYLOAD) -> ReportMsg:
-    b = _unpack(data, T_REPORT, 7, max_bytes)
+    b = _unpack(data, T_REPORT, 9, max_bytes)
     uav = _int(b[2], "report.uav", 0, max_uav)
     _key_uav(uav, key_uav, T_REPORT)
     if not isinstance(b[5], bytes):
         raise _bad("report.map", "not bytes")
+    ages, age_sum = _age_histogram(b[7], b[8])
     return ReportMsg(uav, _int(b[3], "report.tick"), _text(b[4], "report.digest", 64), b[5],
-                     _zid(b[6], "report.agent"))
+                     _zid(b[6], "report.agent"), ages, age_sum)
+
+
+MAX_AGE_COUNT = 2**53  # decisions × neighbours of one agent, far beyond any mission
+
+
+def _age_histogram(counts: Any, total: Any) -> tuple[tuple[int, ...], int]:
+    """A report's neighbour-age histogram: at most ``AGE_OVERFLOW + 1`` counts, each an
+    integer in [0, 2**53], and the sum of the ages, an integer that is the histogram's
+    (at least it, when the overflow bin holds ages only bounded below)."""
+    if not isinstance(counts, list) or len(counts) > AGE_OVERFLOW + 1:
+        raise _bad("report.ages", f"not a list of at most {AGE_OVERFLOW + 1} counts")
+    hist = tuple(_int(c, "report.ages", 0, MAX_AGE_COUNT) for c in counts)
+    s = _int(total, "report.age_sum", 0, MAX_AGE_COUNT * AGE_OVERFLOW * 4)
+    low = sum(a * c for a, c in enumerate(hist))  # the overflow bin's ages are at least AGE_OVERFLOW
+    over = hist[AGE_OVERFLOW] if len(hist) > AGE_OVERFLOW else 0
+    if s < low or (not over and s != low):
+        raise _bad("report.age_sum", "not the sum of its histogram's ages", s)
+    return hist, s
 
 
 def decode_radio(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV) -> RadioMsg:

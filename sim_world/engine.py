@@ -21,8 +21,9 @@ from antiflock_agents.core import AgentCore
 from antiflock_agents.coverage import DeltaDecoder
 from antiflock_agents.errors import ConfigError, Interrupted, PolicyError
 from antiflock_agents.mission import Event, MissionSpec
+from antiflock_agents.wire import AGE_OVERFLOW
 
-from .metrics import GroundTruth, TickMetrics
+from .metrics import GroundTruth, TickMetrics, neighbour_age_summary
 from .world import Answer, WorldSim
 
 __all__ = ["InprocEngine", "RunResult"]
@@ -145,7 +146,12 @@ class InprocEngine:
                 if failed:  # logged, as a distributed agent logs it; the run's record is kept whatever it does
                     log.error("uav %d: %s", i, failed)
             sim.extra = {"keyframes_sent": sum(a.stats.keyframes_sent for a in self.agents.values()),
-                         "payloads_refused": sum(a.stats.payloads_refused for a in self.agents.values())}
+                         "payloads_refused": sum(a.stats.payloads_refused for a in self.agents.values()),
+                         # the agents that could report at the end, as in the distributed run: not
+                         # a killed, failed or frozen one (docs/outputs.md)
+                         **neighbour_age_summary(((a.stats.neighbour_ages, a.stats.neighbour_age_sum)
+                                                  for i, a in sorted(self.agents.items()) if i not in sim.frozen),
+                                                 self.spec.params.T, AGE_OVERFLOW)}
             maps = self.dead_maps | {i: a.map.stamps for i, a in self.agents.items()}
             summary = sim.finish(reason, dict(sorted(maps.items())))
         return RunResult(summary, _stack(sim.trajectory), _stack(sim.commands), self.agents, sim.truth, self.out)

@@ -11,6 +11,8 @@ sensor disk (not under its disk the tick before), those some UAV sensed within t
 ``params.duplicate_window`` seconds, or that another UAV enters at the same tick; and the
 staleness of the agents' maps — per answer, the cells ever within Rs of a live UAV (obstacle
 cells included, as a map marks them) less the cells the answering agent's map knows.
+:func:`neighbour_age_summary` turns the agents' neighbour-age histograms into the summary's
+values.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ import numpy.typing as npt
 from antiflock_agents.geometry import Grid, Obstacle
 from antiflock_agents.params import Params
 
-__all__ = ["STALENESS_BINS", "THRESHOLDS", "GroundTruth", "TickMetrics", "nearest_rank"]
+__all__ = ["STALENESS_BINS", "THRESHOLDS", "GroundTruth", "TickMetrics", "nearest_rank", "neighbour_age_summary"]
 
 THRESHOLDS = (0.90, 0.95, 0.99)
 STALENESS_BINS = 1000  # map staleness p99: bins of 1/1000 of the grid's cells
@@ -265,3 +267,32 @@ def nearest_rank(hist: Sequence[int], q: float) -> int | None:
             return b
     return len(hist) - 1  # not reached: counts are non-negative
 
+
+def neighbour_age_summary(hists: Iterable[tuple[Sequence[int], int]], T: float, overflow: int) -> dict[str, Any]:
+    """The swarm's neighbour-pose ages from its agents' histograms: each ``(counts, total)``
+    holds counts of ages 0 … ``overflow − 1`` ticks and one bin of ages ≥ ``overflow``, and
+    the exact sum of the ages. Mean exact; p99 by nearest rank, None when it falls in the
+    overflow bin (docs/outputs.md)."""
+    summed = [0] * (overflow + 1)
+    total = uavs = 0
+    for counts, s in hists:
+        uavs += 1
+        total += s
+        for b, c in enumerate(counts):
+            summed[b] += c
+    n = sum(summed)
+    p99 = nearest_rank(summed, 0.99)
+    if p99 is not None and p99 >= overflow:
+        p99 = None
+    while summed and summed[-1] == 0:
+        summed.pop()
+    return {
+        "neighbour_age_uavs": uavs,
+        "neighbour_age_samples": n,
+        "neighbour_age_ticks_mean": total / n if n else None,
+        "neighbour_age_s_mean": round(total / n * T, 6) if n else None,
+        "neighbour_age_ticks_p99": p99,
+        "neighbour_age_s_p99": round(p99 * T, 6) if p99 is not None else None,
+        "neighbour_age_overflow": summed[overflow] if len(summed) > overflow else 0,
+        "neighbour_age_ticks_hist": summed,
+    }

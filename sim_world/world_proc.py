@@ -66,6 +66,7 @@ from antiflock_agents.mission import PROCESS_KINDS, Event, MissionSpec
 from antiflock_agents.rejections import Rejections
 from antiflock_agents.stopping import install_stop_signals, remove_stop_signals
 from antiflock_agents.wire import (
+    AGE_OVERFLOW,
     JSON,
     MAX_TELEMETRY,
     MSGPACK,
@@ -81,7 +82,7 @@ from antiflock_agents.wire import (
 )
 
 from .checkpoint import Checkpoint, rebuild, state_digest, write_checkpoint
-from .metrics import TickMetrics
+from .metrics import TickMetrics, neighbour_age_summary
 from .recording import RunRecorder
 from .roster import RECIPIENTS, Effect, Roster
 from .world import Answer, WorldSim
@@ -162,6 +163,7 @@ class _World:
         self.start_tick = 0  # the first tick this process flies (K + 1 when it resumes from tick K)
         self.rebuilt: dict[int, AgentCore] = {}  # resuming: the world's own copy of each agent's rebuilt core
         self.checkpoints = 0
+        self.age_reports: dict[int, tuple[tuple[int, ...], int]] = {}  # uav → neighbour ages of its final report
 
     # -- set-up ----------------------------------------------------------------------------
 
@@ -824,6 +826,7 @@ class _World:
                         self.rejected.add("report: a second report from one agent")
                         continue
                     maps[rep.uav] = full
+                    self.age_reports[rep.uav] = (rep.ages, rep.age_sum)
         except TimeoutError:
             log.warning("no final map from agents %s", sorted(expect - maps.keys()))
         return maps
@@ -854,6 +857,8 @@ class _World:
             "payloads_refused": sum(n for t in self.agent_telemetry.values()
                                     for r, n in t["rejected_reasons"].items() if r.startswith("beacon: own payload")),
             "agent_states": {str(i): s for i, s in roster.states().items()},
+            # the agents whose final report the world took (docs/outputs.md)
+            **neighbour_age_summary(self.age_reports.values(), self.spec.params.T, AGE_OVERFLOW),
         }
 
     def account_integrity(self) -> None:

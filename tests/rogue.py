@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import msgpack
 import zenoh
 
-V = 5  # the schema version the forgeries imitate
+V = 6  # the schema version the forgeries imitate
 FAKE = "0123456789abcdef0123456789abcdef"  # a Zenoh id no process has
 
 
@@ -128,7 +128,7 @@ class Rogue:
     def forge_reports(self, agent3: str) -> None:
         full = b"\x01" + msgpack.packb([80, 80, [2**31], [1], [0, 0, 80]])
         for zid in (FAKE, agent3):  # before "ended": not a final report, whoever sends it
-            self.put("agent/3/report", msgpack.packb([V, "report", 3, 5, "00", full, zid]))
+            self.put("agent/3/report", msgpack.packb([V, "report", 3, 5, "00", full, zid, [0, 2**40], 2**40]))
         self.put("agent/3/report", b"\x00" * 200_000)
 
     def forge_telemetry(self) -> None:

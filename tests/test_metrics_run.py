@@ -1,17 +1,24 @@
-"""The per-run metrics of docs/outputs.md on hand-built situations: map staleness against
-ground truth, duplicated coverage; the single-process engine's values."""
+"""The per-run metrics of docs/outputs.md on hand-built situations: neighbour-pose age (the
+core's histogram, the swarm's summary), map staleness against ground truth, duplicated
+coverage; the single-process engine's values; hostile final reports at the world."""
 
 from __future__ import annotations
 
+import asyncio
+import threading
+
+import msgpack
 import numpy as np
 import pytest
 
-from antiflock_agents.errors import ConfigError
+from antiflock_agents.core import AgentCore, Pose
+from antiflock_agents.errors import ConfigError, ProtocolError
 from antiflock_agents.geometry import Grid, Rect
 from antiflock_agents.mission import PAPER_OBSTACLES, MissionSpec
 from antiflock_agents.params import Params
+from antiflock_agents.wire import AGE_OVERFLOW, SCHEMA_VERSION, ReportMsg, decode_report, encode
 from sim_world.engine import InprocEngine
-from sim_world.metrics import STALENESS_BINS, GroundTruth
+from sim_world.metrics import STALENESS_BINS, GroundTruth, nearest_rank, neighbour_age_summary
 
 P = Params(area_w=1000.0, area_h=1000.0, layer=100.0)  # 40 × 40 cells of 25 m, Rs = 150 m
 ZID = "0123456789abcdef"
@@ -205,3 +212,167 @@ def test_an_agents_map_knows_only_sensed_cells_obstacle_cells_included():
             inside_known += int((known & ~eng.truth.coverable).sum())
     assert inside_known > 0
     assert eng.truth.staleness_clamped == 0
+
+
+# -- neighbour-pose age -------------------------------------------------------------------------
+
+
+def _pair(latency: int = 1, drop_every: int = 0, ticks: int = 30) -> tuple[AgentCore, AgentCore]:
+    """Two cores 200 m apart (within Rc), beacons delivered ``latency`` ticks after they are
+    sent; with ``drop_every`` > 0, UAV 1's beacons of ticks k ≡ 0 (mod drop_every) are lost."""
+    g = Grid.from_params(P)
+    cores = [AgentCore(i, P, g, (), "antiflock", 1) for i in range(2)]
+    poses = [Pose(400.0, 500.0, 0.0), Pose(600.0, 500.0, np.pi)]
+    sent: list[list] = [[], []]
+    for k in range(ticks):
+        for i, c in enumerate(cores):
+            j = 1 - i
+            inbox = [b for b in sent[j] if b.tick + latency == k and not (
+                j == 1 and drop_every and b.tick % drop_every == 0)]
+            _, b = c.step(k, poses[i], inbox)
+            sent[i].append(b)
+    return cores[0], cores[1]
+
+
+def test_an_ideal_radio_gives_every_neighbour_pose_an_age_of_one_tick():
+    a, b = _pair(ticks=30)
+    for c in (a, b):
+        assert c.stats.neighbour_ages[1] == 29 and sum(c.stats.neighbour_ages) == 29
+        assert c.stats.neighbour_age_sum == 29
+    s = neighbour_age_summary([(c.stats.neighbour_ages, c.stats.neighbour_age_sum) for c in (a, b)], P.T,
+                              AGE_OVERFLOW)
+    assert s["neighbour_age_ticks_mean"] == 1.0 and s["neighbour_age_ticks_p99"] == 1
+    assert s["neighbour_age_s_mean"] == s["neighbour_age_s_p99"] == pytest.approx(0.2)
+    assert s["neighbour_age_samples"] == 58 and s["neighbour_age_uavs"] == 2
+    assert s["neighbour_age_ticks_hist"] == [0, 58]
+
+
+def test_latency_and_loss_age_the_poses_acted_on():
+    a, _ = _pair(latency=3, ticks=20)  # first heard at tick 3, then every tick a 3-tick-old pose
+    assert a.stats.neighbour_ages[3] == 17 and sum(a.stats.neighbour_ages) == 17
+    a, _ = _pair(drop_every=2, ticks=21)  # UAV 1's even beacons lost: heard at odd+1 ticks only
+    # tick k (2 ≤ k ≤ 20): the newest beacon heard is of the last odd tick < k: age 1 (k even) or 2 (k odd)
+    assert a.stats.neighbour_ages[1:3] == [10, 9] and a.stats.neighbour_age_sum == 10 + 18
+
+
+def test_the_summary_adds_histograms_and_takes_the_nearest_rank():
+    assert nearest_rank([0, 0, 0], 0.99) is None
+    assert nearest_rank([0, 99, 1], 0.99) == 1 and nearest_rank([0, 98, 2], 0.99) == 2
+    a = [0, 50, 30]
+    b = [0, 40, 0, 0, 0, 0, 0, 0, 0, 0, 3]  # ages 1 and 10
+    s = neighbour_age_summary([(a, 50 + 60), (b, 40 + 30)], 0.5, AGE_OVERFLOW)
+    assert s["neighbour_age_samples"] == 123 and s["neighbour_age_ticks_mean"] == 180 / 123
+    assert s["neighbour_age_ticks_p99"] == 10 and s["neighbour_age_s_p99"] == 5.0
+    assert s["neighbour_age_ticks_hist"] == [0, 90, 30, 0, 0, 0, 0, 0, 0, 0, 3]
+    over = [0] * AGE_OVERFLOW + [5]
+    s = neighbour_age_summary([([0, 10], 10), (over, 5 * 1000)], 0.2, AGE_OVERFLOW)
+    assert s["neighbour_age_ticks_p99"] is None and s["neighbour_age_overflow"] == 5  # p99 beyond the bins
+    assert s["neighbour_age_ticks_mean"] == 5010 / 15  # the mean stays exact
+    empty = neighbour_age_summary([], 0.2, AGE_OVERFLOW)
+    assert empty["neighbour_age_ticks_mean"] is None and empty["neighbour_age_samples"] == 0
+
+
+def test_a_connected_swarm_on_the_ideal_radio_acts_on_one_tick_old_poses():
+    p = Params(area_w=600, area_h=600, layer=100, Rc=2000)
+    r = InprocEngine(MissionSpec(params=p, uavs=4, seed=1, duration_s=10, stop_coverage=None)).run()
+    s = r.summary
+    ticks = s["ticks"]
+    assert s["neighbour_age_samples"] == 4 * 3 * (ticks - 1)  # everyone hears everyone from tick 1 on
+    assert s["neighbour_age_ticks_mean"] == 1.0 and s["neighbour_age_ticks_p99"] == 1
+    assert s["neighbour_age_s_p99"] == pytest.approx(p.T) and s["neighbour_age_uavs"] == 4
+    assert s["map_staleness_clamped"] == 0 and s["map_staleness_samples"] == 4 * ticks
+    assert 0 < s["duplicated_coverage"] < 1  # four disks in a 600 m square overlap all the time
+
+
+def test_the_engine_counts_no_neighbour_ages_of_a_killed_or_frozen_agent():
+    """As in the distributed run, where only agents that report at the end are counted."""
+    from antiflock_agents.mission import Event
+
+    spec = MissionSpec(uavs=4, seed=1, duration_s=10.0, stop_coverage=None,
+                       events=(Event(2.0, "kill", 1), Event(4.0, "freeze", 2)))
+    eng = InprocEngine(spec)
+    s = eng.run().summary
+    assert s["neighbour_age_uavs"] == 2
+    assert s["neighbour_age_samples"] == sum(sum(eng.agents[i].stats.neighbour_ages) for i in (0, 3))
+
+
+# -- hostile final reports -------------------------------------------------------------------------
+
+
+def _report(ages, age_sum, uav: int = 0) -> bytes:
+    return msgpack.packb([SCHEMA_VERSION, "report", uav, 5, "00", b"", ZID, ages, age_sum], use_bin_type=True)
+
+
+def test_a_report_round_trips_its_histogram():
+    msg = ReportMsg(0, 5, "00", b"", ZID, (0, 7, 2), 11)
+    assert decode_report(encode(msg), 0) == msg
+    assert decode_report(_report([0] * AGE_OVERFLOW + [3], 10**6), 0).age_sum == 10**6  # overflow: ≥ 768
+
+
+@pytest.mark.parametrize("ages, age_sum, reason", [
+    ([0, float("nan")], 0, "report.ages"),
+    ([0, "7"], 7, "report.ages"),
+    ([0, -1], -1, "report.ages"),
+    ([0, 1.0], 1, "report.ages"),
+    ([0, True], 1, "report.ages"),
+    ([0, 2**60], 2**60, "report.ages"),
+    ([1] * (AGE_OVERFLOW + 2), 0, "report.ages"),
+    ({"1": 3}, 3, "report.ages"),
+    ("0,3", 3, "report.ages"),
+    ([0, 3], 4, "report.age_sum"),  # not the histogram's sum
+    ([0, 3], -3, "report.age_sum"),
+    ([0, 3], 3.0, "report.age_sum"),
+    ([0, 3], None, "report.age_sum"),
+    ([0] * AGE_OVERFLOW + [2], 2 * AGE_OVERFLOW - 1, "report.age_sum"),  # less than its overflow bin holds
+])
+def test_a_hostile_histogram_in_a_report_is_refused_by_its_reason(ages, age_sum, reason):
+    with pytest.raises(ProtocolError) as exc:
+        decode_report(_report(ages, age_sum), 0)
+    assert exc.value.reason.startswith(reason)
+
+
+def test_the_world_counts_hostile_reports_and_sums_the_good_ones(tmp_path):
+    """The world's report intake (no Zenoh: a queue fed by hand): junk histograms are
+    rejected by reason, never raised; the good report's histogram reaches the summary."""
+    from antiflock_agents.bus import Received
+    from antiflock_agents.coverage import CoverageMap, encode_delta
+    from sim_world.world import WorldSim
+    from sim_world.world_proc import WorldConfig, _World
+
+    class Bus:
+        zid = "fedcba9876543210"
+
+    spec = MissionSpec(uavs=2, seed=1, duration_s=1.0, stop_coverage=None)
+    w = _World(spec, WorldConfig("r1", tmp_path, report_grace_s=5.0), Bus(), threading.Event())  # type: ignore[arg-type]
+    w.sim = WorldSim(spec, None, "zenoh")
+    zids = ["00000000000000a0", "00000000000000a1"]
+    for i, z in enumerate(zids):
+        w.roster.token(i, z, True, 0)
+        w.roster[i].last_command_tick = 5
+    m = CoverageMap(spec.params.nx, spec.params.ny)
+    blob, digest = encode_delta(m.full(), m.nx, m.ny), m.digest()
+
+    def report(uav: int, ages, age_sum) -> Received:
+        return Received(w.keys.report(uav), msgpack.packb(
+            [SCHEMA_VERSION, "report", uav, 5, digest, blob, zids[uav], ages, age_sum], use_bin_type=True))
+
+    async def go() -> dict:
+        for junk in (([float("nan")], 0), (["x"], 0), ([-4], 0), ([1] * 300, 0), ([1] * 100_000, 0), ([0, 2], 3),
+                     ([0, 2], "2")):
+            w.reports.offer(report(0, *junk))
+        w.reports.offer(report(0, [0, 6, 1], 8))
+        w.reports.offer(report(1, [0, 4], 4))
+        return await w._take_reports({0, 1})
+
+    maps = asyncio.run(go())
+    assert sorted(maps) == [0, 1]
+    reasons = w.rejected.as_dict()
+    assert w.rejected.total == 7, reasons
+    assert set(reasons) == {"report.ages: not an integer in [0, 9007199254740992]",
+                            "report.ages: not a list of at most 257 counts",
+                            "report: oversized",  # larger than any honest report: not even decoded
+                            "report.age_sum: not the sum of its histogram's ages",
+                            "report.age_sum: not an integer in [0, 9223372036854775808]"}, reasons
+    s = w.extra()
+    assert s["neighbour_age_uavs"] == 2 and s["neighbour_age_samples"] == 11
+    assert s["neighbour_age_ticks_hist"] == [0, 10, 1] and s["neighbour_age_ticks_mean"] == 12 / 11

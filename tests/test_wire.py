@@ -67,8 +67,9 @@ def messages(draw):
         return StatusMsg(draw(st.sampled_from(["ready", "ended"])), draw(st.integers(0, 10**6)),
                          draw(st.text(max_size=50)), draw(zids))
     if kind == "report":
+        ages = tuple(draw(st.lists(st.integers(0, 10**9), max_size=12)))
         return ReportMsg(3, draw(st.integers(0, 10**6)), draw(st.text(max_size=20)), draw(st.binary(max_size=50)),
-                         draw(zids))
+                         draw(zids), ages, sum(a * c for a, c in enumerate(ages)))
     if kind == "sup":
         return SupervisorRequest(draw(st.integers(1, 10**6)), draw(st.sampled_from(["kill", "freeze", "thaw",
                                                                                    "restart", "spawn"])),
