@@ -58,6 +58,19 @@ def inproc_trajectory(spec: MissionSpec, tmp: Path) -> str:
     return trajectory(tmp / "inproc")
 
 
+#: the per-run metrics both engines compute (docs/outputs.md): equal in lockstep
+RUN_METRICS = ("neighbour_age_uavs", "neighbour_age_samples", "neighbour_age_ticks_mean", "neighbour_age_s_mean",
+               "neighbour_age_ticks_p99", "neighbour_age_s_p99", "neighbour_age_overflow", "neighbour_age_ticks_hist",
+               "map_staleness_mean", "map_staleness_cells_mean", "map_staleness_p99", "map_staleness_samples",
+               "map_staleness_clamped", "duplicated_coverage", "duplicated_entries", "coverage_entries",
+               "duplicate_window_s", "min_separation_m", "separation_violations")
+
+
+def run_metrics(run_dir: Path) -> dict[str, object]:
+    s = json.loads((run_dir / "summary.json").read_text())
+    return {k: s[k] for k in RUN_METRICS}
+
+
 def test_cli_default_run_completes_and_leaves_nothing(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "20",
@@ -100,6 +113,9 @@ async def test_equivalence_with_inproc_over_300_ticks(tmp_path, pg):
                 telemetry.append(json.loads(obs.swarm.get_nowait().payload))
         assert run.summary()["ticks"] == 321
         assert trajectory(run.out) == inproc_trajectory(spec, tmp_path)
+    # and so are the per-run metrics: the agents' neighbour ages, map staleness, duplicated coverage
+    assert run_metrics(run.out) == run_metrics(tmp_path / "inproc")
+    assert run_metrics(run.out)["neighbour_age_uavs"] == 5 and run_metrics(run.out)["neighbour_age_samples"] > 0
     # the swarm telemetry of tick k carries the recorded poses and commands of tick k
     rows = {(int(r["tick"]), int(r["uav"])): r for r in csv.DictReader(trajectory(run.out).splitlines())}
     assert len(telemetry) > 200 and telemetry[-1]["tick"] == 320
@@ -525,6 +541,7 @@ async def test_injected_events_on_real_processes_replay_the_inproc_run(tmp_path)
     assert ticks[("uav_failed", 1)] == 50 and ticks[("uav_frozen", 2)] == 75 and ticks[("uav_thawed", 2)] == 100
     assert ticks[("uav_restarted", 3)] == 125 and ticks[("uav_spawned", 5)] == 150
     assert trajectory(out) == inproc_trajectory(spec, tmp_path)
+    assert run_metrics(out) == run_metrics(tmp_path / "inproc")  # the restarted agents' ages from their restart
 
 
 async def test_sigterm_stops_an_agent_cleanly_and_the_world_goes_on(tmp_path, pg):
