@@ -27,6 +27,7 @@ from sim_world.checkpoint import CHECKPOINT, Checkpoint, read_checkpoint, rebuil
 from sim_world.engine import InprocEngine
 from sim_world.recording import RECORDED
 
+from .test_integration import run_metrics
 from .zharness import Observer, cli_child
 
 DIGEST = "ab" * 32
@@ -167,6 +168,8 @@ async def test_a_killed_world_resumes_and_the_run_is_byte_identical_to_the_unint
     InprocEngine(spec, out=tmp_path / "inproc").run()
     assert (out / "trajectory.csv").read_bytes() == (tmp_path / "inproc" / "trajectory.csv").read_bytes()
     assert (out / "metrics.csv").read_bytes() == (tmp_path / "inproc" / "metrics.csv").read_bytes()
+    # the per-run metrics too: the world's ground truth and the agents' ages are rebuilt from tick 0
+    assert run_metrics(out) == run_metrics(tmp_path / "inproc")
     s = json.loads((out / "summary.json").read_text())
     assert s["complete"] and s["resumed_from"] == cp.tick and s["ticks"] == 501 and s["restarts"] == 1, s
     events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
