@@ -13,6 +13,7 @@ over the run (first sample, largest, last), to see whether it stays flat.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import select
 import statistics
@@ -109,10 +110,8 @@ def main() -> None:
                     pss = {r: [v for v in (_pss_kib(p) for p in pids) if v is not None] for r, pids in roles.items()}
                     if first_tick.is_set():
                         samples.append((time.monotonic() - t0, pss))
-                try:
+                with contextlib.suppress(subprocess.TimeoutExpired):
                     proc.wait(a.every)
-                except subprocess.TimeoutExpired:
-                    pass
             t_end = time.monotonic() - t0
             sub.undeclare()
             session.close()
