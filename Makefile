@@ -18,8 +18,8 @@ run: $(STAMP)
 test: $(STAMP) lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
-# the checks that take minutes (the paper's figures, long fault runs, fuzzing): outside the
-# 10-minute CI suite; about 10 minutes on 2 cores
+# the checks that take minutes (the paper's figures, long fault runs, fuzzing, barrages, long
+# safety simulations, 50 agent processes): outside the 10-minute CI suite; about 15 minutes on 2 cores
 test-long: $(STAMP)
 	$(BIN)/python -m pytest -m long $(PYTEST_ARGS)
 

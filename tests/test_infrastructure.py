@@ -98,6 +98,7 @@ async def test_in_realtime_the_clock_goes_on_while_the_router_is_gone(tmp_path, 
     assert "router_lost" in events and "router_back" in events and "uav_failed" not in events
 
 
+@pytest.mark.long
 async def test_a_router_gone_past_the_grace_ends_the_run_honestly(tmp_path, pg):
     spec = MissionSpec(seed=14, duration_s=400.0, stop_coverage=None)
     async with asyncio.timeout(120):

@@ -427,7 +427,8 @@ async def test_every_process_says_who_it_is(tmp_path):
             *(f"antiflock agent {i} run={run_id}" for i in range(5))} <= titles, titles
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, signal.SIGHUP], ids=lambda s: s.name)
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM, pytest.param(signal.SIGHUP, marks=pytest.mark.long)],
+                         ids=lambda s: s.name)
 async def test_ctrl_c_or_sigterm_stops_every_child_and_keeps_the_recording(tmp_path, sig):
     out = tmp_path / "run"
     with _launched_run(out) as proc:

@@ -91,7 +91,7 @@ def netns():
             subprocess.run(["ip", "netns", "del", ns], capture_output=True, timeout=30)
 
 
-@pytest.mark.parametrize("secure", [False, True], ids=["plain", "secure"])
+@pytest.mark.parametrize("secure", [pytest.param(False, marks=pytest.mark.long), True], ids=["plain", "secure"])
 def test_router_world_and_two_hosts_in_separate_namespaces(tmp_path, netns, secure):
     """``secure``: every process with its own certificate (antiflock secure init), mutual TLS
     across the namespaces, the router enforcing the access control; host b reaches it through

@@ -541,7 +541,7 @@ def test_a_plug_in_that_rams_gets_the_safety_guarantee_with_safe_true(safe):
         assert s["separation_violations"] > 0 or s["obstacle_intrusions"] > 0 or s["out_of_area_s"] > 0
 
 
-@pytest.mark.parametrize("seed", [1, 2, 3])
+@pytest.mark.parametrize("seed", [1, pytest.param(2, marks=pytest.mark.long), pytest.param(3, marks=pytest.mark.long)])
 def test_the_sweep_policy_keeps_the_safety_guarantees(seed):
     spec = MissionSpec(params=Params(safe=True), uavs=10, seed=seed, policies=("sweep",), obstacles=PAPER_OBSTACLES,
                        duration_s=150.0, stop_coverage=None, radio=RadioConfig(latency_ticks=2))

@@ -90,6 +90,7 @@ async def _launched_with(tmp_path: Path, attack: str, duration: float = 900.0) -
     return rc, json.loads((out / "summary.json").read_text()), out, rogue
 
 
+@pytest.mark.long
 async def test_the_forgeries_of_a_plain_client_are_rejected_and_change_nothing(tmp_path):
     rc, s, out, rogue = await _launched_with(tmp_path, "barrage")
     assert rogue.rounds >= 20  # the barrage ran over and over during the mission

@@ -100,6 +100,7 @@ def test_property_random_states_keep_the_static_guarantee(seed):
     assert clearance_kept(r, obstacles, SAFE.clearance)
 
 
+@pytest.mark.long
 def test_safe_swarm_with_the_paper_obstacles_never_enters_one():
     for seed in (1, 2, 3):
         r = InprocEngine(MissionSpec(params=SAFE, seed=seed, obstacles=PAPER_OBSTACLES, duration_s=320.0,
@@ -308,6 +309,7 @@ def test_first_contact_bound_holds_for_the_paper_values():
     assert first_contact_gap(SAFE.replace(Rc=380.0), 1, headings=36) < SAFE.separation
 
 
+@pytest.mark.long
 def test_swarm_under_latency_keeps_separation():
     """20 UAVs with the anti-flocking law and beacons 3 ticks late: no pair closer than 30 m."""
     spec = MissionSpec(params=SAFE, uavs=20, seed=3, duration_s=120.0, stop_coverage=None,

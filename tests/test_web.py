@@ -175,6 +175,7 @@ def _start_web(pg: ProcessGroup, *args: str) -> str:
     return line.split()[1]
 
 
+@pytest.mark.long
 async def test_web_view_shows_a_live_run(tmp_path, pg):
     if CHROMIUM is None:
         pytest.skip("Chromium is not installed (Debian package 'chromium'; .ci/run installs it)")
