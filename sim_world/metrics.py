@@ -28,7 +28,8 @@ import numpy.typing as npt
 from antiflock_agents.geometry import Grid, Obstacle
 from antiflock_agents.params import Params
 
-__all__ = ["STALENESS_BINS", "THRESHOLDS", "GroundTruth", "TickMetrics", "nearest_rank", "neighbour_age_summary"]
+__all__ = ["STALENESS_BINS", "THRESHOLDS", "GroundTruth", "Recent", "TickMetrics", "nearest_rank",
+           "neighbour_age_summary"]
 
 THRESHOLDS = (0.90, 0.95, 0.99)
 STALENESS_BINS = 1000  # map staleness p99: bins of 1/1000 of the grid's cells
@@ -296,3 +297,24 @@ def neighbour_age_summary(hists: Iterable[tuple[Sequence[int], int]], T: float, 
         "neighbour_age_overflow": summed[overflow] if len(summed) > overflow else 0,
         "neighbour_age_ticks_hist": summed,
     }
+
+
+class Recent:
+    """The last ``size`` values added (a ring buffer, its memory fixed from the start):
+    percentiles of a long run's timings without a list that grows with it."""
+
+    __slots__ = ("_buf", "_n")
+
+    def __init__(self, size: int) -> None:
+        self._buf = np.empty(size, dtype=np.float64)
+        self._n = 0
+
+    def add(self, value: float) -> None:
+        self._buf[self._n % self._buf.size] = value
+        self._n += 1
+
+    def __len__(self) -> int:
+        return min(self._n, self._buf.size)
+
+    def values(self) -> npt.NDArray[np.float64]:
+        return self._buf[:len(self)]

@@ -90,9 +90,13 @@ def build_summary(spec: MissionSpec, truth: GroundTruth, *, engine: str, ticks: 
 
 
 class WorldSim:
-    def __init__(self, spec: MissionSpec, out: Path | None, engine: str) -> None:
+    def __init__(self, spec: MissionSpec, out: Path | None, engine: str, *, keep_history: bool = True) -> None:
+        """``keep_history``: keep every tick's poses and commands in memory (the single-process
+        engine returns them); otherwise only the last tick's (a world process of a long run
+        has them on disk, in the recording, and its memory stays flat)."""
         self.spec = spec
         self.engine = engine
+        self.keep_history = keep_history
         p = spec.params
         self.grid = Grid.from_params(p)
         init = (np.array(spec.initial, dtype=float) if spec.initial
@@ -326,6 +330,9 @@ class WorldSim:
             self.event(k, "separation_violation", uavs=[u, v], distance=round(dist, 3))
         for th in m.reached:
             self.event(k, "coverage_reached", threshold=th, coverage=m.coverage)
+        if not self.keep_history:
+            self.trajectory.clear()
+            self.commands.clear()
         self.trajectory.append(np.stack([self.x, self.y, self.phi], axis=1))
         self.commands.append(self.w.copy())
         self.write_tick()  # the previous tick's, if it was kept back

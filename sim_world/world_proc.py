@@ -82,7 +82,7 @@ from antiflock_agents.wire import (
 )
 
 from .checkpoint import Checkpoint, rebuild, state_digest, write_checkpoint
-from .metrics import TickMetrics, neighbour_age_summary
+from .metrics import Recent, TickMetrics, neighbour_age_summary
 from .recording import RunRecorder
 from .roster import RECIPIENTS, Effect, Roster
 from .world import Answer, WorldSim
@@ -92,6 +92,8 @@ __all__ = ["EXIT_INCOMPLETE", "WorldConfig", "run_world"]
 log = logging.getLogger("antiflock.world")
 EXIT_INCOMPLETE = 3  # the run ended, but not by its own end condition or not as its scenario says
 STALL_S = 1.0  # this process not running for longer than this is a stall (SIGSTOP, starvation)
+ANSWERS_KEPT = 10_000  # answer_ms_p50: the median of each agent's last this many answers
+JITTER_KEPT = 100_000  # tick_jitter_ms_*: over the last this many ticks
 REANNOUNCE_S = 0.5  # while final reports are missing, "ended" is sent again this often
 AFTER_STALL_S = 5.0  # token losses reported this soon after a stall may be this world's own lost link
 
@@ -143,7 +145,7 @@ class _World:
         self._req = 0
         self._pubs: dict[tuple[str, int, bool], zenoh.Publisher] = {}
         self._tick_sent_at: float | None = None
-        self.answer_ms: dict[int, list[float]] = {}
+        self.answer_ms: dict[int, Recent] = {}  # the last answers' times, per agent
         self.agent_telemetry: dict[int, dict[str, Any]] = {}
         self.rejected = Rejections(log)
         self.duplicate_worlds: set[str] = set()
@@ -192,7 +194,7 @@ class _World:
     def declare(self) -> None:
         k = self.keys
         if self.sim is None:
-            self.sim = WorldSim(self.spec, self.cfg.out, "zenoh")
+            self.sim = WorldSim(self.spec, self.cfg.out, "zenoh", keep_history=False)
         self.sim.on_event = self._publish_event
         self.bus.subscribe(k.all_commands, self.control, max_payload=self.max_command)  # type: ignore[arg-type]
         self.bus.watch_liveliness(k.all_alive, self.control)  # type: ignore[arg-type]
@@ -335,9 +337,10 @@ class _World:
         self.answered[uav] = msg.tick
         self.answer_bytes[uav] = r.payload
         if self._tick_sent_at is not None:
-            ms = self.answer_ms.setdefault(uav, [])
-            if len(ms) < 100_000:
-                ms.append(1000.0 * (time.perf_counter() - self._tick_sent_at))
+            ms = self.answer_ms.get(uav)
+            if ms is None:
+                ms = self.answer_ms[uav] = Recent(ANSWERS_KEPT)
+            ms.add(1000.0 * (time.perf_counter() - self._tick_sent_at))
         answers[uav] = Answer(msg.w, msg.target_x, msg.target_y, msg.beacon, msg.known)
         return uav
 
@@ -722,13 +725,13 @@ class _World:
 
         sim.on_route = route
         t_start = loop.time()
-        jitter: list[float] = []
+        jitter = Recent(JITTER_KEPT)
         latest: dict[int, Answer] = {}
         for k in range(spec.max_ticks + 1):
             self.k = k
             due = t_start + k * period
             await asyncio.sleep(max(0.0, due - loop.time()))
-            jitter.append((loop.time() - due) * 1000.0)
+            jitter.add((loop.time() - due) * 1000.0)
             for index, ev in sim.due_events_indexed(k):
                 await self._inject(k, ev, index)
             sim.deliver(k)  # nothing is queued in realtime: beacons go out by timers
@@ -754,8 +757,8 @@ class _World:
             m, end = sim.end_tick(k, answers)
             self._telemetry(k, m)
             if end:
-                sim.extra["tick_jitter_ms_p50"] = round(float(np.percentile(jitter, 50)), 3)
-                sim.extra["tick_jitter_ms_p99"] = round(float(np.percentile(jitter, 99)), 3)
+                sim.extra["tick_jitter_ms_p50"] = round(float(np.percentile(jitter.values(), 50)), 3)
+                sim.extra["tick_jitter_ms_p99"] = round(float(np.percentile(jitter.values(), 99)), 3)
                 return self._ending(end)
         return "duration"
 
@@ -850,8 +853,8 @@ class _World:
                                                               ("supervisor reply", self.replies))},
             "world_wait_s": round(self.wait_s, 3),
             "checkpoints_written": self.checkpoints,
-            "answer_ms_p50": {str(i): round(float(np.percentile(ms, 50)), 3)
-                              for i, ms in sorted(self.answer_ms.items()) if ms},
+            "answer_ms_p50": {str(i): round(float(np.percentile(ms.values(), 50)), 3)
+                              for i, ms in sorted(self.answer_ms.items()) if len(ms)},
             "agents": {str(i): t for i, t in sorted(self.agent_telemetry.items())},
             # custom payloads the agents' policies could not send, as of their last telemetry
             "payloads_refused": sum(n for t in self.agent_telemetry.values()

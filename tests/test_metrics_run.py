@@ -376,3 +376,36 @@ def test_the_world_counts_hostile_reports_and_sums_the_good_ones(tmp_path):
     s = w.extra()
     assert s["neighbour_age_uavs"] == 2 and s["neighbour_age_samples"] == 11
     assert s["neighbour_age_ticks_hist"] == [0, 10, 1] and s["neighbour_age_ticks_mean"] == 12 / 11
+
+
+def test_recent_keeps_the_last_values_in_fixed_memory():
+    from sim_world.metrics import Recent
+
+    r = Recent(4)
+    assert len(r) == 0 and r.values().size == 0
+    for v in range(1, 4):
+        r.add(float(v))
+    assert sorted(r.values()) == [1.0, 2.0, 3.0]
+    buf = r.values().base
+    for v in range(4, 11):
+        r.add(float(v))
+    assert len(r) == 4 and sorted(r.values()) == [7.0, 8.0, 9.0, 10.0]
+    assert r.values().base is buf  # the same buffer: nothing grows with the run
+
+
+def test_a_world_without_history_keeps_only_the_last_tick_and_records_the_same():
+    import tempfile
+    from pathlib import Path
+
+    from antiflock_agents.mission import MissionSpec
+    from sim_world.engine import InprocEngine
+    from sim_world.world import WorldSim
+
+    spec = MissionSpec(uavs=3, seed=2, duration_s=20.0, stop_coverage=None)
+    with tempfile.TemporaryDirectory() as d:
+        eng = InprocEngine(spec)  # no recording of its own: its world is replaced
+        eng.sim = WorldSim(spec, Path(d) / "b", "inproc", keep_history=False)
+        eng.run()
+        InprocEngine(spec, out=Path(d) / "a").run()
+        assert len(eng.sim.trajectory) == 1 and len(eng.sim.commands) == 1
+        assert (Path(d) / "a" / "trajectory.csv").read_text() == (Path(d) / "b" / "trajectory.csv").read_text()
