@@ -130,6 +130,7 @@ async def test_the_forgeries_of_a_plain_client_are_rejected_and_change_nothing(t
     assert s["messages_rejected"] > 2000
 
 
+@pytest.mark.long
 async def test_a_copycat_that_reads_the_bus_is_detected_and_the_run_ends_honestly(tmp_path):
     """Without authentication, a client that reads agent 3's id and each tick's pose off the
     bus can answer for agent 3 before it does. The world cannot tell which answer is real,
@@ -140,6 +141,7 @@ async def test_a_copycat_that_reads_the_bus_is_detected_and_the_run_ends_honestl
     assert s["rejected_reasons"].get("command: its beacon does not carry the pose the world sent", 0) > 0
 
 
+@pytest.mark.long
 async def test_a_forged_scenario_is_ignored_and_a_forged_world_stops_the_run_honestly(tmp_path, pg):
     """Agents without a scenario file ask the world for it. A rogue queryable answers with a
     forged scenario (no selfishness, no boundary): the agents take only the answer of the
@@ -187,6 +189,7 @@ async def test_a_forged_scenario_is_ignored_and_a_forged_world_stops_the_run_hon
     assert "Traceback" not in text and ("no world of run" in text or "two processes claim" in text)
 
 
+@pytest.mark.long
 async def test_a_second_agent_or_world_for_a_live_run_is_refused_and_never_merged(tmp_path, pg):
     spec = MissionSpec(seed=7, duration_s=300.0, stop_coverage=None)
     async with asyncio.timeout(150):
