@@ -217,8 +217,8 @@ def build_parser() -> argparse.ArgumentParser:
                                  "built-in studies")
     ex.add_argument("--out", help="output directory (default runs/experiment-<name>); rerun to resume")
     ex.add_argument("--workers", type=_number(1, 256, integer=True),
-                    help="runs at a time (default: 2 single-process runs, distributed ones one at a time; comms: "
-                         "1; an experiment file: its workers; with --cluster: as many as the cluster takes)")
+                    help="runs at a time (default: 2 single-process runs, distributed ones one at a time; "
+                         "an experiment file: its workers; with --cluster: as many as the cluster takes)")
     ex.add_argument("--cluster", type=_cluster, metavar="tcp://HOST:PORT",
                     help="run on the workers of this Dask scheduler (needs the extra antiflock[cluster]; "
                          "docs/scenarios.md#experiments)")
@@ -227,7 +227,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--table1-runs", type=_number(1, 10_000, integer=True), default=50,
                     help="paper: runs per Table 1 column (default 50)")
     ex.add_argument("--no-distributed", action="store_true",
-                    help="paper, safety, policies: skip the distributed runs")
+                    help="paper, comms, safety, policies: skip the distributed runs")
     ex.set_defaults(func=cmd_experiment)
 
     mo = sub.add_parser("monitor", help="live terminal view of a run (or of a finished run directory)")

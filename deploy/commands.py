@@ -370,9 +370,10 @@ def cmd_experiment(a: argparse.Namespace) -> int:
             report = paper_report(out, seeds=a.seeds or 10, workers=workers(2),
                                   table1_runs=a.table1_runs, distributed=not a.no_distributed, cluster=a.cluster)
         else:
-            from .paper import comms_report
+            from .comms_study import comms_report
 
-            report = comms_report(out, seeds=a.seeds or 20, workers=workers(1), cluster=a.cluster)
+            report = comms_report(out, seeds=a.seeds or 20, workers=workers(2),
+                                  distributed=not a.no_distributed, cluster=a.cluster)
         print(str(report))
         return 0
     exp = load_experiment(a.spec)

@@ -1,5 +1,6 @@
-"""``antiflock experiment paper``, ``comms`` and ``safety``: the paper's experiments, the
-communication study and the safety study, from the same machinery as any experiment.
+"""``antiflock experiment paper`` and ``safety``: the paper's experiments and the safety
+study, from the same machinery as any experiment (the communication study, ``comms``, is
+deploy/comms_study.py).
 
 Each writes a Markdown report with PNG figures into ``--out`` (the runs themselves go to
 ``OUT/runs/``, resumable). The paper's published values are printed beside ours; where
@@ -25,9 +26,9 @@ from antiflock_agents.params import Params
 
 from .experiment import Job, mean_curves, raise_failures, run_jobs, write_rows
 from .plots import _draw_obstacles, figure, plot_run
-from .stats import METHOD, compare, covers, fmt_ci, mean_ci, welch
+from .stats import METHOD, compare, covers, fmt_ci, mean_ci
 
-__all__ = ["comms_report", "paper_report", "safety_report", "same_trajectory"]
+__all__ = ["paper_report", "safety_report", "same_trajectory"]
 
 SIZES = (2, 3, 5, 8, 10, 15, 20)
 BASE = MissionSpec(duration_s=2400.0, name="paper")
@@ -252,81 +253,6 @@ def _per_uav_maps(run_dir: Path, path: Path) -> None:
     fig.suptitle("coverage maps of each UAV at the end (last-visit time)")
     fig.tight_layout()
     fig.savefig(path, dpi=100)
-
-
-LOSSES = (0.0, 0.1, 0.3, 0.5, 0.7, 0.9)
-LATENCIES_MS = (200.0, 500.0, 1000.0, 2000.0)
-
-
-def comms_report(out: Path, *, seeds: int = 20, engine: str = "zenoh", workers: int | None = 1,
-                 cluster: str | None = None, losses: Sequence[float] = LOSSES,
-                 latencies_ms: Sequence[float] = LATENCIES_MS, duration_s: float = 1800.0,
-                 base: MissionSpec = BASE) -> Path:
-    """Coverage time against radio loss and latency, each point against the ideal radio
-    (Welch). ``workers``: distributed runs at a time. ``losses`` must hold 0 (the ideal radio,
-    also the first point of the latency curve: ``latencies_ms[0]`` is its one tick). ``base``:
-    the mission (the paper's, 5 UAVs; a smaller one makes a quick check of the report)."""
-    if 0.0 not in losses:
-        raise ValueError("losses must include 0.0, the ideal radio every point is compared with")
-    t0 = time.perf_counter()
-    out.mkdir(parents=True, exist_ok=True)
-    S = list(range(1, seeds + 1))
-    base = replace(base, duration_s=duration_s)
-    jobs: list[Job] = []
-    for loss in losses:
-        jobs += _jobs(f"loss={loss:g}", replace(base, radio=replace(base.radio, loss=loss)), S, engine)
-    for ms in latencies_ms[1:]:
-        jobs += _jobs(f"latency={ms:g}ms", replace(base, radio=replace(base.radio, latency="constant",
-                                                                         latency_ms=ms)), S, engine)
-    rows = run_jobs(jobs, out, workers, label="comms", distributed_workers=workers or 1, cluster=cluster)
-    write_rows(rows, out / "results.csv")
-    raise_failures(rows)
-    figs = out / "figures"
-    figs.mkdir(exist_ok=True)
-    fig, (a1, a2) = figure(1, 2, figsize=(10, 4))
-    lat_groups = ["loss=0"] + [f"latency={ms:g}ms" for ms in latencies_ms[1:]]
-    for key, style in (("t95_s", "o-"), ("t99_s", "s--")):
-        for ax, xs, groups in ((a1, [100 * x for x in losses], [f"loss={x:g}" for x in losses]),
-                               (a2, list(latencies_ms), lat_groups)):
-            cis = [mean_ci(_vals(rows, g, key)) for g in groups]
-            ax.errorbar(xs, [m[0] if m else np.nan for m in cis], yerr=[_half(m) for m in cis], fmt=style,
-                        capsize=3, label=key[:3])
-    a1.set(xlabel="radio loss (%)", ylabel="mean time (s; 95 % CI)", title="coverage time against loss")
-    a2.set(xlabel="radio latency (ms)", ylabel="mean time (s; 95 % CI)", title="coverage time against latency",
-           xscale="log")
-    a1.legend()
-    a2.legend()
-    fig.tight_layout()
-    fig.savefig(figs / "comms.png", dpi=110)
-    ideal = _vals(rows, "loss=0", "t99_s")
-    L = ["# How much communication does anti-flocking need?", "",
-         f"{base.uavs} UAVs, " + ("the paper's mission" if (base.params.area_w, base.params.area_h) == (2000, 2000)
-                                  else f"a {base.params.area_w:g} m × {base.params.area_h:g} m area")
-         + f", {seeds} seeds per point, engine `{engine}`"
-         + (" (lockstep: real agent processes over Zenoh; the world's radio medium drops and delays beacons)"
-            if engine == "zenoh" else "") + f". {len(jobs)} runs, {(time.perf_counter() - t0) / 60:.1f} min "
-         f"(runs on disk are reused). Latency {latencies_ms[0]:g} ms is one tick.", "",
-         METHOD + " The last column compares each radio's mean t99 with the ideal radio's (loss 0, one tick of "
-         "latency).", "",
-         "![comms](figures/comms.png)", "",
-         "| radio | runs reaching 99 % (n) | t95 (s) | t99 (s) | bytes/UAV/s | receptions lost | "
-         "t99 against the ideal radio |",
-         "|---|---|---|---|---|---|---|"]
-    groups = [f"loss={x:g}" for x in losses] + [f"latency={ms:g}ms" for ms in latencies_ms[1:]]
-    for g in groups:
-        sel = [r for r in rows if r["group"] == g]
-        sent = sum(r["messages_delivered"] + r["messages_dropped"] for r in sel)
-        lost = sum(r["messages_dropped"] for r in sel) / max(sent, 1)
-        vs = "(the reference)" if g == "loss=0" else compare(_vals(rows, g, "t99_s"), ideal, 1, " s")
-        L.append(f"| {g} | {_count(rows, g, 't99_s')[0]}/{len(sel)} | {_ci(rows, g, 't95_s')} | "
-                 f"{_ci(rows, g, 't99_s')} | {_ci(rows, g, 'bytes_per_uav_s', 0)} | {100 * lost:.0f} % | {vs} |")
-    beyond = [g for g in groups[1:] if (w := welch(_vals(rows, g, "t99_s"), ideal)) is not None and w.beyond]
-    L += ["", f"Runs that do not reach 99 % within {duration_s:g} s count in the t99 columns only where they "
-          "reached it (n in the second column).", "",
-          "Beyond the noise against the ideal radio (t99): " + (", ".join(beyond) if beyond else "none") + "."]
-    report = out / "report.md"
-    report.write_text("\n".join(L) + "\n")
-    return report
 
 
 def _coverable_fraction(spec: MissionSpec | None = None) -> float:

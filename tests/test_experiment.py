@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import json
 import re
 import textwrap
@@ -152,20 +153,77 @@ def _small(area: float, uavs: int):
     return replace(MissionSpec(), uavs=uavs, params=Params(area_w=area, area_h=area))
 
 
-def test_the_comms_report_compares_every_radio_with_the_ideal_one(tmp_path):
-    from deploy.paper import comms_report
+def test_the_comms_impairments_change_only_what_they_name():
+    from deploy.comms_study import impairments
 
-    report = comms_report(tmp_path, seeds=2, engine="inproc", workers=2, losses=(0.0, 0.9),
-                          latencies_ms=(200.0, 2000.0), duration_s=150.0, base=_small(400.0, 2))
+    base = _small(500.0, 5)
+    imps = {i.name: i for i in impairments(base, losses=(0.5,), latencies_s=(2.0,), bandwidths_bps=(1000.0,),
+                                            edges=(0.75,), partitions_s=(60.0,), partition_at=30.0)}
+    assert list(imps) == ["loss", "latency", "bandwidth", "distance loss", "partition"]
+    ideal = base.radio
+    assert imps["loss"].points[0].spec.radio == _replace(ideal, loss=0.5)
+    assert imps["latency"].points[0].spec.radio == _replace(ideal, latency="constant", latency_ms=2000.0)
+    assert imps["bandwidth"].points[0].spec.radio == _replace(ideal, bandwidth_bps=1000.0)
+    assert imps["distance loss"].points[0].spec.radio == _replace(ideal, loss_edge=0.75)
+    part = imps["partition"].points[0].spec
+    assert part.radio == ideal and [(e.at, e.kind, e.groups) for e in part.events] == [
+        (30.0, "partition", ((0, 1), (2, 3, 4))), (90.0, "heal", ())]
+    with pytest.raises(ValueError, match="longer than one tick"):
+        impairments(base, latencies_s=(0.2,))
+    with pytest.raises(ValueError, match="ideal radio"):
+        impairments(_replace(base, radio=_replace(ideal, loss=0.1)))
+
+
+def _replace(obj, **kw):
+    from dataclasses import replace
+
+    return replace(obj, **kw)
+
+
+def test_the_comms_report_measures_every_impairment_for_both_policies_against_the_ideal_radio(tmp_path):
+    from deploy.comms_study import comms_report
+
+    report = comms_report(tmp_path, seeds=2, workers=2, distributed=False, duration_s=120.0,
+                          base=_small(500.0, 2), losses=(0.9,), latencies_s=(2.0,), bandwidths_bps=(500.0,),
+                          edges=(1.0,), partitions_s=(40.0,), partition_at=10.0)
     text = report.read_text()
-    assert "2 UAVs, a 400 m × 400 m area, 2 seeds per point" in text and "Welch's t-test" in text
-    assert _interval(r"\| loss=0 \| 2/2 \| MEAN \| MEAN \| INT \| 0 % \| \(the reference\) \|").search(text), text
-    welch_cell = r"[+−]\d+\.\d s, p = [\d.e-]+: (beyond|within) the noise"
-    assert _interval(rf"\| loss=0.9 \| 2/2 \| MEAN \| MEAN \| INT \| 9\d % \| {welch_cell} \|").search(text), text
-    assert _interval(rf"\| latency=2000ms \| 2/2 \| MEAN \| MEAN \| INT \| 0 % \| {welch_cell} \|").search(text)
-    assert re.search(r"Beyond the noise against the ideal radio \(t99\): (none|[a-z0-9=., ]+)\.", text)
-    assert len((tmp_path / "results.csv").read_text().splitlines()) == 1 + 3 * 2
-    assert (tmp_path / "figures" / "comms.png").stat().st_size > 1000
+    assert "2 UAVs, a 500 m × 500 m area" in text and "2 seeds per point" in text and "Welch's t-test" in text
+    rows = list(csv.DictReader((tmp_path / "results.csv").read_text().splitlines()))
+    assert len(rows) == 6 * 2 * 2 and {r["status"] for r in rows} == {"ok"}
+    by = {(r["group"], int(r["seed"])): r for r in rows}
+    for section in ("Loss", "Latency", "Bandwidth", "Distance loss", "Partition"):
+        assert f"\n## {section}\n" in text
+    num = r"\d+\.\d+(?: ± \d+\.\d+)?"
+    for pol in ("faithful", "safe"):
+        assert re.search(rf"\| ideal \| {pol} \| \d/2 \| ({num}|—) \| {num} \| \d+ \| {num} / {num} \| {num} \| "
+                         rf"{num} \| \d+(?: ± \d+)? \| 0 % \| \(the reference\) \|", text), text
+        assert re.search(rf"\| 90 \| {pol} \| .* \| 9\d % \| ", text), text
+        cell = r"( [^|]+ → [^|]+; (beyond|within) the noise[^|]* \|)"
+        assert re.search(rf"\| partition \(40\) \| {pol} \|{cell}{{6}}$", text, re.M), text
+        for seed in (1, 2):
+            # the measured effect of each impairment shows in its own metric
+            ideal = by[(f"{pol}/ideal", seed)]
+            assert float(by[(f"{pol}/latency=2s", seed)]["neighbour_age_s_mean"]) >= 2.0
+            assert float(ideal["neighbour_age_s_mean"]) < 0.5
+            assert int(by[(f"{pol}/bandwidth=500", seed)]["messages_dropped"]) > 0 == int(ideal["messages_dropped"])
+    # both policies fly from the same starts, drawn for the safe one
+    starts = {json.loads((tmp_path / "runs" / r["run"] / "scenario.json").read_text())["initial"]
+              .__repr__() for r in rows if r["seed"] == "1"}
+    assert len(starts) == 1
+    events = (tmp_path / "runs" / by[("faithful/partition=40s", 1)]["run"] / "events.jsonl").read_text()
+    assert '"partitioned"' in events and '"healed"' in events
+    assert re.search(r"- \*\*Separation, safe\*\*: 0 violations over every point", text), text
+    assert (tmp_path / "figures" / "comms.png").stat().st_size > 10_000
+
+
+@pytest.mark.long
+def test_the_comms_study_s_real_process_subset_flies_the_single_process_trajectories(tmp_path):
+    from deploy.comms_study import comms_report
+
+    report = comms_report(tmp_path, seeds=1, workers=2, duration_s=60.0, base=_small(500.0, 2), losses=(0.5,),
+                          latencies_s=(1.0,), bandwidths_bps=(1000.0,), edges=(1.0,), partitions_s=(20.0,),
+                          partition_at=10.0)
+    assert "byte for byte, in **10/10**." in report.read_text()
 
 
 def test_the_safety_report_gives_intervals_and_the_cost_of_safety_by_welch(tmp_path):
