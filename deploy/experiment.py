@@ -102,8 +102,8 @@ def _coverage_at(metrics: dict[str, np.ndarray], times: Sequence[float]) -> dict
 ROW_KEYS = ("uavs", "ticks", "sim_time_s", "wall_s", "coverage_final", "t90_s", "t95_s", "t99_s", "t95_free_s",
             "t99_free_s", "out_of_area_s", "min_separation_m", "separation_violations", "obstacle_intrusions",
             "time_in_obstacles_s", "messages_sent", "messages_delivered", "messages_dropped", "bytes_per_uav_s",
-            "uavs_failed", "neighbour_age_s_mean", "neighbour_age_s_p99", "map_staleness_mean", "map_staleness_p99",
-            "duplicated_coverage")
+            "uavs_failed", "neighbour_age_s_mean", "neighbour_age_s_p99", "neighbour_age_samples", "neighbour_age_uavs",
+            "map_staleness_mean", "map_staleness_p99", "duplicated_coverage")
 
 
 def job_row(job: Job, run_dir: Path) -> dict[str, Any]:

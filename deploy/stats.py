@@ -15,8 +15,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-__all__ = ["ALPHA", "METHOD", "T975", "Welch", "compare", "covers", "fmt_ci", "mean_ci", "t975", "t_cdf", "t_ppf",
-           "welch"]
+__all__ = ["ALPHA", "METHOD", "T975", "Welch", "compare", "covers", "fmt_ci", "holm", "mean_ci", "t975", "t_cdf",
+           "t_ppf", "welch"]
 
 #: two-sided 95 % quantiles of Student's t for 1…30 degrees of freedom (a printed table)
 T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
@@ -187,3 +187,15 @@ def compare(a: Sequence[float], b: Sequence[float], nd: int = 1, unit: str = "")
     w = welch(a, b)
     return "—" if w is None else w.says(nd, unit)
 
+
+def holm(ps: Sequence[float | None], alpha: float = ALPHA) -> list[bool]:
+    """Holm's step-down correction of a family of tests: which p-values are beyond the noise
+    when all of them are tested together (the family-wise error stays below ``alpha``). A
+    ``None`` (no test) is never beyond and does not count in the family's size."""
+    tested = sorted((p, i) for i, p in enumerate(ps) if p is not None)
+    out = [False] * len(ps)
+    for rank, (p, i) in enumerate(tested):
+        if p >= alpha / (len(tested) - rank):
+            break
+        out[i] = True
+    return out

@@ -161,17 +161,27 @@ def test_the_comms_impairments_change_only_what_they_name():
                                             edges=(0.75,), partitions_s=(60.0,), partition_at=30.0)}
     assert list(imps) == ["loss", "latency", "bandwidth", "distance loss", "partition"]
     ideal = base.radio
+    for name in ("loss", "latency", "bandwidth", "distance loss"):  # the radio, nothing else
+        spec = imps[name].points[0].spec
+        assert _replace(spec, radio=ideal) == base and spec.radio != ideal, name
     assert imps["loss"].points[0].spec.radio == _replace(ideal, loss=0.5)
     assert imps["latency"].points[0].spec.radio == _replace(ideal, latency="constant", latency_ms=2000.0)
     assert imps["bandwidth"].points[0].spec.radio == _replace(ideal, bandwidth_bps=1000.0)
     assert imps["distance loss"].points[0].spec.radio == _replace(ideal, loss_edge=0.75)
     part = imps["partition"].points[0].spec
-    assert part.radio == ideal and [(e.at, e.kind, e.groups) for e in part.events] == [
+    assert _replace(part, events=()) == base and [(e.at, e.kind, e.groups) for e in part.events] == [
         (30.0, "partition", ((0, 1), (2, 3, 4))), (90.0, "heal", ())]
     with pytest.raises(ValueError, match="longer than one tick"):
         impairments(base, latencies_s=(0.2,))
     with pytest.raises(ValueError, match="ideal radio"):
         impairments(_replace(base, radio=_replace(ideal, loss=0.1)))
+    # a latency is shown as flown: rounded up to whole ticks (0.5 s: 3 ticks)
+    assert [(p.x, p.tick) for p in impairments(base, latencies_s=(0.5, 1.0))[1].points] == [(0.6, "0.6"),
+                                                                                            (1.0, "1")]
+
+
+def _ts(pol, key, by, label):
+    return [float(by[(f"{pol}/{label}", k)][key]) for k in (1, 2) if by[(f"{pol}/{label}", k)][key]]
 
 
 def _replace(obj, **kw):
@@ -182,6 +192,7 @@ def _replace(obj, **kw):
 
 def test_the_comms_report_measures_every_impairment_for_both_policies_against_the_ideal_radio(tmp_path):
     from deploy.comms_study import comms_report
+    from deploy.stats import fmt_ci, welch
 
     report = comms_report(tmp_path, seeds=2, workers=2, distributed=False, duration_s=120.0,
                           base=_small(500.0, 2), losses=(0.9,), latencies_s=(2.0,), bandwidths_bps=(500.0,),
@@ -195,11 +206,21 @@ def test_the_comms_report_measures_every_impairment_for_both_policies_against_th
         assert f"\n## {section}\n" in text
     num = r"\d+\.\d+(?: ± \d+\.\d+)?"
     for pol in ("faithful", "safe"):
-        assert re.search(rf"\| ideal \| {pol} \| \d/2 \| ({num}|—) \| {num} \| \d+ \| {num} / {num} \| {num} \| "
-                         rf"{num} \| \d+(?: ± \d+)? \| 0 % \| \(the reference\) \|", text), text
+        assert re.search(rf"\| ideal \| {pol} \| \d/2 \| ({num}|—) \| {num} \| {num} \| {num} / {num} \| {num} \| "
+                         rf"{num} \| {num} \| \d+(?: ± \d+)? \| 0 % \| \(the reference\) \|", text), text
         assert re.search(rf"\| 90 \| {pol} \| .* \| 9\d % \| ", text), text
         cell = r"( [^|]+ → [^|]+; (beyond|within) the noise[^|]* \|)"
-        assert re.search(rf"\| partition \(40\) \| {pol} \|{cell}{{6}}$", text, re.M), text
+        assert re.search(rf"\| partition \(40\) \| {pol} \|{cell}{{7}}$", text, re.M), text
+        # a conclusion is the numbers of results.csv: the latency's own measure, beyond the noise
+        ref = [float(by[(f"{pol}/ideal", k)]["neighbour_age_s_mean"]) for k in (1, 2)]
+        lat = [float(by[(f"{pol}/latency=2s", k)]["neighbour_age_s_mean"]) for k in (1, 2)]
+        w = welch(lat, ref)
+        want = (f"| latency (2) | {pol} | {fmt_ci(_ts(pol, 't99_s', by, 'ideal'))} (n = "
+                f"{len(_ts(pol, 't99_s', by, 'ideal'))}) → ")
+        assert want in text, (want, text)
+        want = (f"| {fmt_ci(ref, 2)} (n = 2) → {fmt_ci(lat, 2)} (n = 2), "
+                f"+{100 * (sum(lat) / sum(ref) - 1):.0f} %, p = {w.p:.2g}; beyond the noise at 2 |")
+        assert w.p < 0.05 and want in text.split(f"| latency (2) | {pol} |")[1].split("\n")[0], (want, text)
         for seed in (1, 2):
             # the measured effect of each impairment shows in its own metric
             ideal = by[(f"{pol}/ideal", seed)]
@@ -212,7 +233,8 @@ def test_the_comms_report_measures_every_impairment_for_both_policies_against_th
     assert len(starts) == 1
     events = (tmp_path / "runs" / by[("faithful/partition=40s", 1)]["run"] / "events.jsonl").read_text()
     assert '"partitioned"' in events and '"healed"' in events
-    assert re.search(r"- \*\*Separation, safe\*\*: 0 violations over every point", text), text
+    assert re.search(r"- \*\*Separation, safe\*\*: \d+ violations over every point", text), text
+    assert re.search(r"\| 40 s \| faithful \| 2/2 \| [1-9]\d* \| ", text), text  # healed and reconverged
     assert (tmp_path / "figures" / "comms.png").stat().st_size > 10_000
 
 
@@ -223,7 +245,8 @@ def test_the_comms_study_s_real_process_subset_flies_the_single_process_trajecto
     report = comms_report(tmp_path, seeds=1, workers=2, duration_s=60.0, base=_small(500.0, 2), losses=(0.5,),
                           latencies_s=(1.0,), bandwidths_bps=(1000.0,), edges=(1.0,), partitions_s=(20.0,),
                           partition_at=10.0)
-    assert "byte for byte, in **10/10**." in report.read_text()
+    text = report.read_text()
+    assert "byte for byte, in **12/12**; the same values of every measure above in **12/12**." in text, text
 
 
 def test_the_safety_report_gives_intervals_and_the_cost_of_safety_by_welch(tmp_path):

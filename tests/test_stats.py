@@ -62,3 +62,15 @@ def test_welch_test_against_hand_computed_values():
     assert welch([1.0], [2.0, 3.0]) is None and compare([1.0], [2.0, 3.0]) == "—"
     same = welch([1.0, 1.0], [1.0, 1.0])
     assert same is not None and same.p == 1.0 and not same.beyond
+
+
+def test_holm_steps_down_and_stops_at_the_first_p_it_keeps():
+    from deploy.stats import holm
+
+    # m = 4: thresholds 0.0125, 0.0167, 0.025, 0.05 for the sorted p-values
+    assert holm([0.01, 0.04, 0.03, 0.005]) == [True, False, False, True]
+    assert holm([0.001, 0.012, 0.02, 0.045]) == [True, True, True, True]
+    assert holm([0.04]) == [True] and holm([0.06]) == [False]
+    # a step that fails stops every larger p-value, even one below 0.05
+    assert holm([0.02, 0.03]) == [True, True] and holm([0.026, 0.03]) == [False, False]
+    assert holm([None, 0.01, None]) == [False, True, False]
