@@ -408,7 +408,7 @@ def _conclusions(imps: Sequence[Impairment], vals: Values, runs: Callable[[str],
                     cell += f"; no test at {', '.join(untested)}"
                 cells.append(cell)
                 if at:
-                    moved.setdefault((imp.name, pol), []).append(f"{m.name} (from {at[0]})")
+                    moved.setdefault((imp.name, pol), []).append(f"{m.name} (at {', '.join(at)})")
             span = last.tick if len(imp.points) == 1 else f"{imp.points[0].tick} … {last.tick}"
             L.append(f"| {imp.name} ({span}) | {pol} | " + " | ".join(cells) + " |")
     L += ["", f"{tests} tests in all; at p < {ALPHA:g} each, about {ALPHA * tests:.0f} of them would come out "
