@@ -19,7 +19,7 @@ test: $(STAMP) lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 # the checks that take minutes (the paper's figures, long fault runs, fuzzing, barrages, long
-# safety simulations, 50 agent processes): outside the 10-minute CI suite; about 15 minutes on 2 cores
+# safety simulations, 50 agent processes, the comms study's real-process subset): outside the 10-minute CI suite; about 15 minutes on 2 cores
 test-long: $(STAMP)
 	$(BIN)/python -m pytest -m long $(PYTEST_ARGS)
 
