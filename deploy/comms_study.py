@@ -33,6 +33,7 @@ single-process ones and their measured values equal.
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -307,8 +308,6 @@ def _per_decision(row: dict[str, Any]) -> float | None:
 
 
 def _summary(out: Path, row: dict[str, Any]) -> dict[str, Any]:
-    import json
-
     return dict(json.loads((out / "runs" / row["run"] / "summary.json").read_text()))
 
 
@@ -319,8 +318,6 @@ MEASURED = ("t99_s", "min_separation_m", "separation_violations", "neighbour_age
 
 def _same_measures(out: Path, job: Job) -> bool:
     """A distributed run measured the same values as its single-process twin."""
-    import json
-
     try:
         a = json.loads((out / "runs" / job.run_id / "summary.json").read_text())
         b = json.loads((out / "runs" / replace(job, engine="inproc").run_id / "summary.json").read_text())
