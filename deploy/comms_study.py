@@ -46,7 +46,7 @@ import numpy as np
 from antiflock_agents.mission import Event, MissionSpec
 
 from .experiment import Job, raise_failures, run_jobs, write_rows
-from .paper import BASE, same_trajectory
+from .paper import BASE, same_trajectory, shared_starts
 from .plots import figure
 from .stats import ALPHA, METHOD, fmt_ci, holm, mean_ci, welch
 
@@ -157,16 +157,12 @@ def comms_report(out: Path, *, seeds: int = 20, workers: int | None = 2, distrib
     """The communication study (module docstring). ``points``: the impairments' values
     (:func:`impairments`' keywords; the study's by default). ``base``: the mission (the
     paper's, 5 UAVs; a smaller one makes a quick check of the report)."""
-    from sim_world.initial import initial_poses
-
     t0 = time.perf_counter()
     out.mkdir(parents=True, exist_ok=True)
     base = replace(base, duration_s=duration_s)
     imps = impairments(base, partition_at=partition_at, **points)
     S = list(range(1, seeds + 1))
-    starts = {s: tuple((float(r[0]), float(r[1]), float(r[2]))
-                       for r in initial_poses(replace(base.params, safe=True), base.uavs, s, base.obstacles))
-              for s in S}
+    starts = {s: shared_starts(base.params, base.uavs, s, base.obstacles) for s in S}
 
     def flown(spec: MissionSpec, policy: str, seed: int) -> MissionSpec:
         return replace(spec, params=replace(spec.params, safe=policy == "safe"), initial=starts[seed])
@@ -187,15 +183,17 @@ def comms_report(out: Path, *, seeds: int = 20, workers: int | None = 2, distrib
     rows = run_jobs([*jobs, *twins], out, workers, label="comms", cluster=cluster)
     write_rows(rows, out / "results.csv")
     raise_failures(rows)
+    groups: dict[str, list[dict[str, Any]]] = {}
     for r in rows:
         r["neighbours_per_decision"] = _per_decision(r)
-    inproc = [r for r in rows if r["engine"] == "inproc"]
-
-    def vals(group: str, key: str, scale: float = 1.0) -> list[float]:
-        return [scale * float(r[key]) for r in inproc if r["group"] == group and r.get(key) is not None]
+        if r["engine"] == "inproc":
+            groups.setdefault(r["group"], []).append(r)
 
     def runs(group: str) -> list[dict[str, Any]]:
-        return [r for r in inproc if r["group"] == group]
+        return groups.get(group, [])
+
+    def vals(group: str, key: str, scale: float = 1.0) -> list[float]:
+        return [scale * float(r[key]) for r in runs(group) if r.get(key) is not None]
 
     figs = out / "figures"
     figs.mkdir(exist_ok=True)
@@ -279,7 +277,7 @@ def comms_report(out: Path, *, seeds: int = 20, workers: int | None = 2, distrib
                 for pol in POLICIES:
                     sel = runs(_group(pol, pt.label))
                     flying = [r for r in sel if (r["sim_time_s"] or 0) >= heal]
-                    rec = [_summary(out, r).get("rejoin_convergence_ticks") or [] for r in flying]
+                    rec = [(_summary(out, r["run"]) or {}).get("rejoin_convergence_ticks") or [] for r in flying]
                     per_run = [p.T * float(np.mean(x)) for x in rec if x]
                     L.append(f"| {pt.tick} s | {pol} | {len(flying)}/{len(sel)} | {sum(len(x) for x in rec)} | "
                              f"{fmt_ci(per_run)} (n = {len(per_run)}) |")
@@ -307,8 +305,12 @@ def _per_decision(row: dict[str, Any]) -> float | None:
     return float(n) / (float(uavs) * float(ticks))
 
 
-def _summary(out: Path, row: dict[str, Any]) -> dict[str, Any]:
-    return dict(json.loads((out / "runs" / row["run"] / "summary.json").read_text()))
+def _summary(out: Path, run_id: str) -> dict[str, Any] | None:
+    """A run's ``summary.json``, or None if it cannot be read."""
+    try:
+        return dict(json.loads((out / "runs" / run_id / "summary.json").read_text()))
+    except (OSError, ValueError):
+        return None
 
 
 MEASURED = ("t99_s", "min_separation_m", "separation_violations", "neighbour_age_s_mean", "neighbour_age_s_p99",
@@ -318,12 +320,8 @@ MEASURED = ("t99_s", "min_separation_m", "separation_violations", "neighbour_age
 
 def _same_measures(out: Path, job: Job) -> bool:
     """A distributed run measured the same values as its single-process twin."""
-    try:
-        a = json.loads((out / "runs" / job.run_id / "summary.json").read_text())
-        b = json.loads((out / "runs" / replace(job, engine="inproc").run_id / "summary.json").read_text())
-    except (OSError, ValueError):
-        return False
-    return all(a.get(k) == b.get(k) for k in MEASURED)
+    a, b = _summary(out, job.run_id), _summary(out, replace(job, engine="inproc").run_id)
+    return a is not None and b is not None and all(a.get(k) == b.get(k) for k in MEASURED)
 
 
 Values = Callable[..., list[float]]

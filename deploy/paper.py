@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from antiflock_agents.geometry import Obstacle
 from antiflock_agents.mission import PAPER_OBSTACLES, Event, MissionSpec
 from antiflock_agents.params import Params
 
@@ -28,7 +29,7 @@ from .experiment import Job, mean_curves, raise_failures, run_jobs, write_rows
 from .plots import _draw_obstacles, figure, plot_run
 from .stats import METHOD, compare, covers, fmt_ci, mean_ci
 
-__all__ = ["paper_report", "safety_report", "same_trajectory"]
+__all__ = ["paper_report", "safety_report", "same_trajectory", "shared_starts"]
 
 SIZES = (2, 3, 5, 8, 10, 15, 20)
 BASE = MissionSpec(duration_s=2400.0, name="paper")
@@ -279,8 +280,6 @@ def safety_report(out: Path, *, seeds: int = 10, workers: int | None = 2, distri
     against ``loss=0``, which ``losses`` must hold). The keyword arguments after ``cluster``
     (``base``: the mission) are the study's by default; smaller ones make a quick check of the
     report itself."""
-    from sim_world.initial import initial_poses
-
     if 0.0 not in losses:
         raise ValueError("losses must include 0.0, the ideal radio the other radios are compared with")
     t0 = time.perf_counter()
@@ -293,9 +292,7 @@ def safety_report(out: Path, *, seeds: int = 10, workers: int | None = 2, distri
         # with obstacles 99 % of all cells is out of reach: stop at 99 % of the coverable ones
         stop = 0.99 * _coverable_fraction(case) if obst else 0.99
         for seed in S:
-            # the same starts for both policies: drawn so that the safe policy's invariants hold
-            init = tuple((float(r[0]), float(r[1]), float(r[2]))
-                         for r in initial_poses(replace(base.params, safe=True), n, seed, obstacles))
+            init = shared_starts(base.params, n, seed, obstacles)
             for safe in (False, True):
                 spec = replace(case, params=replace(base.params, safe=safe), initial=init, stop_coverage=stop)
                 group = f"{name}-{'safe' if safe else 'faithful'}"
@@ -385,6 +382,16 @@ def safety_report(out: Path, *, seeds: int = 10, workers: int | None = 2, distri
     report = out / "report.md"
     report.write_text("\n".join(L) + "\n")
     return report
+
+
+def shared_starts(params: Params, n: int, seed: int,
+                  obstacles: Sequence[Obstacle] = ()) -> tuple[tuple[float, float, float], ...]:
+    """The starting poses a seed gives the faithful and the safe policy alike: drawn so that
+    the safe policy's invariants hold (sim_world/initial.py)."""
+    from sim_world.initial import initial_poses
+
+    return tuple((float(r[0]), float(r[1]), float(r[2]))
+                 for r in initial_poses(replace(params, safe=True), n, seed, obstacles))
 
 
 def same_trajectory(out: Path, job: Job) -> bool:
