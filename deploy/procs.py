@@ -23,8 +23,8 @@ from typing import IO
 
 from antiflock_agents.errors import RunError
 
-__all__ = ["PARENT_ENV", "Child", "ProcessGroup", "cpu_seconds", "die_with_parent", "fixed_layout",
-           "free_port", "python_cmd"]
+__all__ = ["PARENT_ENV", "Child", "ProcessGroup", "compile_once", "cpu_seconds", "die_with_parent",
+           "fixed_layout", "free_port", "python_cmd"]
 
 #: set by :meth:`ProcessGroup.start` to the owner's pid; a child that sees it asks the
 #: kernel for SIGTERM when that owner dies (even by SIGKILL) — see :func:`die_with_parent`
@@ -121,6 +121,41 @@ def live_processes(marker: str) -> list[tuple[int, str]]:
     return found
 
 
+_PACKAGES = ("antiflock_agents", "sim_world", "deploy")
+_compiled = False
+
+
+def compile_once() -> None:
+    """Byte-compile antiflock's own packages into their usual ``__pycache__`` before the
+    first child starts, once per process. A run starts N interpreters of the same code;
+    where no bytecode is cached (an editable install under ``PYTHONDONTWRITEBYTECODE``, a
+    fresh checkout) each of them would compile every module from source, 0.14 s of CPU of
+    an agent's 0.45 s start-up on the 2-core VM (docs/benchmarks.md). So this writes the
+    cache even when that variable is set — only for these three packages, only where
+    Python itself would put it, atomically (concurrent launchers are safe), and only what
+    is missing or stale. Where the directory is not writable nothing is written and the
+    children compile for themselves, as before."""
+    global _compiled
+    if not _compiled:
+        _compiled = True
+        compile_packages(_PACKAGES)
+
+
+def compile_packages(packages: Sequence[str]) -> None:
+    """Write the bytecode cache of these packages (importable by this process) where it is
+    missing or stale, whatever ``sys.dont_write_bytecode`` says; see :func:`compile_once`."""
+    import compileall
+    import importlib.util
+
+    for pkg in packages:
+        spec = importlib.util.find_spec(pkg)
+        if spec is None or not spec.submodule_search_locations:
+            continue
+        for where in spec.submodule_search_locations:
+            with contextlib.suppress(OSError):
+                compileall.compile_dir(where, quiet=2)
+
+
 # what every child gets unless the environment says otherwise: numpy's BLAS on one thread (an
 # agent multiplies no matrices; a pool of BLAS threads per process costs start-up CPU)
 CHILD_DEFAULTS = {"OPENBLAS_NUM_THREADS": "1"}
@@ -209,6 +244,7 @@ class ProcessGroup:
 
     def start(self, name: str, argv: Sequence[str], *, pipe_stdout: bool = False,
               env: dict[str, str] | None = None) -> Child:
+        compile_once()
         log_path = self.log_dir / f"{name}.log"
         log = open(log_path, "ab")  # noqa: SIM115 - owned by the Child, closed in stop_all
         with fixed_layout(self.fixed_layout):

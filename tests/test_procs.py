@@ -88,3 +88,28 @@ def test_lockstep_worlds_and_agents_run_on_uvloop_unless_told_otherwise():
     assert run_async(_loop_module(), loop="").startswith("uvloop")
     assert run_async(_loop_module(), fast_loop=False, loop="").startswith("asyncio")  # the realtime world
     assert run_async(_loop_module(), loop="asyncio").startswith("asyncio")
+
+
+def test_a_launcher_compiles_its_packages_once_so_children_load_bytecode(tmp_path, monkeypatch):
+    """Children under PYTHONDONTWRITEBYTECODE run the bytecode the launcher wrote, not their
+    own compile of the source: the source is changed after compiling, keeping its size and
+    time (what the cache is checked against), so only a child that loads the cache sees 1."""
+    import os
+    import subprocess
+
+    from deploy.procs import compile_packages
+
+    pkg = tmp_path / "probe_pkg"
+    pkg.mkdir()
+    src = pkg / "__init__.py"
+    src.write_text("X = 1\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setattr(sys, "dont_write_bytecode", True)
+    compile_packages(["probe_pkg"])
+    st = src.stat()
+    src.write_text("X = 2\n")
+    os.utime(src, ns=(st.st_atime_ns, st.st_mtime_ns))
+    env = {**os.environ, "PYTHONDONTWRITEBYTECODE": "1", "PYTHONPATH": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", "import probe_pkg; print(probe_pkg.X)"], env=env,
+                         capture_output=True, text=True, timeout=30, check=True).stdout
+    assert out.strip() == "1"
