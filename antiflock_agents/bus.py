@@ -305,7 +305,10 @@ class ZenohBus:
         return bool(info.routers_zid() or info.peers_zid())
 
     def put(self, key: str, payload: bytes, encoding: str) -> None:
-        self.session.put(key, payload, encoding=zenoh.Encoding(encoding))
+        """A one-off message that must not be dropped under congestion (an agent's final
+        report, sent when every agent of the run ends at once)."""
+        self.session.put(key, payload, encoding=zenoh.Encoding(encoding),
+                         congestion_control=zenoh.CongestionControl.BLOCK)
 
     def close(self) -> None:
         if self._closed:

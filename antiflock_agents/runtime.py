@@ -86,7 +86,8 @@ class _Stop(Exception):
         self.end = end  # the run's end reason, when the world ended it (the policy's finish hook gets it)
 
 
-MAX_RESENDS = 8  # answers to one tick sent again at most (a world that lost its link asks again)
+MAX_RESENDS = 8  # answers to one tick (or the final report) sent again at most (a world that lost its link asks again)
+REPORT_RESEND_S = 0.4  # the final report is sent again at most this often
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,6 +216,7 @@ class _Agent:
         self.last_tick_payload = b""  # the last tick answered, as received
         self.resent = 0  # times the answer to the last tick was sent again
         self.stop = asyncio.Event()
+        self.final_report: bytes | None = None  # sent when the world ends the run, again while it asks
 
     def reject(self, exc: ProtocolError | str) -> None:
         if isinstance(exc, ProtocolError):
@@ -477,10 +479,43 @@ class _Agent:
         ages = list(s.neighbour_ages)
         while ages and ages[-1] == 0:
             ages.pop()
-        self.bus.put(self.keys.report(self.cfg.uav),
-                     encode(ReportMsg(self.cfg.uav, max(self.last_tick, 0), m.digest(), blob, self.zid, tuple(ages),
-                                      s.neighbour_age_sum)), MSGPACK)
+        self.final_report = encode(ReportMsg(self.cfg.uav, max(self.last_tick, 0), m.digest(), blob, self.zid,
+                                             tuple(ages), s.neighbour_age_sum))
+        self.bus.put(self.keys.report(self.cfg.uav), self.final_report, MSGPACK)
         self.publish_telemetry()
+
+    async def linger(self, stop: asyncio.Event) -> None:
+        """After the final report, stay until the world is done with the run: its token
+        goes, or ``world_grace_s`` passes, or a signal comes. Zenoh drops what a session
+        has not sent yet when it closes, and a hundred agents ending at once on two cores
+        closed before theirs went out; the world says "ended" again while any report is
+        missing, and each time this agent sends the same report bytes again."""
+        async def wait_world() -> None:
+            resent, last = 0, time.monotonic()
+            while True:
+                item = await self.control.get()
+                if isinstance(item, LivelinessChange):
+                    if self._world_token(item) == self.world and not item.alive:
+                        return
+                    continue
+                try:
+                    st = decode_status(item.payload)
+                except ProtocolError as exc:
+                    self.reject(exc)
+                    continue
+                now = time.monotonic()  # a flood of forged "ended" gets at most MAX_RESENDS reports
+                if st.state == "ended" and st.world == self.world and self.final_report is not None \
+                        and resent < MAX_RESENDS and now - last >= REPORT_RESEND_S:
+                    resent, last = resent + 1, now
+                    self.bus.put(self.keys.report(self.cfg.uav), self.final_report, MSGPACK)
+
+        waits = {asyncio.ensure_future(wait_world()), asyncio.ensure_future(stop.wait())}
+        try:
+            await asyncio.wait(waits, timeout=self.cfg.world_grace_s, return_when=asyncio.FIRST_COMPLETED)
+        finally:
+            for w in waits:
+                w.cancel()
+            await asyncio.gather(*waits, return_exceptions=True)
 
 
 async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
@@ -490,6 +525,7 @@ async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
     stop, halt = signals.stop, signals.halt  # halt: the same signal, for a rebuild in a thread
     bus = ZenohBus(zconf)
     code = EXIT_OK
+    ended_by_world = False
     agent: _Agent | None = None
     try:
         data = cfg.scenario
@@ -533,6 +569,7 @@ async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
             first = group.exceptions[0]
             assert isinstance(first, _Stop)
             code = first.code
+            ended_by_world = first.end is not None
             (log.info if code == EXIT_OK else log.error)("uav %d: %s", cfg.uav, first.why)
             if code != EXIT_OK:
                 print(f"antiflock agent {cfg.uav}: {first.why}", file=sys.stderr)
@@ -544,6 +581,8 @@ async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
         if code != EXIT_CLAIMED:
             with contextlib.suppress(Exception):  # best effort: the world may be gone
                 agent.report()
+            if code == EXIT_OK and ended_by_world:
+                await agent.linger(stop)
     finally:
         remove_stop_signals(loop)
         bus.close()

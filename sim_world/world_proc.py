@@ -95,6 +95,7 @@ STALL_S = 1.0  # this process not running for longer than this is a stall (SIGST
 ANSWERS_KEPT = 10_000  # answer_ms_p50: the median of each agent's last this many answers
 JITTER_KEPT = 100_000  # tick_jitter_ms_*: over the last this many ticks
 REANNOUNCE_S = 0.5  # while final reports are missing, "ended" is sent again this often
+REPORT_CAP_S_PER_AGENT = 0.5  # the longest wait for final reports: report_grace_s + this per agent
 AFTER_STALL_S = 5.0  # token losses reported this soon after a stall may be this world's own lost link
 
 
@@ -166,6 +167,7 @@ class _World:
         self.rebuilt: dict[int, AgentCore] = {}  # resuming: the world's own copy of each agent's rebuilt core
         self.checkpoints = 0
         self.age_reports: dict[int, tuple[tuple[int, ...], int]] = {}  # uav → neighbour ages of its final report
+        self.reports_missing: list[int] = []  # agents expected to report whose final map never came
 
     # -- set-up ----------------------------------------------------------------------------
 
@@ -794,44 +796,57 @@ class _World:
                 repeater.cancel()
 
     async def _take_reports(self, expect: set[int]) -> dict[int, np.ndarray]:
+        """One report per expected agent. The wait ends ``report_grace_s`` after the last
+        report taken (every report extends it: a hundred agents ending at once on two cores
+        take longer than one), and at the latest ``REPORT_CAP_S_PER_AGENT`` per agent later."""
         maps: dict[int, np.ndarray] = {}
+        taken: dict[int, bytes] = {}
         sim = self.world
         g = sim.grid
+        loop = asyncio.get_running_loop()
+        grace = self.cfg.report_grace_s
+        cap = loop.time() + grace + REPORT_CAP_S_PER_AGENT * len(expect)
+        quiet = loop.time() + grace
         try:
-            async with asyncio.timeout(self.cfg.report_grace_s):
-                while not expect <= maps.keys():
+            while not expect <= maps.keys():
+                async with asyncio.timeout_at(min(cap, quiet)):
                     r = await self.reports.get()
-                    p = self.keys.parse(r.key)
-                    if p is None or p.kind != "report" or p.uav not in self.roster:
-                        self.rejected.add("report: on a key of no UAV of this run")
-                        continue
-                    assert p.uav is not None
-                    view = self.roster[p.uav]
-                    try:
-                        rep = decode_report(r.payload, p.uav, self.spec.max_uavs - 1, self.max_command)
-                        if rep.agent != view.zid:
-                            raise ProtocolError("report: not from the process that flies this UAV")
-                        if rep.tick != view.last_command_tick:  # the agent reports as of its last answer
-                            raise ProtocolError("report: not as of the agent's last answer")
-                        d = decode_delta(rep.map, g.nx, g.ny)
-                        if d.stamps.size and int(d.stamps.max()) > rep.tick + 1:
-                            raise ProtocolError("report: a cell seen after the tick it reports")
-                        full = np.zeros(g.size, dtype=np.uint32)
-                        full[d.indices] = d.stamps
-                        if hashlib.blake2b(full.tobytes(), digest_size=8).hexdigest() != rep.digest:
-                            raise ProtocolError("report: its digest is not its map's")
-                    except ProtocolError as exc:
-                        self.rejected.add(exc.reason, str(exc))
-                        continue
-                    if rep.uav in maps:
-                        if not np.array_equal(maps[rep.uav], full):
-                            sim.incident("two different final maps from one agent's process (a forged sender)")
-                        self.rejected.add("report: a second report from one agent")
-                        continue
-                    maps[rep.uav] = full
-                    self.age_reports[rep.uav] = (rep.ages, rep.age_sum)
+                p = self.keys.parse(r.key)
+                if p is None or p.kind != "report" or p.uav not in self.roster:
+                    self.rejected.add("report: on a key of no UAV of this run")
+                    continue
+                assert p.uav is not None
+                view = self.roster[p.uav]
+                try:
+                    rep = decode_report(r.payload, p.uav, self.spec.max_uavs - 1, self.max_command)
+                    if rep.agent != view.zid:
+                        raise ProtocolError("report: not from the process that flies this UAV")
+                    if rep.tick != view.last_command_tick:  # the agent reports as of its last answer
+                        raise ProtocolError("report: not as of the agent's last answer")
+                    d = decode_delta(rep.map, g.nx, g.ny)
+                    if d.stamps.size and int(d.stamps.max()) > rep.tick + 1:
+                        raise ProtocolError("report: a cell seen after the tick it reports")
+                    full = np.zeros(g.size, dtype=np.uint32)
+                    full[d.indices] = d.stamps
+                    if hashlib.blake2b(full.tobytes(), digest_size=8).hexdigest() != rep.digest:
+                        raise ProtocolError("report: its digest is not its map's")
+                except ProtocolError as exc:
+                    self.rejected.add(exc.reason, str(exc))
+                    continue
+                if rep.uav in maps:
+                    if r.payload == taken[rep.uav]:
+                        continue  # sent again (the agent heard "ended" again): nothing new
+                    if not np.array_equal(maps[rep.uav], full):
+                        sim.incident("two different final maps from one agent's process (a forged sender)")
+                    self.rejected.add("report: a second report from one agent")
+                    continue
+                taken[rep.uav] = bytes(r.payload)
+                maps[rep.uav] = full
+                self.age_reports[rep.uav] = (rep.ages, rep.age_sum)
+                quiet = loop.time() + grace
         except TimeoutError:
             log.warning("no final map from agents %s", sorted(expect - maps.keys()))
+        self.reports_missing = sorted(expect - maps.keys())
         return maps
 
     def extra(self) -> dict[str, Any]:
@@ -860,6 +875,7 @@ class _World:
             "payloads_refused": sum(n for t in self.agent_telemetry.values()
                                     for r, n in t["rejected_reasons"].items() if r.startswith("beacon: own payload")),
             "agent_states": {str(i): s for i, s in roster.states().items()},
+            "reports_missing": self.reports_missing,
             # the agents whose final report the world took (docs/outputs.md)
             **neighbour_age_summary(self.age_reports.values(), self.spec.params.T, AGE_OVERFLOW),
         }

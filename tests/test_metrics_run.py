@@ -409,3 +409,40 @@ def test_a_world_without_history_keeps_only_the_last_tick_and_records_the_same()
         InprocEngine(spec, out=Path(d) / "a").run()
         assert len(eng.sim.trajectory) == 1 and len(eng.sim.commands) == 1
         assert (Path(d) / "a" / "trajectory.csv").read_text() == (Path(d) / "b" / "trajectory.csv").read_text()
+
+
+def test_the_world_waits_for_final_reports_while_they_keep_coming_and_names_the_missing(tmp_path):
+    """Reports arriving one after another, together longer than the grace, are all taken
+    (each one extends the wait); an agent that never reports is named in the summary."""
+    from antiflock_agents.bus import Received
+    from antiflock_agents.coverage import CoverageMap, encode_delta
+    from sim_world.world import WorldSim
+    from sim_world.world_proc import WorldConfig, _World
+
+    class Bus:
+        zid = "fedcba9876543210"
+
+    spec = MissionSpec(uavs=5, seed=1, duration_s=1.0, stop_coverage=None)
+    w = _World(spec, WorldConfig("r1", tmp_path, report_grace_s=0.5), Bus(), threading.Event())  # type: ignore[arg-type]
+    w.sim = WorldSim(spec, None, "zenoh")
+    zids = [f"00000000000000a{i}" for i in range(5)]
+    for i, z in enumerate(zids):
+        w.roster.token(i, z, True, 0)
+        w.roster[i].last_command_tick = 5
+    m = CoverageMap(spec.params.nx, spec.params.ny)
+    blob, digest = encode_delta(m.full(), m.nx, m.ny), m.digest()
+
+    async def go() -> dict:
+        async def feed() -> None:
+            for uav in range(4):  # 4 × 0.3 s: longer than the 0.5 s grace, never 0.5 s quiet
+                await asyncio.sleep(0.3)
+                w.reports.offer(Received(w.keys.report(uav), msgpack.packb(
+                    [SCHEMA_VERSION, "report", uav, 5, digest, blob, zids[uav], [0, 1], 1], use_bin_type=True)))
+
+        async with asyncio.TaskGroup() as tg:
+            tg.create_task(feed())
+            return await w._take_reports(set(range(5)))
+
+    maps = asyncio.run(go())
+    assert sorted(maps) == [0, 1, 2, 3]
+    assert w.extra()["reports_missing"] == [4]
