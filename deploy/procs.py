@@ -130,7 +130,7 @@ def compile_once() -> None:
     first child starts, once per process. A run starts N interpreters of the same code;
     where no bytecode is cached (an editable install under ``PYTHONDONTWRITEBYTECODE``, a
     fresh checkout) each of them would compile every module from source, 0.14 s of CPU of
-    an agent's 0.45 s start-up on the 2-core VM (docs/benchmarks.md). So this writes the
+    an agent's 0.47 s import on the 2-core VM (docs/benchmarks.md). So this writes the
     cache even when that variable is set — only for these three packages, only where
     Python itself would put it, atomically (concurrent launchers are safe), and only what
     is missing or stale. Where the directory is not writable nothing is written and the

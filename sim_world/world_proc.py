@@ -816,6 +816,8 @@ class _World:
                     self.rejected.add("report: on a key of no UAV of this run")
                     continue
                 assert p.uav is not None
+                if r.payload == taken.get(p.uav):
+                    continue  # sent again (the agent heard "ended" again): nothing new, not decoded again
                 view = self.roster[p.uav]
                 try:
                     rep = decode_report(r.payload, p.uav, self.spec.max_uavs - 1, self.max_command)
@@ -834,8 +836,6 @@ class _World:
                     self.rejected.add(exc.reason, str(exc))
                     continue
                 if rep.uav in maps:
-                    if r.payload == taken[rep.uav]:
-                        continue  # sent again (the agent heard "ended" again): nothing new
                     if not np.array_equal(maps[rep.uav], full):
                         sim.incident("two different final maps from one agent's process (a forged sender)")
                     self.rejected.add("report: a second report from one agent")

@@ -413,7 +413,8 @@ def test_a_world_without_history_keeps_only_the_last_tick_and_records_the_same()
 
 def test_the_world_waits_for_final_reports_while_they_keep_coming_and_names_the_missing(tmp_path):
     """Reports arriving one after another, together longer than the grace, are all taken
-    (each one extends the wait); an agent that never reports is named in the summary."""
+    (each one extends the wait), each sent twice without a rejection; an agent that never
+    reports is named in the summary."""
     from antiflock_agents.bus import Received
     from antiflock_agents.coverage import CoverageMap, encode_delta
     from sim_world.world import WorldSim
@@ -436,8 +437,10 @@ def test_the_world_waits_for_final_reports_while_they_keep_coming_and_names_the_
         async def feed() -> None:
             for uav in range(4):  # 4 × 0.3 s: longer than the 0.5 s grace, never 0.5 s quiet
                 await asyncio.sleep(0.3)
-                w.reports.offer(Received(w.keys.report(uav), msgpack.packb(
-                    [SCHEMA_VERSION, "report", uav, 5, digest, blob, zids[uav], [0, 1], 1], use_bin_type=True)))
+                rep = Received(w.keys.report(uav), msgpack.packb(
+                    [SCHEMA_VERSION, "report", uav, 5, digest, blob, zids[uav], [0, 1], 1], use_bin_type=True))
+                w.reports.offer(rep)
+                w.reports.offer(rep)  # the same bytes again (a re-send, or a replay): nothing new
 
         async with asyncio.TaskGroup() as tg:
             tg.create_task(feed())
@@ -446,3 +449,4 @@ def test_the_world_waits_for_final_reports_while_they_keep_coming_and_names_the_
     maps = asyncio.run(go())
     assert sorted(maps) == [0, 1, 2, 3]
     assert w.extra()["reports_missing"] == [4]
+    assert w.rejected.total == 0 and w.world.incidents == {}, w.rejected.as_dict()
