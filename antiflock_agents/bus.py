@@ -286,8 +286,8 @@ class ZenohBus:
 
     def publisher(self, key: str, encoding: str, *, block: bool = True, express: bool | None = None) -> zenoh.Publisher:
         """``block``: control traffic blocks rather than drops under congestion (lockstep
-        must not lose a tick); telemetry drops. ``express`` (default: same as ``block``)
-        sends at once instead of batching: lockstep is latency-bound."""
+        must not lose a tick); telemetry drops. ``express`` (default off) sends at once
+        instead of batching; measured no faster in lockstep (docs/benchmarks.md)."""
         cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
         pub = self.session.declare_publisher(key, encoding=zenoh.Encoding(encoding), congestion_control=cc,
                                              express=False if express is None else express)

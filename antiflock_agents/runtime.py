@@ -503,8 +503,11 @@ class _Agent:
                 except ProtocolError as exc:
                     self.reject(exc)
                     continue
+                if st.world != self.world:
+                    self.reject("status: not from this agent's world")
+                    continue
                 now = time.monotonic()  # a flood of forged "ended" gets at most MAX_RESENDS reports
-                if st.state == "ended" and st.world == self.world and self.final_report is not None \
+                if st.state == "ended" and self.final_report is not None \
                         and resent < MAX_RESENDS and now - last >= REPORT_RESEND_S:
                     resent, last = resent + 1, now
                     self.bus.put(self.keys.report(self.cfg.uav), self.final_report, MSGPACK)

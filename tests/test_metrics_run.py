@@ -5,6 +5,7 @@ coverage; the single-process engine's values; hostile final reports at the world
 from __future__ import annotations
 
 import asyncio
+import itertools
 import threading
 
 import msgpack
@@ -450,3 +451,68 @@ def test_the_world_waits_for_final_reports_while_they_keep_coming_and_names_the_
     assert sorted(maps) == [0, 1, 2, 3]
     assert w.extra()["reports_missing"] == [4]
     assert w.rejected.total == 0 and w.world.incidents == {}, w.rejected.as_dict()
+
+
+def test_a_lingering_agent_answers_a_flood_of_ended_with_a_bounded_number_of_reports(monkeypatch):
+    """After its final report an agent stays until its world's token goes, and sends the
+    same report bytes again when its world says "ended" again: at most MAX_RESENDS times
+    and at most every REPORT_RESEND_S, however many "ended" arrive. An "ended" naming
+    another world is counted and not answered; the token going ends the wait at once."""
+    import time
+
+    from antiflock_agents import runtime as rt
+    from antiflock_agents.bus import LivelinessChange, Received
+    from antiflock_agents.wire import StatusMsg
+
+    world, other = "fedcba9876543210", "0f0f0f0f0f0f0f0f"
+
+    class Bus:
+        zid = ZID
+
+        def __init__(self) -> None:
+            self.sent: list[tuple[float, str, bytes]] = []
+
+        def put(self, key: str, payload: bytes, encoding: str) -> None:
+            self.sent.append((time.monotonic(), key, payload))
+
+    monkeypatch.setattr(rt, "REPORT_RESEND_S", 0.02)  # the bound's spacing, scaled down for the test
+    spec = MissionSpec(uavs=2, seed=1, duration_s=1.0, stop_coverage=None)
+    bus = Bus()
+
+    async def go() -> tuple[rt._Agent, float]:
+        agent = rt._Agent(rt.AgentConfig(0, "r1", None, world_grace_s=60.0), spec, bus)  # type: ignore[arg-type]
+        agent.world, agent.final_report = world, b"the final report"
+        ended = encode(StatusMsg("ended", 9, "duration", world))
+        forged = encode(StatusMsg("ended", 9, "duration", other))
+        stop = asyncio.Event()
+        linger = asyncio.ensure_future(agent.linger(stop))
+
+        async def flood() -> None:
+            for _ in range(20):
+                agent.control.offer(Received(agent.keys.world_status, ended))
+            agent.control.offer(Received(agent.keys.world_status, forged))
+            await asyncio.sleep(0.002)
+
+        async with asyncio.timeout(30):
+            while len(bus.sent) < rt.MAX_RESENDS:  # every allowed re-send …
+                await flood()
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < 0.02 * 10:  # … and the flood goes on: no more
+                await flood()
+        assert not linger.done()  # a flood of "ended" does not end the wait: the world's token does
+        agent.control.offer(LivelinessChange(agent.keys.world_alive(other), False))  # another world's token
+        await asyncio.sleep(0.05)
+        assert not linger.done()
+        t1 = time.monotonic()
+        agent.control.offer(LivelinessChange(agent.keys.world_alive(world), False))
+        async with asyncio.timeout(5):
+            await linger
+        return agent, time.monotonic() - t1
+
+    agent, after_token = asyncio.run(go())
+    assert len(bus.sent) == rt.MAX_RESENDS
+    assert {(key, payload) for _, key, payload in bus.sent} == {(agent.keys.report(0), b"the final report")}
+    times = [t for t, _, _ in bus.sent]
+    assert min(b - a for a, b in itertools.pairwise(times)) >= 0.019  # the put's own clock reading comes later
+    assert after_token < 1.0
+    assert agent.rejected.as_dict().get("status: not from this agent's world", 0) > 0
