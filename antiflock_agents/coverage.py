@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import hashlib
 import zlib
-from dataclasses import dataclass, field
 
 import msgpack
 import numpy as np
@@ -46,13 +45,57 @@ IntArray = npt.NDArray[np.int64]
 StampArray = npt.NDArray[np.uint32]
 
 
-@dataclass(frozen=True, slots=True, eq=False)
 class Delta:
-    """A sparse map: sorted, unique flat ``indices`` and their ``stamps`` (> 0)."""
+    """A sparse map: sorted, unique flat ``indices`` and their ``stamps`` (> 0). Not to be
+    changed once made. A delta decoded from the dense form is kept as the dense array of
+    stamps it arrives as (:meth:`from_grid`): merging needs only that, and its cells are
+    found the first time somebody asks for ``indices`` or ``stamps``."""
 
-    indices: IntArray
-    stamps: StampArray
-    _grid: StampArray | None = field(default=None, compare=False, repr=False)
+    __slots__ = ("_grid", "_indices", "_n", "_stamps")
+
+    def __init__(self, indices: IntArray, stamps: StampArray) -> None:
+        self._indices: IntArray | None = indices
+        self._stamps: StampArray | None = stamps
+        self._grid: StampArray | None = None
+        self._n = int(indices.size)
+
+    @classmethod
+    def from_grid(cls, grid: StampArray, count: int) -> Delta:
+        """The delta of the cells of ``grid`` that are not 0 (``count`` of them); ``grid``
+        is kept, read-only."""
+        d = cls.__new__(cls)
+        grid.setflags(write=False)
+        d._grid, d._indices, d._stamps, d._n = grid, None, None, int(count)
+        return d
+
+    def _cells(self) -> None:
+        g = self._grid
+        assert g is not None
+        idx = np.flatnonzero(g)
+        st = g[idx]
+        idx.setflags(write=False)
+        st.setflags(write=False)
+        self._indices, self._stamps = idx, st
+
+    @property
+    def indices(self) -> IntArray:
+        if self._indices is None:
+            self._cells()
+        assert self._indices is not None
+        return self._indices
+
+    @property
+    def stamps(self) -> StampArray:
+        if self._stamps is None:
+            self._cells()
+        assert self._stamps is not None
+        return self._stamps
+
+    def fits(self, size: int) -> bool:
+        """Every cell's index is below ``size``."""
+        if self._grid is not None and self._grid.size <= size:
+            return True
+        return not self._n or int(self.indices[-1]) < size
 
     def as_grid(self, size: int) -> StampArray:
         """The delta as a dense, read-only array of ``size`` stamps (0: not in it); made
@@ -62,11 +105,11 @@ class Delta:
             g = np.zeros(size, dtype=np.uint32)
             g[self.indices] = self.stamps
             g.setflags(write=False)
-            object.__setattr__(self, "_grid", g)
+            self._grid = g
         return g
 
     def __len__(self) -> int:
-        return int(self.indices.size)
+        return self._n
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, Delta):
@@ -74,6 +117,9 @@ class Delta:
         return bool(np.array_equal(self.indices, other.indices) and np.array_equal(self.stamps, other.stamps))
 
     __hash__ = None  # type: ignore[assignment]
+
+    def __repr__(self) -> str:
+        return f"Delta({self._n} cells)"
 
     @classmethod
     def empty(cls) -> Delta:
@@ -134,24 +180,24 @@ class CoverageMap:
 
     def merge(self, delta: Delta) -> int:
         """Eq. 3 (corrected): element-wise max with a delta or a full map. Returns cells raised."""
-        if len(delta) == 0:
-            return 0
-        if int(delta.indices[-1]) >= self.stamps.size:
-            raise ValueError("delta does not fit this map")
-        return self._raise(delta.indices, delta.stamps)
+        return self.merge_many([delta])
 
     def merge_many(self, deltas: list[Delta]) -> int:
         """Merge several deltas at once (the same map as merging them one by one, in any
         order: max is commutative). Returns cells raised."""
         deltas = [d for d in deltas if len(d)]
-        if len(deltas) <= 1:
-            return self.merge(deltas[0]) if deltas else 0
-        inc = np.zeros(self.stamps.size, dtype=np.uint32)
+        if not deltas:
+            return 0
+        size = self.stamps.size
         for d in deltas:
-            if int(d.indices[-1]) >= inc.size:
+            if not d.fits(size):
                 raise ValueError("delta does not fit this map")
-            if len(d) > inc.size // 16:  # a large delta: element-wise max over the whole grid is cheaper
-                np.maximum(inc, d.as_grid(inc.size), out=inc)
+        if len(deltas) == 1 and deltas[0]._grid is None:
+            return self._raise(deltas[0].indices, deltas[0].stamps)
+        inc = np.zeros(size, dtype=np.uint32)
+        for d in deltas:
+            if d._grid is not None or len(d) > size // 16:  # large: element-wise max over the grid is cheaper
+                np.maximum(inc, d.as_grid(size), out=inc)
             else:
                 cur = inc[d.indices]
                 np.maximum(cur, d.stamps, out=cur)
@@ -320,11 +366,17 @@ def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1
             ages = np.frombuffer(raw, dtype=np.uint8)
         else:
             ages = np.frombuffer(raw, dtype=np.uint8).reshape(width, size).T.copy().view(f"<u{width}").ravel()
-        idx = np.flatnonzero(ages).astype(np.int64)
-        a = ages[idx].astype(np.int64)
-        if a.size and int(a.max()) > top:
+        if int(ages.max()) > top:
             raise DeltaDecodeError("dense delta: an age older than the first tick", "dense delta: bad age")
-        return Delta(idx, (top + 1 - a).astype(np.uint32))
+        present = ages != 0
+        count = int(np.count_nonzero(present))
+        if not count:
+            return Delta.empty()
+        # a stamp is top + 1 − age (in [1, top]); a cell of age 0 is not in the delta
+        grid = np.subtract(np.uint32(top), ages, dtype=np.uint32)
+        grid += np.uint32(1)  # wraps to 0 where the age is 0 and top is the largest stamp: zeroed next
+        np.multiply(grid, present, out=grid)
+        return Delta.from_grid(grid, count)
     if form != FORMAT_RUNS:
         raise DeltaDecodeError(f"unknown delta format 0x{form:02x}", "unknown delta format")
     if len(body) != 5:
@@ -387,9 +439,13 @@ class DeltaDecoder:
         if hit is None:
             try:
                 d = decode_delta(data, self.nx, self.ny, max_bytes=self.max_bytes)
-                d.indices.setflags(write=False)
-                d.stamps.setflags(write=False)
-                hit = (d, int(d.stamps.max()) if d.stamps.size else 0)
+                if d._grid is None:
+                    d.indices.setflags(write=False)
+                    d.stamps.setflags(write=False)
+                    newest = int(d.stamps.max()) if len(d) else 0
+                else:  # the dense form: read-only already, its cells found only if asked for
+                    newest = int(d._grid.max())
+                hit = (d, newest)
             except DeltaDecodeError as exc:
                 hit = (str(exc), exc.reason)
             if isinstance(data, bytes):

@@ -223,6 +223,25 @@ def test_merge_many_is_merging_one_by_one(ds, start):
     assert a.delta_since(va) == b.delta_since(vb)
 
 
+@given(st.lists(deltas(), max_size=4), maps())
+def test_deltas_off_the_wire_merge_as_the_deltas_sent(ds, start):
+    """A dense delta is decoded to the stamps grid it is merged as, its cells found only
+    when asked for: merged alone or together, it gives the map (and versions) the delta
+    that was sent gives, and its cells are that delta's, read-only."""
+    wire = [decode_delta(encode_delta(d, NX, NY), NX, NY) for d in ds]
+    a, b, c = start.copy(), start.copy(), start.copy()
+    va, vb = a.version, b.version
+    assert a.merge_many(list(ds)) == b.merge_many(wire)
+    for d in wire:
+        c.merge(d)
+    assert a == b == c
+    assert a.delta_since(va) == b.delta_since(vb)
+    for sent, got in zip(ds, wire, strict=True):
+        assert len(got) == len(sent) and got == sent
+        if len(sent) and encode_delta(sent, NX, NY)[0] == FORMAT_AGES:
+            assert not got.indices.flags.writeable and not got.stamps.flags.writeable
+
+
 def test_a_shared_decoder_decodes_each_message_once_and_hands_out_read_only_arrays():
     m = CoverageMap(NX, NY)
     m.mark(np.arange(20), 7)
