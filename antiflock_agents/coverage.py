@@ -214,8 +214,12 @@ class CoverageMap:
         return self.merge(other.full())
 
     def delta_since(self, version: int) -> Delta:
-        idx = np.flatnonzero(self._cell_version > version).astype(np.int64)
-        return Delta(idx, self.stamps[idx].copy())
+        changed = self._cell_version > version
+        count = int(np.count_nonzero(changed))
+        if count > self.stamps.size // 8:  # sent in the dense form, which is made from the grid
+            return Delta.from_grid(self.stamps * changed, count)
+        idx = np.flatnonzero(changed).astype(np.int64, copy=False)
+        return Delta(idx, self.stamps[idx])
 
     def full(self) -> Delta:
         idx = np.flatnonzero(self.stamps).astype(np.int64)
@@ -279,10 +283,12 @@ def _encode_ages(delta: Delta, nx: int, ny: int) -> bytes:
     """The dense form: every cell's age against the delta's newest stamp (1 for the newest,
     0 for "not in the delta"), in the fewest bytes that hold the oldest, byte planes
     shuffled, zlib-compressed."""
-    top = int(delta.stamps.max())
-    ages = np.zeros(nx * ny, dtype=np.uint32)
-    ages[delta.indices] = (top + 1) - delta.stamps.astype(np.int64)  # in [1, top]
-    oldest = top + 1 - int(delta.stamps.min())
+    g = delta.as_grid(nx * ny)
+    top = int(g.max())
+    ages = np.subtract(np.uint32(top), g, dtype=np.uint32)
+    ages += np.uint32(1)  # top + 1 − stamp, in [1, top]; where no stamp (top + 1, or 0 wrapped) zeroed next
+    np.multiply(ages, g != 0, out=ages)
+    oldest = int(ages.max())
     width = 1 if oldest < 1 << 8 else 2 if oldest < 1 << 16 else 4
     if width == 1:
         raw = ages.astype(np.uint8).tobytes()
@@ -295,7 +301,7 @@ def _encode_ages(delta: Delta, nx: int, ny: int) -> bytes:
 def encode_delta(delta: Delta, nx: int, ny: int) -> bytes:
     """Lossless, compact binary form of ``delta`` for an ``nx``×``ny`` grid: row runs, or
     the dense form for a delta of many cells (or whose runs come out large)."""
-    if len(delta) and int(delta.indices[-1]) >= nx * ny:
+    if not delta.fits(nx * ny):
         raise ValueError("delta does not fit the grid")
     if len(delta) > (nx * ny) // 8:
         return _encode_ages(delta, nx, ny)
