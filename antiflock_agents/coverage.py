@@ -202,13 +202,14 @@ class CoverageMap:
                 cur = inc[d.indices]
                 np.maximum(cur, d.stamps, out=cur)
                 inc[d.indices] = cur
-        up = np.flatnonzero(inc > self.stamps)
-        if not up.size:
+        up = inc > self.stamps
+        raised = int(np.count_nonzero(up))
+        if not raised:
             return 0
         self.version += 1
-        self.stamps[up] = inc[up]
-        self._cell_version[up] = self.version
-        return int(up.size)
+        np.copyto(self.stamps, inc, where=up)
+        np.copyto(self._cell_version, self.version, where=up)
+        return raised
 
     def merge_map(self, other: CoverageMap) -> int:
         return self.merge(other.full())
