@@ -373,12 +373,12 @@ def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1
             ages = np.frombuffer(raw, dtype=np.uint8)
         else:
             ages = np.frombuffer(raw, dtype=np.uint8).reshape(width, size).T.copy().view(f"<u{width}").ravel()
-        if int(ages.max()) > top:
-            raise DeltaDecodeError("dense delta: an age older than the first tick", "dense delta: bad age")
         present = ages != 0
         count = int(np.count_nonzero(present))
         if not count:
             return Delta.empty()
+        if int(ages.max()) > top:
+            raise DeltaDecodeError("dense delta: an age older than the first tick", "dense delta: bad age")
         # a stamp is top + 1 − age (in [1, top]); a cell of age 0 is not in the delta
         grid = np.subtract(np.uint32(top), ages, dtype=np.uint32)
         grid += np.uint32(1)  # wraps to 0 where the age is 0 and top is the largest stamp: zeroed next

@@ -503,6 +503,8 @@ class _Agent:
                 except ProtocolError as exc:
                     self.reject(exc)
                     continue
+                if st.state == "ready":
+                    continue  # informational, from any world (as in the run)
                 if st.world != self.world:
                     self.reject("status: not from this agent's world")
                     continue

@@ -164,6 +164,9 @@ def test_dense_form_rejects_ages_beyond_its_top_and_bad_headers():
             decode_delta(bytes([FORMAT_AGES]) + msgpack.packb(body), NX, NY)
     assert decode_delta(bytes([FORMAT_AGES]) + msgpack.packb([NY, NX, 9, 1, raw]), NX, NY) == \
         Delta(np.array([3]), np.array([1], np.uint32))
+    nothing = zlib.compress(bytes(NX * NY))  # every age 0: no cell
+    assert len(decode_delta(bytes([FORMAT_AGES]) + msgpack.packb([NY, NX, 9, 1, nothing]), NX, NY)) == 0
+    assert len(decode_delta(bytes([FORMAT_AGES]) + msgpack.packb([NY, 0, 9, 1, zlib.compress(b"")]), 0, NY)) == 0
 
 
 @pytest.mark.parametrize("blob", [

@@ -475,7 +475,7 @@ def test_a_lingering_agent_answers_a_flood_of_ended_with_a_bounded_number_of_rep
         def put(self, key: str, payload: bytes, encoding: str) -> None:
             self.sent.append((time.monotonic(), key, payload))
 
-    monkeypatch.setattr(rt, "REPORT_RESEND_S", 0.02)  # the bound's spacing, scaled down for the test
+    monkeypatch.setattr(rt, "REPORT_RESEND_S", 0.05)  # the bound's spacing, scaled down for the test
     spec = MissionSpec(uavs=2, seed=1, duration_s=1.0, stop_coverage=None)
     bus = Bus()
 
@@ -497,7 +497,7 @@ def test_a_lingering_agent_answers_a_flood_of_ended_with_a_bounded_number_of_rep
             while len(bus.sent) < rt.MAX_RESENDS:  # every allowed re-send …
                 await flood()
             t0 = time.monotonic()
-            while time.monotonic() - t0 < 0.02 * 10:  # … and the flood goes on: no more
+            while time.monotonic() - t0 < 0.05 * 6:  # … and the flood goes on: no more
                 await flood()
         assert not linger.done()  # a flood of "ended" does not end the wait: the world's token does
         agent.control.offer(LivelinessChange(agent.keys.world_alive(other), False))  # another world's token
@@ -513,6 +513,8 @@ def test_a_lingering_agent_answers_a_flood_of_ended_with_a_bounded_number_of_rep
     assert len(bus.sent) == rt.MAX_RESENDS
     assert {(key, payload) for _, key, payload in bus.sent} == {(agent.keys.report(0), b"the final report")}
     times = [t for t, _, _ in bus.sent]
-    assert min(b - a for a, b in itertools.pairwise(times)) >= 0.019  # the put's own clock reading comes later
+    # 20 "ended" every 2 ms: without the spacing, re-sends would come ms apart (the stub's
+    # clock is read after the agent's, so allow it 10 ms of delay)
+    assert min(b - a for a, b in itertools.pairwise(times)) >= 0.04
     assert after_token < 1.0
     assert agent.rejected.as_dict().get("status: not from this agent's world", 0) > 0
