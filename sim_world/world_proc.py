@@ -438,20 +438,31 @@ class _World:
                 self.world.event(self.k, "router_back")
             expected = {i: v.zid for i, v in self.roster.views.items() if v.zid is not None and v.token
                         and v.state in RECIPIENTS | {"frozen", "killing", "replacing"}}
-            # after a router restart the agents reconnect one by one: give them ``settle_s``;
-            # when the router stayed (this world stalled), its answer is the truth at once
-            deadline = time.monotonic() + (self.cfg.settle_s if was_down else 0.0)
-            settled = False
+            # after a router restart the agents reconnect one by one: give them ``settle_s``.
+            # When the router stayed (this world stalled) its answer is the truth — once two
+            # answers in a row, each complete (back before its timeout: on a starved machine a
+            # query cut short misses answers), name the same missing agents.
+            deadline = time.monotonic() + self.cfg.settle_s
+            settled, missing_before, timeout = False, None, 1.0
             while self.bus.connected():
                 asked = time.monotonic()  # the answer reflects every loss handed over before this
-                keys = await asyncio.to_thread(self.bus.tokens, self.keys.all_agents_alive, 1.0)
+                keys = await asyncio.to_thread(self.bus.tokens, self.keys.all_agents_alive, timeout)
+                took = time.monotonic() - asked
                 if not self.bus.connected():
                     break  # the answer may be empty for want of a router, not of agents
                 present = {(p.uav, p.zid) for p in map(self.keys.parse, keys)
                            if p is not None and p.kind == "alive_agent" and p.uav is not None and p.zid is not None}
-                if all((i, z) in present for i, z in expected.items()) or time.monotonic() > deadline:
+                missing = {i for i, z in expected.items() if (i, z) not in present}
+                complete = took < 0.9 * timeout
+                log.info("asked the router who is there at tick %d: %d of %d agents present (%.2f s%s)",
+                         self.k, len(expected) - len(missing), len(expected), took,
+                         "" if complete else ", cut short by its timeout")
+                if not missing or time.monotonic() > deadline or (
+                        not was_down and complete and missing == missing_before):
                     settled = True
                     break
+                missing_before = missing if complete else None
+                timeout = timeout if complete else min(2 * timeout, self.cfg.settle_s)
                 await asyncio.sleep(0.2)
             if settled:
                 break

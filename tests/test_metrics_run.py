@@ -518,3 +518,45 @@ def test_a_lingering_agent_answers_a_flood_of_ended_with_a_bounded_number_of_rep
     assert min(b - a for a, b in itertools.pairwise(times)) >= 0.04
     assert after_token < 1.0
     assert agent.rejected.as_dict().get("status: not from this agent's world", 0) > 0
+
+
+@pytest.mark.parametrize("answers, lost", [
+    # a query cut short by its timeout (a starved machine) names nobody lost; the next one decides
+    ([("slow", []), ("fast", [0, 1, 2])], []),
+    # one complete answer without UAV 1 is not enough: it must be missing again from the next
+    ([("fast", [0, 2]), ("fast", [0, 1, 2])], []),
+    ([("fast", [0, 2]), ("fast", [0, 2])], [1]),
+], ids=["cut-short", "missing-once", "missing-twice"])
+def test_after_a_stall_the_world_marks_lost_only_agents_two_complete_answers_miss(tmp_path, answers, lost):
+    """After this world stalled (the router stayed), it asks the router which agents are
+    there: an answer cut short by its timeout, or one that misses an agent once, loses
+    nobody; two complete answers that miss the same agent lose it."""
+    import time
+
+    from sim_world.world import WorldSim
+    from sim_world.world_proc import WorldConfig, _World
+
+    spec = MissionSpec(uavs=3, seed=1, duration_s=1.0, stop_coverage=None)
+    zids = [f"00000000000000a{i}" for i in range(3)]
+    replies = list(answers)
+
+    class Bus:
+        zid = "fedcba9876543210"
+
+        def connected(self) -> bool:
+            return True
+
+        def tokens(self, key: str, timeout_s: float) -> list[str]:
+            speed, uavs = replies.pop(0) if replies else answers[-1]
+            if speed == "slow":
+                time.sleep(timeout_s)  # the query ran out its timeout
+            return [w.keys.agent_alive(i, zids[i]) for i in uavs]
+
+    w = _World(spec, WorldConfig("r1", tmp_path, settle_s=5.0), Bus(), threading.Event())  # type: ignore[arg-type]
+    w.sim = WorldSim(spec, None, "zenoh")
+    for i, z in enumerate(zids):
+        w.roster.token(i, z, True, 0)
+    w.link_lost = True
+    asyncio.run(w._recover())
+    assert not w.link_lost
+    assert sorted(i for i, v in w.roster.views.items() if v.state != "active") == lost
