@@ -462,7 +462,7 @@ class _World:
                     settled = True
                     break
                 missing_before = missing if complete else None
-                timeout = timeout if complete else min(2 * timeout, self.cfg.settle_s)
+                timeout = timeout if complete else min(2 * timeout, 4.0)  # a blocking query: bounded
                 await asyncio.sleep(0.2)
             if settled:
                 break
