@@ -280,15 +280,23 @@ def _encode_runs(delta: Delta, nx: int, ny: int) -> bytes:
     return bytes([FORMAT_RUNS]) + body
 
 
+def _against_top(top: int, a: npt.NDArray[np.unsignedinteger], present: npt.NDArray[np.bool_]) -> StampArray:
+    """``top + 1 − a`` where ``present``, 0 elsewhere, as uint32: a stamp from its age or an
+    age from its stamp (both in [1, top] for ``a`` in [1, top]). Where ``a`` is 0 the sum is
+    top + 1, or 0 wrapped when top is the largest stamp: zeroed either way."""
+    out = np.subtract(np.uint32(top), a, dtype=np.uint32)
+    out += np.uint32(1)
+    np.multiply(out, present, out=out)
+    return out
+
+
 def _encode_ages(delta: Delta, nx: int, ny: int) -> bytes:
     """The dense form: every cell's age against the delta's newest stamp (1 for the newest,
     0 for "not in the delta"), in the fewest bytes that hold the oldest, byte planes
     shuffled, zlib-compressed."""
     g = delta.as_grid(nx * ny)
     top = int(g.max())
-    ages = np.subtract(np.uint32(top), g, dtype=np.uint32)
-    ages += np.uint32(1)  # top + 1 − stamp, in [1, top]; where no stamp (top + 1, or 0 wrapped) zeroed next
-    np.multiply(ages, g != 0, out=ages)
+    ages = _against_top(top, g, g != 0)  # top + 1 − stamp, in [1, top]
     oldest = int(ages.max())
     width = 1 if oldest < 1 << 8 else 2 if oldest < 1 << 16 else 4
     if width == 1:
@@ -379,11 +387,7 @@ def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1
             return Delta.empty()
         if int(ages.max()) > top:
             raise DeltaDecodeError("dense delta: an age older than the first tick", "dense delta: bad age")
-        # a stamp is top + 1 − age (in [1, top]); a cell of age 0 is not in the delta
-        grid = np.subtract(np.uint32(top), ages, dtype=np.uint32)
-        grid += np.uint32(1)  # wraps to 0 where the age is 0 and top is the largest stamp: zeroed next
-        np.multiply(grid, present, out=grid)
-        return Delta.from_grid(grid, count)
+        return Delta.from_grid(_against_top(top, ages, present), count)  # a stamp is top + 1 − age
     if form != FORMAT_RUNS:
         raise DeltaDecodeError(f"unknown delta format 0x{form:02x}", "unknown delta format")
     if len(body) != 5:
