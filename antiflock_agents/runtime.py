@@ -61,6 +61,7 @@ from .wire import (
     MSGPACK,
     CommandMsg,
     ReportMsg,
+    StatusMsg,
     TickMsg,
     decode_json,
     decode_radio,
@@ -400,19 +401,27 @@ class _Agent:
         except TimeoutError:
             raise _Stop(EXIT_NO_WORLD, "the run's world left before it flew this UAV") from None
 
-    def _status(self, item: Received) -> None:
+    def _world_status(self, item: Received) -> StatusMsg | None:
+        """A status from this agent's world that says more than "ready"; anything else is
+        None (malformed or from another world: counted)."""
         try:
             st = decode_status(item.payload)
         except ProtocolError as exc:
             self.reject(exc)
-            return
+            return None
         if st.state == "ready":
-            return  # informational: ticks follow
+            return None  # informational, from any world: ticks follow
         if self.world is None:  # which world sent it is known only from the first tick
             self.reject("status: ended before this agent's first tick")
-        elif st.world != self.world:
+            return None
+        if st.world != self.world:
             self.reject("status: not from this agent's world")
-        elif st.state == "ended":
+            return None
+        return st
+
+    def _status(self, item: Received) -> None:
+        st = self._world_status(item)
+        if st is not None and st.state == "ended":
             if st.tick < self.last_tick:  # the world ends at or after the last tick it sent
                 self.reject("status: ended at a tick older than one already seen")
                 return
@@ -498,18 +507,9 @@ class _Agent:
                     if self._world_token(item) == self.world and not item.alive:
                         return
                     continue
-                try:
-                    st = decode_status(item.payload)
-                except ProtocolError as exc:
-                    self.reject(exc)
-                    continue
-                if st.state == "ready":
-                    continue  # informational, from any world (as in the run)
-                if st.world != self.world:
-                    self.reject("status: not from this agent's world")
-                    continue
+                st = self._world_status(item)
                 now = time.monotonic()  # a flood of forged "ended" gets at most MAX_RESENDS reports
-                if st.state == "ended" and self.final_report is not None \
+                if st is not None and st.state == "ended" and self.final_report is not None \
                         and resent < MAX_RESENDS and now - last >= REPORT_RESEND_S:
                     resent, last = resent + 1, now
                     self.bus.put(self.keys.report(self.cfg.uav), self.final_report, MSGPACK)
