@@ -836,11 +836,9 @@ class _World:
                         raise ProtocolError("report: not from the process that flies this UAV")
                     if rep.tick != view.last_command_tick:  # the agent reports as of its last answer
                         raise ProtocolError("report: not as of the agent's last answer")
-                    d = decode_delta(rep.map, g.nx, g.ny)
-                    if d.stamps.size and int(d.stamps.max()) > rep.tick + 1:
+                    full = decode_delta(rep.map, g.nx, g.ny).as_grid(g.size)  # read-only
+                    if int(full.max()) > rep.tick + 1:
                         raise ProtocolError("report: a cell seen after the tick it reports")
-                    full = np.zeros(g.size, dtype=np.uint32)
-                    full[d.indices] = d.stamps
                     if hashlib.blake2b(full.tobytes(), digest_size=8).hexdigest() != rep.digest:
                         raise ProtocolError("report: its digest is not its map's")
                 except ProtocolError as exc:
