@@ -31,18 +31,18 @@ class _Workspace:
     """Preallocated per-grid buffers: on large grids, fresh temporaries per tick cost
     more (allocation, page faults) than the arithmetic."""
 
-    __slots__ = ("a", "b", "cand", "d2", "lam", "tmpb")
+    __slots__ = ("a", "b", "cand", "d2", "tmpb")
 
     def __init__(self, n: int) -> None:
         self.d2 = np.empty(n)
         self.a = np.empty(n)
         self.b = np.empty(n)
-        self.lam = np.empty(n)
         self.cand = np.empty(n, dtype=bool)
         self.tmpb = np.empty(n, dtype=bool)
 
 
 _WS: dict[int, _Workspace] = {}
+_BLOCK = 20_000  # neighbours × cells below which the remaining neighbours are tested at once
 
 
 def _workspace(n: int) -> _Workspace:
@@ -52,18 +52,24 @@ def _workspace(n: int) -> _Workspace:
     return ws
 
 
-def _benefit_into(ws: _Workspace, params: Params, grid: Grid, stamps: npt.NDArray[np.uint32], tick: int,
-                  px: float, py: float, sx: float, sy: float) -> None:
-    """Eq. 12 for every cell into ``ws.lam``; squared distance to the UAV into ``ws.d2``."""
-    d2, a, b, lam = ws.d2, ws.a, ws.b, ws.lam
-    np.subtract(grid.cx, px, out=a)
-    np.multiply(a, a, out=d2)
-    np.subtract(grid.cy, py, out=a)
+def _d2_into(out: npt.NDArray[np.float64], tmp: npt.NDArray[np.float64], grid: Grid, px: float, py: float) -> None:
+    """Squared distance from (px, py) to every cell centre, into ``out``."""
+    np.subtract(grid.cx, px, out=tmp)
+    np.multiply(tmp, tmp, out=out)
+    np.subtract(grid.cy, py, out=tmp)
+    np.multiply(tmp, tmp, out=tmp)
+    np.add(out, tmp, out=out)
+
+
+def _benefit_of(params: Params, cx: npt.NDArray[np.float64], cy: npt.NDArray[np.float64],
+                stamps: npt.NDArray[np.uint32], d2: npt.NDArray[np.float64], tick: int,
+                sx: float, sy: float) -> npt.NDArray[np.float64]:
+    """Eq. 12 for the cells whose centres, stamps and squared distances to the UAV are
+    given (the whole grid, or the candidates alone: every cell's value is the same float
+    arithmetic either way, so the same bits)."""
+    a = cx - sx
     np.multiply(a, a, out=a)
-    np.add(d2, a, out=d2)
-    np.subtract(grid.cx, sx, out=a)
-    np.multiply(a, a, out=a)
-    np.subtract(grid.cy, sy, out=b)
+    b = cy - sy
     np.multiply(b, b, out=b)
     np.add(a, b, out=a)
     np.sqrt(a, out=a)  # ‖p_i^s − p‖
@@ -75,59 +81,82 @@ def _benefit_into(ws: _Workspace, params: Params, grid: Grid, stamps: npt.NDArra
     np.multiply(b, 1.0 - params.rho, out=b)
     np.add(b, params.rho, out=b)
     # a stamp is k+1 for a visit at tick k, 0 for never: t − I^p = (k + 1 − stamp)·T
-    np.subtract(tick + 1.0, stamps, out=lam)
+    lam = np.subtract(tick + 1.0, stamps)
     np.multiply(lam, params.T, out=lam)
     np.multiply(lam, b, out=lam)
+    return lam
 
 
 def benefit(params: Params, grid: Grid, stamps: npt.NDArray[np.uint32], tick: int,
             px: float, py: float, sx: float, sy: float) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
     """Eq. 12 for every cell; returns fresh arrays (λ, squared distance to the UAV)."""
-    ws = _Workspace(grid.size)
-    _benefit_into(ws, params, grid, stamps, tick, px, py, sx, sy)
-    return ws.lam, ws.d2
+    d2, tmp = np.empty(grid.size), np.empty(grid.size)
+    _d2_into(d2, tmp, grid, px, py)
+    return _benefit_of(params, grid.cx, grid.cy, stamps, d2, tick, sx, sy), d2
 
 
 def select_target(params: Params, grid: Grid, stamps: npt.NDArray[np.uint32], tick: int,
                   px: float, py: float, phi: float, prev_target: tuple[float, float],
                   neighbours: Sequence[tuple[float, float]],
                   excluded: npt.NDArray[np.bool_] | None = None) -> int:
-    """Eqs. 12–14: the flat index of the next target cell."""
+    """Eqs. 12–14: the flat index of the next target cell.
+
+    The candidate set comes first (it depends on distances only), and the benefit is
+    computed on its cells alone: in a swarm of N a UAV's candidates are about 1/N of
+    the grid."""
     ws = _workspace(grid.size)
-    _benefit_into(ws, params, grid, stamps, tick, px, py, prev_target[0], prev_target[1])
-    d2, lam, cand, tmpb = ws.d2, ws.lam, ws.cand, ws.tmpb
+    d2, cand = ws.d2, ws.cand
+    _d2_into(d2, ws.a, grid, px, py)
     rs2 = params.Rs * params.Rs
     np.greater(d2, rs2, out=cand)
     if excluded is not None:
         np.logical_and(cand, ~excluded, out=cand)
     if neighbours:
-        # each neighbour tested only on the cells still candidates, nearest first (they
-        # remove the most): the same float arithmetic per cell, so the same set
-        idx = np.flatnonzero(cand)
-        for qx, qy in sorted(neighbours, key=lambda q: (q[0] - px) ** 2 + (q[1] - py) ** 2):
-            if not idx.size:
-                break
-            ex = grid.cx[idx] - qx
-            ey = grid.cy[idx] - qy
+        # every neighbour's test is the same float arithmetic per cell as on the whole
+        # grid, so the same set; only the cells tested change: the nearest neighbour
+        # (which removes the most) on the whole grid, the next ones on the cells still
+        # candidates, and once those are few, all the rest at once
+        near = sorted(neighbours, key=lambda q: (q[0] - px) ** 2 + (q[1] - py) ** 2)
+        qx, qy = near[0]
+        e, f = ws.a, ws.b
+        np.subtract(grid.cx, qx, out=e)
+        np.multiply(e, e, out=e)
+        np.subtract(grid.cy, qy, out=f)
+        np.multiply(f, f, out=f)
+        np.add(e, f, out=e)
+        np.greater_equal(e, d2, out=ws.tmpb)
+        np.logical_and(cand, ws.tmpb, out=ws.tmpb)
+        idx = np.flatnonzero(ws.tmpb)
+        rest = near[1:]
+        while rest and idx.size:
+            if len(rest) * idx.size > _BLOCK:
+                qx, qy = rest.pop(0)
+                ex = grid.cx[idx] - qx
+                ey = grid.cy[idx] - qy
+            else:
+                q = np.array(rest)
+                rest = []
+                ex = grid.cx[idx] - q[:, :1]
+                ey = grid.cy[idx] - q[:, 1:]
             ex *= ex
             ey *= ey
             ex += ey
-            idx = idx[ex >= d2[idx]]
-        cand.fill(False)
-        cand[idx] = True
-    if not cand.any():
-        np.greater(d2, rs2, out=cand)
-        if excluded is not None:
-            np.logical_and(cand, ~excluded, out=cand)
-        if not cand.any():
-            cand[:] = True if excluded is None else ~excluded
-            if not cand.any():
-                cand[:] = True
-    np.logical_not(cand, out=tmpb)
-    np.copyto(lam, -np.inf, where=tmpb)
-    best = lam.max()
-    np.equal(lam, best, out=tmpb)
-    ties = np.flatnonzero(tmpb)
+            keep = ex >= d2[idx]
+            idx = idx[keep if keep.ndim == 1 else keep.all(axis=0)]
+    else:
+        idx = np.flatnonzero(cand)
+    if not idx.size:
+        idx = np.flatnonzero(cand)  # nobody's cell: every cell beyond Rs (and not excluded)
+        if not idx.size:
+            idx = np.arange(grid.size) if excluded is None else np.flatnonzero(~excluded)
+            if not idx.size:
+                idx = np.arange(grid.size)
+    sx, sy = prev_target
+    if 4 * idx.size > grid.size:  # many candidates: whole arrays beat gathering them
+        lam = _benefit_of(params, grid.cx, grid.cy, stamps, d2, tick, sx, sy)[idx]
+    else:
+        lam = _benefit_of(params, grid.cx[idx], grid.cy[idx], stamps[idx], d2[idx], tick, sx, sy)
+    ties = idx[lam == lam.max()]  # ascending, as idx is
     if ties.size == 1:
         return int(ties[0])
     # eq. 14: smallest |θ| between the heading and the direction to the cell
