@@ -81,3 +81,57 @@ def test_the_candidate_set_is_the_cells_no_nearer_any_neighbour():
         lam, _ = benefit(P, G, stamps, 100, px, py, px, py)
         cell = select_target(P, G, stamps, 100, px, py, 0.5, (px, py), nbrs)
         assert cand[cell] and lam[cell] == lam[cand].max()
+
+
+def _whole_grid_target(stamps, tick, px, py, phi, prev, nbrs, excluded=None):
+    """Eqs. 12–14 the plain way: the benefit of every cell, the candidate mask of the whole
+    grid, −∞ elsewhere, then the tie rule — what select_target must choose, bit for bit."""
+    lam, d2 = benefit(P, G, stamps, tick, px, py, prev[0], prev[1])
+    ok = np.ones(G.size, bool) if excluded is None else ~excluded
+    cand = (d2 > P.Rs**2) & ok
+    for qx, qy in nbrs:
+        cand &= (G.cx - qx) * (G.cx - qx) + (G.cy - qy) * (G.cy - qy) >= d2
+    if not cand.any():
+        cand = (d2 > P.Rs**2) & ok
+        if not cand.any():
+            cand = ok if ok.any() else np.ones(G.size, bool)
+    lam = np.where(cand, lam, -np.inf)
+    ties = np.flatnonzero(lam == lam.max())
+    c, s = math.cos(phi), math.sin(phi)
+    tx, ty = G.cx[ties] - px, G.cy[ties] - py
+    theta = np.arctan2(c * ty - s * tx, c * tx + s * ty)
+    keep = np.abs(theta) == np.abs(theta).min()
+    if keep.sum() > 1 and (theta[keep] < 0).any():
+        keep &= theta < 0
+    ties = ties[keep]
+    return int(ties[np.argmin(d2[ties])])
+
+
+def test_the_target_is_the_whole_grid_argmax_whatever_the_candidates():
+    """The benefit is computed on the candidates alone (a few cells in a dense swarm, most
+    of the grid when alone, the whole grid in the fallbacks): the chosen cell is the one the
+    whole-grid computation chooses, ties included (old maps: far cells tie exactly)."""
+    rng = np.random.default_rng(11)
+    seen = {"few": 0, "many": 0, "fallback": 0}
+    for case in range(300):
+        px, py = rng.uniform(0, 2000, 2)
+        k = int(rng.integers(0, 40))
+        spread = rng.choice([60.0, 200.0, 2000.0])
+        nbrs = [(float(qx), float(qy)) for qx, qy in np.clip(rng.normal((px, py), spread, (k, 2)), 0, 2000)]
+        tick = int(rng.integers(1, 5000))
+        stamps = rng.integers(0, tick + 2, G.size).astype(np.uint32) if case % 3 else _fresh(tick)
+        excluded = (rng.random(G.size) < 0.3) if case % 5 == 0 else None
+        if case % 17 == 0 and excluded is not None:
+            excluded[:] = True  # nothing allowed: the last fallback
+        prev = (float(rng.uniform(0, 2000)), float(rng.uniform(0, 2000)))
+        phi = float(rng.uniform(-math.pi, math.pi))
+        want = _whole_grid_target(stamps, tick, px, py, phi, prev, nbrs, excluded)
+        got = select_target(P, G, stamps, tick, px, py, phi, prev, nbrs, excluded)
+        assert got == want, case
+        d2 = (G.cx - px) ** 2 + (G.cy - py) ** 2
+        cand = d2 > P.Rs**2
+        for qx, qy in nbrs:
+            cand &= (G.cx - qx) ** 2 + (G.cy - qy) ** 2 >= d2
+        n = int(cand.sum())
+        seen["fallback" if n == 0 else "few" if 4 * n <= G.size else "many"] += 1
+    assert min(seen.values()) >= 10, seen  # every path of select_target was taken
