@@ -42,6 +42,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+# numpy 2 loads numpy.random on first use: 9–10 ms of CPU. Loaded here, with the agent, it is
+# part of start-up; left lazy, it fell in the first tick's step (the policy's generator),
+# where 50 agents doing it at once on 2 cores missed the 200 ms of a realtime tick 0.
+import numpy.random
+
 from .api import Context, Decision, Neighbour, Observation, steer, steer_to
 from .beacon import Beacon
 from .coverage import CoverageMap, Delta, DeltaDecoder, encode_delta
