@@ -94,6 +94,20 @@ EXIT_INCOMPLETE = 3  # the run ended, but not by its own end condition or not as
 STALL_S = 1.0  # this process not running for longer than this is a stall (SIGSTOP, starvation)
 ANSWERS_KEPT = 10_000  # answer_ms_p50: the median of each agent's last this many answers
 JITTER_KEPT = 100_000  # tick_jitter_ms_*: over the last this many ticks
+# realtime: a tick's answers are taken until its period ends less the time the world needs
+# for the next tick to start on time (learnt, decaying by RT_WORK_DECAY a tick, plus
+# RT_WORK_SLACK_S), and never less than (1 − RT_WORK_SHARE) of the period
+RT_WORK_SHARE = 0.25
+RT_WORK_SLACK_S = 0.002
+RT_WORK_DECAY = 0.98
+
+
+def answers_close(due: float, period: float, work: float) -> float:
+    """When a realtime world stops taking answers to the tick due at ``due``: early enough
+    that ending it and what follows (``work`` seconds) does not delay the next tick, and
+    never before (1 − RT_WORK_SHARE) of the period: a slow world cannot take the agents'
+    time."""
+    return due + period - min(RT_WORK_SHARE * period, max(work, 0.0) + RT_WORK_SLACK_S)
 REANNOUNCE_S = 0.5  # while final reports are missing, "ended" is sent again this often
 REPORT_CAP_S_PER_AGENT = 0.5  # the longest wait for final reports: report_grace_s + this per agent
 AFTER_STALL_S = 5.0  # token losses reported this soon after a stall may be this world's own lost link
@@ -740,23 +754,36 @@ class _World:
         t_start = loop.time()
         jitter = Recent(JITTER_KEPT)
         latest: dict[int, Answer] = {}
+        # how long before a period's end the world stops taking answers: the work of ending
+        # a tick (radio, kinematics, recording) and what else kept the next one from starting
+        # on time (the radio's timers firing, the machine's load), learnt from the ticks that
+        # started late, forgotten slowly (RT_WORK_DECAY a tick) when they start on time
+        work = end_work = 0.0
         for k in range(spec.max_ticks + 1):
             self.k = k
             due = t_start + k * period
             await asyncio.sleep(max(0.0, due - loop.time()))
-            jitter.add((loop.time() - due) * 1000.0)
+            late = loop.time() - due
+            jitter.add(late * 1000.0)
+            if k > 0:
+                work = min(RT_WORK_SHARE * period, max(RT_WORK_DECAY * work, end_work) + max(late, 0.0))
             for index, ev in sim.due_events_indexed(k):
                 await self._inject(k, ev, index)
             sim.deliver(k)  # nothing is queued in realtime: beacons go out by timers
             rec = self._send_ticks(k, {})
             fresh: dict[int, Answer] = {}
-            while loop.time() < due + period:
+            # answers are taken until the world must end the tick for the next to start on
+            # time: its own work (milliseconds, growing with the swarm) comes out of the
+            # period, not after it
+            close = answers_close(due, period, work)
+            while loop.time() < close:
                 try:
-                    async with asyncio.timeout(max(0.0, due + period - loop.time())):
+                    async with asyncio.timeout(max(0.0, close - loop.time())):
                         item = await self.control.get()
                 except TimeoutError:
                     break
                 self._dispatch(k, item, fresh)
+            ended = loop.time()
             self._drain(k, fresh)
             if self.link_lost and self.recovering is None and self.tg is not None:
                 # the clock goes on (UAVs fly their last commands); who is really gone is
@@ -769,6 +796,7 @@ class _World:
                        for i, a in latest.items()}
             m, end = sim.end_tick(k, answers)
             self._telemetry(k, m)
+            end_work = loop.time() - ended
             if end:
                 sim.extra["tick_jitter_ms_p50"] = round(float(np.percentile(jitter.values(), 50)), 3)
                 sim.extra["tick_jitter_ms_p99"] = round(float(np.percentile(jitter.values(), 99)), 3)

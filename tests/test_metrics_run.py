@@ -560,3 +560,17 @@ def test_after_a_stall_the_world_marks_lost_only_agents_two_complete_answers_mis
     asyncio.run(w._recover())
     assert not w.link_lost
     assert sorted(i for i, v in w.roster.views.items() if v.state != "active") == lost
+
+
+def test_a_realtime_tick_stops_taking_answers_early_enough_for_the_world_to_end_it():
+    """The world ends a realtime tick (radio, kinematics, recording) inside its period, so
+    the next tick starts on time: answers are taken until the period's end less the work
+    of the last ticks, but a slow world never takes more than a quarter of the period."""
+    from sim_world.world_proc import RT_WORK_SHARE, RT_WORK_SLACK_S, answers_close
+
+    due, period = 100.0, 0.2
+    assert answers_close(due, period, 0.0) == pytest.approx(due + period - RT_WORK_SLACK_S)
+    assert answers_close(due, period, 0.010) == pytest.approx(due + period - 0.010 - RT_WORK_SLACK_S)
+    assert answers_close(due, period, 5.0) == pytest.approx(due + (1 - RT_WORK_SHARE) * period)
+    assert answers_close(due, period, -1.0) == pytest.approx(due + period - RT_WORK_SLACK_S)
+    assert due < answers_close(due, period / 4, 0.04) < due + period / 4  # at 4× speed too
