@@ -95,11 +95,22 @@ STALL_S = 1.0  # this process not running for longer than this is a stall (SIGST
 ANSWERS_KEPT = 10_000  # answer_ms_p50: the median of each agent's last this many answers
 JITTER_KEPT = 100_000  # tick_jitter_ms_*: over the last this many ticks
 # realtime: a tick's answers are taken until its period ends less the time the world needs
-# for the next tick to start on time (learnt, decaying by RT_WORK_DECAY a tick, plus
-# RT_WORK_SLACK_S), and never less than (1 − RT_WORK_SHARE) of the period
+# for the next tick to start on time (next_margin, plus RT_WORK_SLACK_S), and never less
+# than (1 − RT_WORK_SHARE) of the period
 RT_WORK_SHARE = 0.25
 RT_WORK_SLACK_S = 0.002
-RT_WORK_DECAY = 0.98
+RT_WORK_DECAY = 0.98  # a margin no tick needed shrinks by 2 % a tick
+RT_LATE_S = 0.001  # a tick starting later than this says the margin was too small
+
+
+def next_margin(margin: float, end_work: float, late: float, period: float) -> float:
+    """The margin for the next close, from the one just used (``margin``), the time the world
+    took to end the last tick (``end_work``) and how late the tick after it started
+    (``late``). A late start means the margin needed was ``margin + late``: it is raised to
+    that. An on-time start says nothing more: the margin decays, never below ``end_work``.
+    At most RT_WORK_SHARE of the period."""
+    needed = margin + late if late > RT_LATE_S else 0.0
+    return min(RT_WORK_SHARE * period, max(RT_WORK_DECAY * margin, end_work, needed))
 
 
 def answers_close(due: float, period: float, work: float) -> float:
@@ -754,10 +765,7 @@ class _World:
         t_start = loop.time()
         jitter = Recent(JITTER_KEPT)
         latest: dict[int, Answer] = {}
-        # how long before a period's end the world stops taking answers: the work of ending
-        # a tick (radio, kinematics, recording) and what else kept the next one from starting
-        # on time (the radio's timers firing, the machine's load), learnt from the ticks that
-        # started late, forgotten slowly (RT_WORK_DECAY a tick) when they start on time
+        # how long before a period's end the world stops taking answers (next_margin)
         work = end_work = 0.0
         for k in range(spec.max_ticks + 1):
             self.k = k
@@ -766,7 +774,7 @@ class _World:
             late = loop.time() - due
             jitter.add(late * 1000.0)
             if k > 0:
-                work = min(RT_WORK_SHARE * period, max(RT_WORK_DECAY * work, end_work) + max(late, 0.0))
+                work = next_margin(work, end_work, late, period)
             for index, ev in sim.due_events_indexed(k):
                 await self._inject(k, ev, index)
             sim.deliver(k)  # nothing is queued in realtime: beacons go out by timers

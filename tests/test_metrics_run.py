@@ -574,3 +574,21 @@ def test_a_realtime_tick_stops_taking_answers_early_enough_for_the_world_to_end_
     assert answers_close(due, period, 5.0) == pytest.approx(due + (1 - RT_WORK_SHARE) * period)
     assert answers_close(due, period, -1.0) == pytest.approx(due + period - RT_WORK_SLACK_S)
     assert due < answers_close(due, period / 4, 0.04) < due + period / 4  # at 4× speed too
+
+
+def test_the_realtime_margin_rises_to_what_a_late_tick_needed_and_decays_without_ratcheting():
+    from sim_world.world_proc import RT_LATE_S, RT_WORK_DECAY, RT_WORK_SHARE, next_margin
+
+    period = 0.2
+    # a tick that started 10 ms late: the margin just used was 10 ms too small
+    assert next_margin(0.004, 0.003, 0.010, period) == pytest.approx(0.014)
+    # on time: it decays, but never below the work of ending the last tick
+    assert next_margin(0.014, 0.003, 0.0, period) == pytest.approx(0.014 * RT_WORK_DECAY)
+    assert next_margin(0.00305, 0.003, 0.0, period) == pytest.approx(0.003)
+    # never more than a quarter of the period, however late
+    assert next_margin(0.04, 0.01, 1.0, period) == pytest.approx(RT_WORK_SHARE * period)
+    # a lateness within the scheduler's noise, every tick, does not ratchet the margin up
+    m = 0.004
+    for _ in range(2000):
+        m = next_margin(m, 0.003, RT_LATE_S * 0.8, period)
+    assert m == pytest.approx(0.003)
