@@ -101,6 +101,9 @@ RT_WORK_SHARE = 0.25
 RT_WORK_SLACK_S = 0.002
 RT_WORK_DECAY = 0.98  # a margin no tick needed shrinks by 2 % a tick
 RT_LATE_S = 0.001  # a tick starting later than this says the margin was too small
+REANNOUNCE_S = 0.5  # while final reports are missing, "ended" is sent again this often
+REPORT_CAP_S_PER_AGENT = 0.5  # the longest wait for final reports: report_grace_s + this per agent
+AFTER_STALL_S = 5.0  # token losses reported this soon after a stall may be this world's own lost link
 
 
 def next_margin(margin: float, end_work: float, late: float, period: float) -> float:
@@ -119,9 +122,6 @@ def answers_close(due: float, period: float, work: float) -> float:
     never before (1 − RT_WORK_SHARE) of the period: a slow world cannot take the agents'
     time."""
     return due + period - min(RT_WORK_SHARE * period, max(work, 0.0) + RT_WORK_SLACK_S)
-REANNOUNCE_S = 0.5  # while final reports are missing, "ended" is sent again this often
-REPORT_CAP_S_PER_AGENT = 0.5  # the longest wait for final reports: report_grace_s + this per agent
-AFTER_STALL_S = 5.0  # token losses reported this soon after a stall may be this world's own lost link
 
 
 @dataclass(frozen=True, slots=True)
