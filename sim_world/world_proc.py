@@ -95,33 +95,49 @@ STALL_S = 1.0  # this process not running for longer than this is a stall (SIGST
 ANSWERS_KEPT = 10_000  # answer_ms_p50: the median of each agent's last this many answers
 JITTER_KEPT = 100_000  # tick_jitter_ms_*: over the last this many ticks
 # realtime: a tick's answers are taken until its period ends less the time the world needs
-# for the next tick to start on time (next_margin, plus RT_WORK_SLACK_S), and never less
-# than (1 − RT_WORK_SHARE) of the period
+# for the next tick to start on time (RealtimeMargin)
 RT_WORK_SHARE = 0.25
 RT_WORK_SLACK_S = 0.002
 RT_WORK_DECAY = 0.98  # a margin no tick needed shrinks by 2 % a tick
-RT_LATE_S = 0.001  # a tick starting later than this says the margin was too small
 REANNOUNCE_S = 0.5  # while final reports are missing, "ended" is sent again this often
 REPORT_CAP_S_PER_AGENT = 0.5  # the longest wait for final reports: report_grace_s + this per agent
 AFTER_STALL_S = 5.0  # token losses reported this soon after a stall may be this world's own lost link
 
 
-def next_margin(margin: float, end_work: float, late: float, period: float) -> float:
-    """The margin for the next close, from the one just used (``margin``), the time the world
-    took to end the last tick (``end_work``) and how late the tick after it started
-    (``late``). A late start means the margin needed was ``margin + late``: it is raised to
-    that. An on-time start says nothing more: the margin decays, never below ``end_work``.
-    At most RT_WORK_SHARE of the period."""
-    needed = margin + late if late > RT_LATE_S else 0.0
-    return min(RT_WORK_SHARE * period, max(RT_WORK_DECAY * margin, end_work, needed))
+class RealtimeMargin:
+    """How long before a realtime period ends the world stops taking answers, so that the
+    next tick starts on time (a sans-I/O piece: the loop feeds it what it measured).
 
+    Two things fall between a close and the next tick: the world's own work (ending the
+    tick: radio, kinematics, recording; and the radio's timers, which with a latency of
+    whole ticks all fire there), measured; and whatever still made the tick start late (the
+    agents woken by that radio hold the cores), seen as lateness. Each is the largest of the
+    last ticks', forgotten by RT_WORK_DECAY a tick, and the margin is their sum plus
+    RT_WORK_SLACK_S, at most RT_WORK_SHARE of the period. Neither is added to itself: a
+    lateness that no margin removes (a starved machine) keeps the margin at that lateness
+    instead of raising it tick after tick."""
 
-def answers_close(due: float, period: float, work: float) -> float:
-    """When a realtime world stops taking answers to the tick due at ``due``: early enough
-    that ending it and what follows (``work`` seconds) does not delay the next tick, and
-    never before (1 − RT_WORK_SHARE) of the period: a slow world cannot take the agents'
-    time."""
-    return due + period - min(RT_WORK_SHARE * period, max(work, 0.0) + RT_WORK_SLACK_S)
+    __slots__ = ("busy", "late", "period")
+
+    def __init__(self, period: float) -> None:
+        self.period = period
+        self.busy = 0.0
+        self.late = 0.0
+
+    def observe(self, busy: float, late: float) -> None:
+        """The world's work since the last close (``busy``), and how late the tick after it
+        started (``late``), both in seconds."""
+        self.busy = max(RT_WORK_DECAY * self.busy, busy, 0.0)
+        self.late = max(RT_WORK_DECAY * self.late, late, 0.0)
+
+    @property
+    def margin(self) -> float:
+        return min(RT_WORK_SHARE * self.period, self.busy + self.late + RT_WORK_SLACK_S)
+
+    def close(self, due: float) -> float:
+        """When to stop taking answers to the tick due at ``due``: never before
+        (1 − RT_WORK_SHARE) of its period, so a slow world cannot take the agents' time."""
+        return due + self.period - self.margin
 
 
 @dataclass(frozen=True, slots=True)
@@ -757,16 +773,24 @@ class _World:
         period = spec.params.T / self.cfg.speed
         sim.radio.realtime = True
 
+        radio_s = 0.0  # time spent in the radio's timers since the last tick started
+
+        def put(pub: zenoh.Publisher, payload: bytes) -> None:
+            nonlocal radio_s
+            t0 = time.perf_counter()
+            pub.put(payload)
+            radio_s += time.perf_counter() - t0
+
         def route(j: int, b: Beacon, delay_s: float) -> None:
             payload = encode(RadioMsg(j, b, self.zid))
-            loop.call_later(delay_s / self.cfg.speed, self._pub("radio", j).put, payload)
+            loop.call_later(delay_s / self.cfg.speed, put, self._pub("radio", j), payload)
 
         sim.on_route = route
         t_start = loop.time()
         jitter = Recent(JITTER_KEPT)
         latest: dict[int, Answer] = {}
-        # how long before a period's end the world stops taking answers (next_margin)
-        work = end_work = 0.0
+        margin = RealtimeMargin(period)
+        end_work = 0.0
         for k in range(spec.max_ticks + 1):
             self.k = k
             due = t_start + k * period
@@ -774,7 +798,8 @@ class _World:
             late = loop.time() - due
             jitter.add(late * 1000.0)
             if k > 0:
-                work = next_margin(work, end_work, late, period)
+                margin.observe(end_work + radio_s, late)
+            radio_s = 0.0
             for index, ev in sim.due_events_indexed(k):
                 await self._inject(k, ev, index)
             sim.deliver(k)  # nothing is queued in realtime: beacons go out by timers
@@ -783,7 +808,7 @@ class _World:
             # answers are taken until the world must end the tick for the next to start on
             # time: its own work (milliseconds, growing with the swarm) comes out of the
             # period, not after it
-            close = answers_close(due, period, work)
+            close = margin.close(due)
             while loop.time() < close:
                 try:
                     async with asyncio.timeout(max(0.0, close - loop.time())):

@@ -565,30 +565,36 @@ def test_after_a_stall_the_world_marks_lost_only_agents_two_complete_answers_mis
 def test_a_realtime_tick_stops_taking_answers_early_enough_for_the_world_to_end_it():
     """The world ends a realtime tick (radio, kinematics, recording) inside its period, so
     the next tick starts on time: answers are taken until the period's end less the work
-    of the last ticks, but a slow world never takes more than a quarter of the period."""
-    from sim_world.world_proc import RT_WORK_SHARE, RT_WORK_SLACK_S, answers_close
+    and lateness of the last ticks, but never less than three quarters of the period."""
+    from sim_world.world_proc import RT_WORK_DECAY, RT_WORK_SHARE, RT_WORK_SLACK_S, RealtimeMargin
 
     due, period = 100.0, 0.2
-    assert answers_close(due, period, 0.0) == pytest.approx(due + period - RT_WORK_SLACK_S)
-    assert answers_close(due, period, 0.010) == pytest.approx(due + period - 0.010 - RT_WORK_SLACK_S)
-    assert answers_close(due, period, 5.0) == pytest.approx(due + (1 - RT_WORK_SHARE) * period)
-    assert answers_close(due, period, -1.0) == pytest.approx(due + period - RT_WORK_SLACK_S)
-    assert due < answers_close(due, period / 4, 0.04) < due + period / 4  # at 4× speed too
+    m = RealtimeMargin(period)
+    assert m.close(due) == pytest.approx(due + period - RT_WORK_SLACK_S)  # the first tick
+    m.observe(0.010, 0.0)  # a busier tick counts at once
+    assert m.close(due) == pytest.approx(due + period - 0.010 - RT_WORK_SLACK_S)
+    m.observe(0.002, 0.004)  # then it is forgotten slowly; a late start adds its lateness
+    assert m.margin == pytest.approx(0.010 * RT_WORK_DECAY + 0.004 + RT_WORK_SLACK_S)
+    m.observe(5.0, 5.0)  # a stall: the agents keep three quarters of the period
+    assert m.close(due) == pytest.approx(due + (1 - RT_WORK_SHARE) * period)
+    fast = RealtimeMargin(period / 4)  # at 4× speed too
+    fast.observe(1.0, 0.0)
+    assert due < fast.close(due) < due + period / 4
+    neg = RealtimeMargin(period)
+    neg.observe(-1.0, -1.0)  # a clock read twice, early: nothing learnt
+    assert neg.margin == pytest.approx(RT_WORK_SLACK_S)
 
 
-def test_the_realtime_margin_rises_to_what_a_late_tick_needed_and_decays_without_ratcheting():
-    from sim_world.world_proc import RT_LATE_S, RT_WORK_DECAY, RT_WORK_SHARE, next_margin
+def test_the_realtime_margin_does_not_ratchet_on_a_lateness_it_cannot_remove():
+    """A starved machine starts every tick a little late whatever the margin: the margin
+    then stays at that lateness plus the work, instead of growing by it every tick."""
+    from sim_world.world_proc import RT_WORK_SLACK_S, RealtimeMargin
 
-    period = 0.2
-    # a tick that started 10 ms late: the margin just used was 10 ms too small
-    assert next_margin(0.004, 0.003, 0.010, period) == pytest.approx(0.014)
-    # on time: it decays, but never below the work of ending the last tick
-    assert next_margin(0.014, 0.003, 0.0, period) == pytest.approx(0.014 * RT_WORK_DECAY)
-    assert next_margin(0.00305, 0.003, 0.0, period) == pytest.approx(0.003)
-    # never more than a quarter of the period, however late
-    assert next_margin(0.04, 0.01, 1.0, period) == pytest.approx(RT_WORK_SHARE * period)
-    # a lateness within the scheduler's noise, every tick, does not ratchet the margin up
-    m = 0.004
-    for _ in range(2000):
-        m = next_margin(m, 0.003, RT_LATE_S * 0.8, period)
-    assert m == pytest.approx(0.003)
+    m = RealtimeMargin(0.2)
+    rng = np.random.default_rng(5)
+    for _ in range(5000):
+        m.observe(float(rng.uniform(0.001, 0.006)), float(rng.uniform(0.0, 0.003)))
+        assert m.margin <= 0.006 + 0.003 + RT_WORK_SLACK_S
+    for _ in range(600):  # a calm machine: it comes back down to the work alone
+        m.observe(0.002, 0.0)
+    assert m.margin == pytest.approx(0.002 + RT_WORK_SLACK_S, abs=1e-6)
