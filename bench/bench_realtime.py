@@ -28,9 +28,10 @@ def main() -> None:
     misses = sum(s["deadline_misses"].values())
     answers = s["ticks"] * a.uavs
     print(f"# realtime {a.speed:g}×, {a.uavs} agents, {a.seconds:g} s simulated — {machine()}")
-    print(table(["agents", "ticks", "period ms", "wall s", "jitter p50 ms", "jitter p99 ms", "missed answers"],
+    print(table(["agents", "ticks", "period ms", "wall s", "jitter p50 ms", "jitter p99 ms", "missed answers",
+                 "late commands"],
                 [[a.uavs, s["ticks"], f"{period_ms:.0f}", f"{s['wall_s']:.1f}", s["tick_jitter_ms_p50"],
-                  s["tick_jitter_ms_p99"], f"{misses} / {answers}"]]))
+                  s["tick_jitter_ms_p99"], f"{misses} / {answers}", s["late_commands"]]]))
 
 
 if __name__ == "__main__":

@@ -374,9 +374,10 @@ class _World:
             sim.incident("two answers from one agent's process for one tick (a forged or duplicated sender)")
             self.rejected.add("command: a second answer for an answered tick")
             return None
-        if lockstep and msg.tick != k:
+        if msg.tick != k:  # an answer for a past tick: counted in both clocks
             view.late += 1
-            return None
+            if lockstep:
+                return None  # lockstep: not taken; realtime: the newest command holds
         self.answered[uav] = msg.tick
         self.answer_bytes[uav] = r.payload
         if self._tick_sent_at is not None:

@@ -598,3 +598,38 @@ def test_the_realtime_margin_does_not_ratchet_on_a_lateness_it_cannot_remove():
     for _ in range(600):  # a calm machine: it comes back down to the work alone
         m.observe(0.002, 0.0)
     assert m.margin == pytest.approx(0.002 + RT_WORK_SLACK_S, abs=1e-6)
+
+
+@pytest.mark.parametrize("clock", ["lockstep", "realtime"])
+def test_an_answer_for_a_past_tick_is_counted_late_in_both_clocks(tmp_path, clock):
+    """``late_commands`` counts answers for a past tick whichever the clock: lockstep drops
+    them (the tick is exact); realtime flies them, the newest command holding, and a fresh
+    answer for the tick then replaces it."""
+    from antiflock_agents.beacon import Beacon
+    from antiflock_agents.bus import Received
+    from antiflock_agents.wire import CommandMsg
+    from sim_world.world import WorldSim
+    from sim_world.world_proc import WorldConfig, _World
+
+    class Bus:
+        zid = "fedcba9876543210"
+
+    spec = MissionSpec(uavs=1, seed=1, duration_s=1.0, stop_coverage=None)
+    w = _World(spec, WorldConfig("r1", tmp_path, clock=clock), Bus(), threading.Event())  # type: ignore[arg-type]
+    w.sim = WorldSim(spec, None, "zenoh")
+    zid = "00000000000000a0"
+    w.roster.token(0, zid, True, 0)
+
+    def command(tick: int, turn: float) -> Received:
+        b = Beacon(0, tick, *w.sim.sent_pose(0), 1, True, (), b"\x01\x90")
+        return Received(w.keys.command(0), encode(CommandMsg(0, tick, turn, 0.0, 0.0, 0, b, zid)))
+
+    answers: dict = {}
+    took = w._on_command(5, command(4, 0.1), answers)  # answers tick 4 during tick 5
+    assert w.extra()["late_commands"] == 1
+    if clock == "lockstep":
+        assert took is None and answers == {}
+    else:
+        assert took == 0 and answers[0].w == 0.1
+        assert w._on_command(5, command(5, 0.2), answers) == 0 and answers[0].w == 0.2
+        assert w.extra()["late_commands"] == 1
