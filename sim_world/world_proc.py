@@ -125,10 +125,14 @@ class RealtimeMargin:
         self.late = 0.0
 
     def observe(self, busy: float, late: float) -> None:
-        """The world's work since the last close (``busy``), and how late the tick after it
-        started (``late``), both in seconds."""
-        self.busy = max(RT_WORK_DECAY * self.busy, busy, 0.0)
-        self.late = max(RT_WORK_DECAY * self.late, late, 0.0)
+        """The world's work in the last period that may fall after a close (``busy``: ending
+        the tick and the radio's timers; with a latency not in whole ticks some timers fire
+        in the answer window, so this overestimates), and how late the tick after it started
+        (``late``), both in seconds. Each is kept at most at the cap: a stall of seconds is
+        forgotten as fast as a cap's worth of work."""
+        cap = RT_WORK_SHARE * self.period
+        self.busy = min(cap, max(RT_WORK_DECAY * self.busy, busy, 0.0))
+        self.late = min(cap, max(RT_WORK_DECAY * self.late, late, 0.0))
 
     @property
     def margin(self) -> float:
@@ -374,7 +378,10 @@ class _World:
             sim.incident("two answers from one agent's process for one tick (a forged or duplicated sender)")
             self.rejected.add("command: a second answer for an answered tick")
             return None
-        if msg.tick != k:  # an answer for a past tick: counted in both clocks
+        if msg.tick > k:  # no agent can answer a tick not yet sent: forged
+            self.rejected.add("command: for a tick not yet sent")
+            return None
+        if msg.tick < k:  # an answer for a past tick: counted in both clocks
             view.late += 1
             if lockstep:
                 return None  # lockstep: not taken; realtime: the newest command holds

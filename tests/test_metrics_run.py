@@ -588,7 +588,7 @@ def test_a_realtime_tick_stops_taking_answers_early_enough_for_the_world_to_end_
 def test_the_realtime_margin_does_not_ratchet_on_a_lateness_it_cannot_remove():
     """A starved machine starts every tick a little late whatever the margin: the margin
     then stays at that lateness plus the work, instead of growing by it every tick."""
-    from sim_world.world_proc import RT_WORK_SLACK_S, RealtimeMargin
+    from sim_world.world_proc import RT_WORK_SHARE, RT_WORK_SLACK_S, RealtimeMargin
 
     m = RealtimeMargin(0.2)
     rng = np.random.default_rng(5)
@@ -598,6 +598,10 @@ def test_the_realtime_margin_does_not_ratchet_on_a_lateness_it_cannot_remove():
     for _ in range(600):  # a calm machine: it comes back down to the work alone
         m.observe(0.002, 0.0)
     assert m.margin == pytest.approx(0.002 + RT_WORK_SLACK_S, abs=1e-6)
+    m.observe(10.0, 10.0)  # a 10 s stall is remembered as no more than the cap
+    for _ in range(100):  # 20 s of wall time at speed 1 (uncapped, it would still be at the cap)
+        m.observe(0.002, 0.0)
+    assert m.margin < 0.5 * RT_WORK_SHARE * 0.2
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
@@ -625,6 +629,11 @@ def test_an_answer_for_a_past_tick_is_counted_late_in_both_clocks(tmp_path, cloc
         return Received(w.keys.command(0), encode(CommandMsg(0, tick, turn, 0.0, 0.0, 0, b, zid)))
 
     answers: dict = {}
+    # an answer for a tick not yet sent is forged: rejected, neither late nor taken, and it
+    # does not stand in the way of the real answers
+    assert w._on_command(5, command(1000, 0.3), answers) is None and answers == {}
+    assert w.rejected.as_dict() == {"command: for a tick not yet sent": 1}
+    assert w.extra()["late_commands"] == 0
     took = w._on_command(5, command(4, 0.1), answers)  # answers tick 4 during tick 5
     assert w.extra()["late_commands"] == 1
     if clock == "lockstep":
