@@ -117,14 +117,8 @@ def select_target(params: Params, grid: Grid, stamps: npt.NDArray[np.uint32], ti
         # (which removes the most) on the whole grid, the next ones on the cells still
         # candidates, and once those are few, all the rest at once
         near = sorted(neighbours, key=lambda q: (q[0] - px) ** 2 + (q[1] - py) ** 2)
-        qx, qy = near[0]
-        e, f = ws.a, ws.b
-        np.subtract(grid.cx, qx, out=e)
-        np.multiply(e, e, out=e)
-        np.subtract(grid.cy, qy, out=f)
-        np.multiply(f, f, out=f)
-        np.add(e, f, out=e)
-        np.greater_equal(e, d2, out=ws.tmpb)
+        _d2_into(ws.a, ws.b, grid, *near[0])  # squared distance to the nearest neighbour
+        np.greater_equal(ws.a, d2, out=ws.tmpb)
         np.logical_and(cand, ws.tmpb, out=ws.tmpb)
         idx = np.flatnonzero(ws.tmpb)
         rest = near[1:]
