@@ -59,6 +59,7 @@ from .stopping import install_stop_signals, remove_stop_signals
 from .wire import (
     JSON,
     MSGPACK,
+    RADIO_BATCH_BYTES,
     CommandMsg,
     ReportMsg,
     StatusMsg,
@@ -234,7 +235,9 @@ class _Agent:
     async def claim(self) -> None:
         k, uav = self.keys, self.cfg.uav
         self.bus.subscribe(k.tick(uav), self.ticks, max_payload=64 * 1024 * 1024)
-        self.bus.subscribe(k.radio(uav), self.radio, max_payload=self.max_message)
+        # a radio message holds the beacons one timer delivers: up to RADIO_BATCH_BYTES of
+        # them, or one beacon alone, which a world takes only in a command of max_message
+        self.bus.subscribe(k.radio(uav), self.radio, max_payload=RADIO_BATCH_BYTES + self.max_message)
         self.bus.subscribe(k.world_status, self.control, max_payload=4096)  # type: ignore[arg-type]
         self.bus.watch_liveliness(k.all_worlds_alive, self.control)  # type: ignore[arg-type]
         self.cmd_pub = self.bus.publisher(k.command(uav), MSGPACK)
@@ -297,6 +300,8 @@ class _Agent:
             if len(ticks) < len(msgs):  # two messages for one tick in one batch
                 self.suspect("tick: a second message for a tick already seen")
             inbox = [b for m in msgs for b in m.beacons]
+            while not self.radio.empty():  # what arrived before this tick is heard at it, whichever task woke first
+                self._take_radio(self.radio.get_nowait())
             if self.pending_radio:
                 if newest.realtime:
                     inbox += self.pending_radio
@@ -323,20 +328,22 @@ class _Agent:
             if newest.tick % self.cfg.telemetry_every == 0:
                 self.publish_telemetry()
 
+    def _take_radio(self, r: Received) -> None:
+        try:
+            m = decode_radio(r.payload, self.cfg.uav, self.max_uav)
+        except ProtocolError as exc:
+            self.reject(exc)
+            return
+        if m.world != self.world:
+            self.reject("radio: not from this agent's world")
+        elif len(self.pending_radio) + len(m.beacons) > 10_000:
+            self.reject("radio: more beacons than one tick can take")
+        else:
+            self.pending_radio.extend(m.beacons)
+
     async def radio_loop(self) -> None:
         while True:
-            r = await self.radio.get()
-            try:
-                m = decode_radio(r.payload, self.cfg.uav, self.max_uav)
-            except ProtocolError as exc:
-                self.reject(exc)
-                continue
-            if m.world != self.world:
-                self.reject("radio: not from this agent's world")
-            elif len(self.pending_radio) >= 10_000:
-                self.reject("radio: more beacons than one tick can take")
-            else:
-                self.pending_radio.append(m.beacon)
+            self._take_radio(await self.radio.get())
 
     # -- the world ------------------------------------------------------------------------
 

@@ -34,6 +34,7 @@ __all__ = [
     "MAX_PAYLOAD",
     "MAX_TELEMETRY",
     "MSGPACK",
+    "RADIO_BATCH_BYTES",
     "SCHEMA_VERSION",
     "SUPERVISOR_ACTIONS",
     "CommandMsg",
@@ -55,17 +56,21 @@ __all__ = [
     "decode_tick",
     "encode",
     "encode_payload",
+    "encode_radio",
+    "pack_beacon",
 ]
 
-# 6: the final report carries the agent's neighbour-age histogram; 5: a dense delta is sent as
+# 7: a radio message carries every beacon one timer delivers to its UAV (a list); 6: the final
+# report carries the agent's neighbour-age histogram; 5: a dense delta is sent as
 # ages (form 0x03); 4: beacons carry a custom payload; 3: messages name the sending (or bound)
 # process by its Zenoh id
-SCHEMA_VERSION = 6
+SCHEMA_VERSION = 7
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 MAX_PAYLOAD = 8 * 1024 * 1024  # any msgpack message
 MAX_UAV = 100_000
 MAX_BEACONS = 10_000
+RADIO_BATCH_BYTES = 1024 * 1024  # a world starts another radio message to the same UAV beyond this
 MAX_DELTA = 4 * 1024 * 1024
 MAX_TICK = 2**40  # far beyond any mission; keeps stamps (tick + 1) inside uint32 only with the mission's own bound
 MAX_TELEMETRY = 16 * 1024  # one agent's JSON telemetry
@@ -137,10 +142,11 @@ class ReportMsg:
 
 @dataclass(frozen=True, slots=True)
 class RadioMsg:
-    """World → agent ``uav`` in realtime mode: one beacon, delivered after its radio delay."""
+    """World → agent ``uav`` in realtime mode: the beacons whose radio delay ends at one
+    instant (one timer of the world), in the order they were sent."""
 
     uav: int
-    beacon: Beacon
+    beacons: tuple[Beacon, ...]
     world: str
 
 
@@ -280,10 +286,32 @@ def encode(msg: TickMsg | CommandMsg | StatusMsg | ReportMsg | RadioMsg | Superv
         body = [SCHEMA_VERSION, T_REPORT, msg.uav, msg.tick, msg.digest, msg.map, msg.agent, list(msg.ages),
                 msg.age_sum]
     elif isinstance(msg, RadioMsg):
-        body = [SCHEMA_VERSION, T_RADIO, msg.uav, _beacon_list(msg.beacon), msg.world]
+        body = [SCHEMA_VERSION, T_RADIO, msg.uav, [_beacon_list(b) for b in msg.beacons], msg.world]
     else:  # local misuse
         raise TypeError(f"not a message: {msg!r}")
     return msgpack.packb(body, use_bin_type=True)
+
+
+def pack_beacon(b: Beacon) -> bytes:
+    """One beacon as msgpack, for :func:`encode_radio`: a broadcast reaches many receivers
+    and is packed once."""
+    return msgpack.packb(_beacon_list(b), use_bin_type=True)
+
+
+def _array_header(n: int) -> bytes:
+    if n < 16:
+        return bytes((0x90 | n,))
+    if n < 2**16:
+        return b"\xdc" + n.to_bytes(2, "big")
+    return b"\xdd" + n.to_bytes(4, "big")
+
+
+def encode_radio(uav: int, packed: list[bytes], world: str) -> bytes:
+    """``encode(RadioMsg(uav, beacons, world))``, byte for byte, from the beacons already
+    packed by :func:`pack_beacon`."""
+    head = msgpack.packb([SCHEMA_VERSION, T_RADIO, uav], use_bin_type=True)
+    return b"".join((_array_header(5), head[1:], _array_header(len(packed)), *packed,
+                     msgpack.packb(world, use_bin_type=True)))
 
 
 # --- validation -------------------------------------------------------------------
@@ -443,7 +471,11 @@ def decode_radio(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV
     b = _unpack(data, T_RADIO, 5)
     uav = _int(b[2], "radio.uav", 0, max_uav)
     _key_uav(uav, key_uav, T_RADIO)
-    return RadioMsg(uav, _beacon(b[3], "radio.beacon", max_uav), _zid(b[4], "radio.world"))
+    # one instant delivers at most one beacon of each other UAV
+    if not isinstance(b[3], list) or not 0 < len(b[3]) <= min(MAX_BEACONS, max_uav + 1):
+        raise _bad("radio.beacons", "not a list of 1 beacon to one per UAV")
+    beacons = tuple(_beacon(v, "radio.beacon", max_uav) for v in b[3])
+    return RadioMsg(uav, beacons, _zid(b[4], "radio.world"))
 
 
 def decode_supervisor_request(data: bytes, max_uav: int = MAX_UAV) -> SupervisorRequest:

@@ -1,5 +1,6 @@
 """Realtime tick pacing: 20 agents at 1× — tick start jitter against the wall clock,
-and how many agent answers missed their tick."""
+how many agent answers missed their tick, and how old the neighbours an agent decided with
+were (a beacon's radio delay, in ticks, shows in it: one tick by default)."""
 
 from __future__ import annotations
 
@@ -29,9 +30,10 @@ def main() -> None:
     answers = s["ticks"] * a.uavs
     print(f"# realtime {a.speed:g}×, {a.uavs} agents, {a.seconds:g} s simulated — {machine()}")
     print(table(["agents", "ticks", "period ms", "wall s", "jitter p50 ms", "jitter p99 ms", "missed answers",
-                 "late commands"],
+                 "late commands", "neighbour age ticks mean / p99"],
                 [[a.uavs, s["ticks"], f"{period_ms:.0f}", f"{s['wall_s']:.1f}", s["tick_jitter_ms_p50"],
-                  s["tick_jitter_ms_p99"], f"{misses} / {answers}", s["late_commands"]]]))
+                  s["tick_jitter_ms_p99"], f"{misses} / {answers}", s["late_commands"],
+                  f"{s['neighbour_age_ticks_mean']:.2f} / {s['neighbour_age_ticks_p99']}"]]))
 
 
 if __name__ == "__main__":

@@ -43,6 +43,7 @@ import asyncio
 import base64
 import contextlib
 import hashlib
+import itertools
 import json
 import logging
 import os
@@ -70,7 +71,7 @@ from antiflock_agents.wire import (
     JSON,
     MAX_TELEMETRY,
     MSGPACK,
-    RadioMsg,
+    RADIO_BATCH_BYTES,
     StatusMsg,
     SupervisorRequest,
     TickMsg,
@@ -79,6 +80,8 @@ from antiflock_agents.wire import (
     decode_report,
     decode_supervisor_reply,
     encode,
+    encode_radio,
+    pack_beacon,
 )
 
 from .checkpoint import Checkpoint, rebuild, state_digest, write_checkpoint
@@ -109,9 +112,9 @@ class RealtimeMargin:
     next tick starts on time (a sans-I/O piece: the loop feeds it what it measured).
 
     Two things fall between a close and the next tick: the world's own work (ending the
-    tick: radio, kinematics, recording; and the radio's timers, which with a latency of
-    whole ticks all fire there), measured; and whatever still made the tick start late (the
-    agents woken by that radio hold the cores), seen as lateness. Each is the largest of the
+    tick: radio, kinematics, recording; and publishing radio messages, none with a latency
+    of whole ticks, whose beacons go inside the ticks), measured; and whatever still made
+    the tick start late (agents still busy hold the cores), seen as lateness. Each is the largest of the
     last ticks', forgotten by RT_WORK_DECAY a tick, and the margin is their sum plus
     RT_WORK_SLACK_S, at most RT_WORK_SHARE of the period. Neither is added to itself: a
     lateness that no margin removes (a starved machine) keeps the margin at that lateness
@@ -126,8 +129,8 @@ class RealtimeMargin:
 
     def observe(self, busy: float, late: float) -> None:
         """The world's work in the last period that may fall after a close (``busy``: ending
-        the tick and the radio's timers; with a latency not in whole ticks some timers fire
-        in the answer window, so this overestimates), and how late the tick after it started
+        the tick and publishing radio messages; with a latency not in whole ticks some are
+        published in the answer window, so this overestimates), and how late the tick after it started
         (``late``), both in seconds. Each is kept at most at the cap: a stall of seconds is
         forgotten as fast as a cap's worth of work."""
         cap = RT_WORK_SHARE * self.period
@@ -142,6 +145,52 @@ class RealtimeMargin:
         """When to stop taking answers to the tick due at ``due``: never before
         (1 − RT_WORK_SHARE) of its period, so a slow world cannot take the agents' time."""
         return due + self.period - self.margin
+
+
+class RadioBatches:
+    """A realtime tick's radio deliveries, grouped (a sans-I/O piece: the radio's routes in,
+    deliveries out). Every beacon whose delay ends at the same instant reaches its receiver
+    at once, in the order the beacons were sent: in one ``RadioMsg`` per receiver (at most
+    ``limit`` bytes of beacons; a larger beacon goes alone), on one timer of the world, or,
+    arriving just as a tick starts, inside that tick's message. A broadcast is packed once
+    for all its receivers."""
+
+    __slots__ = ("_due", "_packed", "limit", "world")
+
+    def __init__(self, world: str, limit: int = RADIO_BATCH_BYTES) -> None:
+        self.world, self.limit = world, limit
+        self._due: dict[float, dict[int, list[Beacon]]] = {}
+        self._packed: dict[int, tuple[Beacon, bytes]] = {}
+
+    def add(self, uav: int, beacon: Beacon, delay_s: float) -> None:
+        """The radio delivers ``beacon`` to ``uav`` after ``delay_s``."""
+        self._due.setdefault(delay_s, {}).setdefault(uav, []).append(beacon)
+
+    def take(self) -> list[tuple[float, dict[int, list[Beacon]]]]:
+        """Everything added since the last call: per delay (in the order first seen), the
+        beacons per receiver."""
+        out, self._due = list(self._due.items()), {}
+        return out
+
+    def messages(self, per: dict[int, list[Beacon]]) -> list[tuple[int, bytes]]:
+        """The radio messages (receiver, payload) carrying ``per``, receivers in increasing order."""
+        msgs: list[tuple[int, bytes]] = []
+        for uav in sorted(per):
+            run: list[bytes] = []
+            size = 0
+            for b in per[uav]:
+                hit = self._packed.get(id(b))
+                if hit is None or hit[0] is not b:
+                    hit = self._packed[id(b)] = (b, pack_beacon(b))
+                part = hit[1]
+                if run and size + len(part) > self.limit:
+                    msgs.append((uav, encode_radio(uav, run, self.world)))
+                    run, size = [], 0
+                run.append(part)
+                size += len(part)
+            msgs.append((uav, encode_radio(uav, run, self.world)))
+        self._packed.clear()
+        return msgs
 
 
 @dataclass(frozen=True, slots=True)
@@ -259,8 +308,13 @@ class _World:
                                           "speed": self.cfg.speed}
         self._scenario_json = json.dumps(resolved).encode()
         self.bus.serve(k.world_scenario, self._scenario_json, JSON)  # agents without a scenario file ask
+        # declared now, not at the first tick: 100 declarations take 20 ms, and in realtime
+        # that made tick 1 start late
         for i in range(self.spec.uavs):
             self._pub("tick", i)
+            self._uav_pub(i)
+            if self.cfg.clock == "realtime":
+                self._pub("radio", i)
 
     def _pub(self, kind: str, i: int) -> zenoh.Publisher:
         """Per-UAV publishers, declared on first use (spawned UAVs get theirs late). To a UAV
@@ -780,69 +834,101 @@ class _World:
         sim, spec, loop = self.world, self.spec, asyncio.get_running_loop()
         period = spec.params.T / self.cfg.speed
         sim.radio.realtime = True
+        radio_s = 0.0  # time spent publishing radio messages since the last tick started
+        batches = RadioBatches(self.zid)
+        # deliveries in the air: number -> (when, messages, timer); and those that arrive just
+        # as a tick starts: tick -> receiver -> beacons, sent inside that tick (as in lockstep)
+        in_air: dict[int, tuple[float, list[tuple[int, bytes]], asyncio.TimerHandle]] = {}
+        at_tick: dict[int, dict[int, list[Beacon]]] = {}
+        numbers = itertools.count()
 
-        radio_s = 0.0  # time spent in the radio's timers since the last tick started
-
-        def put(pub: zenoh.Publisher, payload: bytes) -> None:
+        def deliver(n: int) -> None:
             nonlocal radio_s
+            _, msgs, _ = in_air.pop(n)
             t0 = time.perf_counter()
-            pub.put(payload)
+            for j, payload in msgs:
+                self._pub("radio", j).put(payload)
             radio_s += time.perf_counter() - t0
 
-        def route(j: int, b: Beacon, delay_s: float) -> None:
-            payload = encode(RadioMsg(j, b, self.zid))
-            loop.call_later(delay_s / self.cfg.speed, put, self._pub("radio", j), payload)
+        def arrived_by(t: float) -> None:
+            """Deliver now what arrives by ``t`` (a tick's start), its timer or not: a world
+            that starts a tick late must not send the tick before the beacons due at it (1 µs:
+            a delay of whole ticks, added in floating point, is due at the tick's start)."""
+            for n in sorted((n for n, (when, _, _) in in_air.items() if when <= t + 1e-6), key=lambda n: in_air[n][0]):
+                in_air[n][2].cancel()
+                deliver(n)
 
-        sim.on_route = route
+        sim.on_route = batches.add
         t_start = loop.time()
         jitter = Recent(JITTER_KEPT)
         latest: dict[int, Answer] = {}
         margin = RealtimeMargin(period)
         end_work = 0.0
-        for k in range(spec.max_ticks + 1):
-            self.k = k
-            due = t_start + k * period
-            await asyncio.sleep(max(0.0, due - loop.time()))
-            late = loop.time() - due
-            jitter.add(late * 1000.0)
-            if k > 0:
-                margin.observe(end_work + radio_s, late)
-            radio_s = 0.0
-            for index, ev in sim.due_events_indexed(k):
-                await self._inject(k, ev, index)
-            sim.deliver(k)  # nothing is queued in realtime: beacons go out by timers
-            rec = self._send_ticks(k, {})
-            fresh: dict[int, Answer] = {}
-            # answers are taken until the world must end the tick for the next to start on
-            # time: its own work (milliseconds, growing with the swarm) comes out of the
-            # period, not after it
-            close = margin.close(due)
-            while loop.time() < close:
-                try:
-                    async with asyncio.timeout(max(0.0, close - loop.time())):
-                        item = await self.control.get()
-                except TimeoutError:
-                    break
-                self._dispatch(k, item, fresh)
-            ended = loop.time()
-            self._drain(k, fresh)
-            if self.link_lost and self.recovering is None and self.tg is not None:
-                # the clock goes on (UAVs fly their last commands); who is really gone is
-                # settled once the link is back
-                self.recovering = self.tg.create_task(self._recover_realtime())
-            latest.update(fresh)
-            self._effects(k, self.roster.account(k, rec, fresh, sorted(sim.frozen)))
-            # the last command of each agent holds; a beacon is sent once
-            answers = {i: (fresh[i] if i in fresh else Answer(a.w, a.target_x, a.target_y, None))
-                       for i, a in latest.items()}
-            m, end = sim.end_tick(k, answers)
-            self._telemetry(k, m)
-            end_work = loop.time() - ended
-            if end:
-                sim.extra["tick_jitter_ms_p50"] = round(float(np.percentile(jitter.values(), 50)), 3)
-                sim.extra["tick_jitter_ms_p99"] = round(float(np.percentile(jitter.values(), 99)), 3)
-                return self._ending(end)
-        return "duration"
+        try:
+            for k in range(spec.max_ticks + 1):
+                self.k = k
+                due = t_start + k * period
+                await asyncio.sleep(max(0.0, due - loop.time()))
+                late = loop.time() - due
+                jitter.add(late * 1000.0)
+                if k > 0:
+                    margin.observe(end_work + radio_s, late)
+                radio_s = 0.0
+                for index, ev in sim.due_events_indexed(k):
+                    await self._inject(k, ev, index)
+                sim.deliver(k)  # nothing is queued in realtime: beacons go out by timers
+                arrived_by(due)
+                rec = self._send_ticks(k, at_tick.pop(k, {}))
+                fresh: dict[int, Answer] = {}
+                # answers are taken until the world must end the tick for the next to start
+                # on time: its own work (milliseconds, growing with the swarm) comes out of
+                # the period, not after it
+                close = margin.close(due)
+                while loop.time() < close:
+                    try:
+                        async with asyncio.timeout(max(0.0, close - loop.time())):
+                            item = await self.control.get()
+                    except TimeoutError:
+                        break
+                    self._dispatch(k, item, fresh)
+                ended = loop.time()
+                self._drain(k, fresh)
+                if self.link_lost and self.recovering is None and self.tg is not None:
+                    # the clock goes on (UAVs fly their last commands); who is really gone
+                    # is settled once the link is back
+                    self.recovering = self.tg.create_task(self._recover_realtime())
+                latest.update(fresh)
+                self._effects(k, self.roster.account(k, rec, fresh, sorted(sim.frozen)))
+                # the last command of each agent holds; a beacon is sent once
+                answers = {i: (fresh[i] if i in fresh else Answer(a.w, a.target_x, a.target_y, None))
+                           for i, a in latest.items()}
+                m, end = sim.end_tick(k, answers)
+                # a delay counts from the tick's own time, when its beacons were sent, as in
+                # lockstep: a beacon arriving by a tick's start is heard at that tick. Arriving
+                # just as one starts (a latency of whole ticks), it goes inside that tick;
+                # otherwise on the radio key, one timer per instant
+                for delay_s, per in batches.take():
+                    ticks = round(delay_s / spec.params.T)
+                    if ticks > 0 and abs(delay_s - ticks * spec.params.T) <= 1e-9:
+                        dst = at_tick.setdefault(k + ticks, {})
+                        for j, bs in per.items():
+                            dst.setdefault(j, []).extend(bs)
+                        continue
+                    n, when = next(numbers), due + delay_s / self.cfg.speed
+                    in_air[n] = (when, batches.messages(per), loop.call_at(when, deliver, n))
+                self._telemetry(k, m)
+                end_work = loop.time() - ended
+                if end:
+                    sim.extra["tick_jitter_ms_p50"] = round(float(np.percentile(jitter.values(), 50)), 3)
+                    sim.extra["tick_jitter_ms_p99"] = round(float(np.percentile(jitter.values(), 99)), 3)
+                    return self._ending(end)
+            return "duration"
+        finally:  # beacons still in the air when the run ends are not delivered
+            for _, _, timer in in_air.values():
+                timer.cancel()
+            in_air.clear()
+            at_tick.clear()
+            sim.on_route = None
 
     async def _recover_realtime(self) -> None:
         try:

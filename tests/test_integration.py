@@ -25,7 +25,7 @@ from antiflock_agents.beacon import Beacon
 from antiflock_agents.keys import RunKeys
 from antiflock_agents.mission import Event, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
-from antiflock_agents.wire import SCHEMA_VERSION, CommandMsg, RadioMsg, decode_radio, decode_tick, encode
+from antiflock_agents.wire import SCHEMA_VERSION, CommandMsg, decode_radio, decode_tick, encode
 from deploy.launcher import start_router
 from deploy.procs import python_cmd
 from sim_world.engine import InprocEngine
@@ -379,7 +379,8 @@ async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
     assert all(stamp is not None for _, _, stamp in bus.samples), "the router stamps what it forwards"
     assert len({stamp[0] for _, _, stamp in bus.samples if stamp}) == 1  # one clock: the router's
     sent: dict[tuple[int, int], int] = {}  # (uav, tick) -> when the world's tick k to it reached the router
-    radio: list[tuple[RadioMsg, int]] = []
+    radio: list[tuple[int, Beacon, int]] = []  # (receiver, beacon, when its message reached the router)
+    batches: list[tuple[int, set[int], int]] = []  # per radio message: receiver, ticks sent, beacons
     for key, payload, stamp in bus.samples:
         assert stamp is not None
         what, i = kind[key]
@@ -388,22 +389,62 @@ async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
             assert t.realtime and t.beacons == ()  # realtime: beacons travel only on the radio keys
             sent[(i, t.tick)] = stamp[1]
         else:
-            radio.append((decode_radio(payload, i), stamp[1]))
+            m = decode_radio(payload, i)
+            radio += [(m.uav, b, stamp[1]) for b in m.beacons]
+            batches.append((m.uav, {b.tick for b in m.beacons}, len(m.beacons)))
     assert sorted({k for _, k in sent}) == list(range(101))
-    # Every delivery, from the router's stamp of sender j's tick k (before j could have it,
-    # answer it, and the world route its beacon) to the router's stamp of the radio message
-    # carrying that beacon (after the world's timer fired and it was published), spans at
-    # least the configured delay over the speed factor: a timer cannot fire early, and a
-    # busy machine only makes the second stamp later. No upper bound: load can delay it.
-    floor_ms = 300.0 / speed
-    unmatched = [m for m, _ in radio if (m.beacon.sender, m.beacon.tick) not in sent]
+    # A delay counts from the time of the tick the beacon was sent at (as in lockstep), so
+    # the tick schedule is taken from the router's stamps: t0 + k·period, t0 the earliest
+    # (least late) of them. Every delivery reaches the router at least the configured delay
+    # over the speed factor after its tick's scheduled time, less the world's send and hop
+    # to the router that the least late tick stamp includes (3 ms): a timer cannot fire
+    # early. Load can only delay it, but half of them are within half a period of the delay
+    # (a delay counted from when the world ended the tick came a period later).
+    floor_ms, period_ns = 300.0 / speed, 200e6 / speed
+    unmatched = [b for _, b, _ in radio if (b.sender, b.tick) not in sent]
     assert unmatched == []
-    delays = [(at - sent[(m.beacon.sender, m.beacon.tick)]) / 1e6 for m, at in radio]
-    assert min(delays) >= floor_ms, sorted(delays)[:10]
-    assert all(m.uav != m.beacon.sender for m, _ in radio)
+    t0 = min(at - k * period_ns for (_, k), at in sent.items())
+    delays = sorted((at - t0 - b.tick * period_ns) / 1e6 for _, b, at in radio)
+    assert delays[0] >= floor_ms - 3.0, delays[:10]
+    assert delays[len(delays) // 2] < floor_ms + period_ns / 2e6, delays[len(delays) // 2]
+    assert all(j != b.sender for j, b, _ in radio)
+    # one message per receiver and instant: with a constant latency, everything sent at one
+    # tick reaches a receiver in one message, and several beacons often share it
+    assert all(len(ticks) == 1 for _, ticks, _ in batches)
+    assert len({(j, min(ticks)) for j, ticks, _ in batches}) == len(batches)
+    assert any(n > 1 for _, _, n in batches)
     # many were measured: (nearly) every message the world routed; no more than it routed
     # (a timer still running when it closed its session never fires)
     assert max(100, s["messages_delivered"] // 2) <= len(delays) <= s["messages_delivered"]
+
+
+async def test_realtime_beacons_of_whole_tick_latency_travel_inside_the_ticks(tmp_path, pg):
+    """With a latency of whole ticks (the default, one tick) a beacon arrives just as a tick
+    starts: it goes inside that tick's message, as in lockstep, and the radio keys stay
+    silent; each beacon of tick k is in tick k + 2's message (two ticks of latency here)."""
+    spec = MissionSpec(seed=9, duration_s=20.0, stop_coverage=None, radio=RadioConfig(latency_ticks=2))
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        keys = RunKeys(run.run_id)
+        kind = {keys.tick(i): ("tick", i) for i in range(spec.uavs)} | {
+            keys.radio(i): ("radio", i) for i in range(spec.uavs)}
+        with Stamped(ep, list(kind)) as bus:
+            run.start_world(clock="realtime", speed=4.0)
+            for i in range(spec.uavs):
+                run.start_agent(i)
+            assert await run.wait_world(120) == 0
+    s = run.summary()
+    assert s["clock"] == "realtime" and s["ticks"] == 101 and s["messages_delivered"] > 0
+    assert [key for key, _, _ in bus.samples if kind[key][0] == "radio"] == []
+    carried = 0
+    for key, payload, _ in bus.samples:
+        t = decode_tick(payload, kind[key][1])
+        assert all(b.tick == t.tick - 2 and b.sender != t.uav for b in t.beacons)
+        carried += len(t.beacons)
+    # every delivery the world routed reached the bus, but those due after the last tick
+    assert s["messages_delivered"] - 2 * 2 * spec.uavs * (spec.uavs - 1) <= carried <= s["messages_delivered"]
+    assert sum(a["beacons_heard"] for a in s["agents"].values()) == carried
 
 
 def _launched_run(out: Path) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:

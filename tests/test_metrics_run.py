@@ -604,6 +604,44 @@ def test_the_realtime_margin_does_not_ratchet_on_a_lateness_it_cannot_remove():
     assert m.margin < 0.5 * RT_WORK_SHARE * 0.2
 
 
+def test_realtime_radio_deliveries_of_one_instant_go_in_one_message_per_receiver():
+    """Beacons whose delay ends at the same instant reach a receiver at once, in the order
+    they were sent; another delay is another delivery (and timer); a radio message never
+    holds more than the byte limit of beacons unless one beacon alone is larger."""
+    from antiflock_agents.beacon import Beacon
+    from antiflock_agents.wire import RadioMsg, decode_radio, pack_beacon
+    from sim_world.world_proc import RadioBatches
+
+    zid = "fedcba9876543210"
+
+    def beacon(sender: int, delta: bytes = b"") -> Beacon:
+        return Beacon(sender, 7, 1.0, 2.0, 0.5, 3, False, (), delta, 0.0, 0)
+
+    rb = RadioBatches(zid)
+    b0, b1, b2 = beacon(0), beacon(1), beacon(2)
+    for j in (1, 2, 3):  # the radio routes one broadcast to each of its receivers in turn
+        rb.add(j, b0, 0.2)
+    rb.add(0, b1, 0.2)
+    rb.add(3, b1, 0.2)
+    rb.add(3, b2, 0.35)  # another delay (a bandwidth queue, a drawn latency)
+    out = rb.take()
+    assert [(d, per) for d, per in out] == [(0.2, {1: [b0], 2: [b0], 3: [b0, b1], 0: [b1]}), (0.35, {3: [b2]})]
+    assert rb.take() == []  # taken once
+    msgs = rb.messages(out[0][1])
+    assert [j for j, _ in msgs] == [0, 1, 2, 3]
+    assert [decode_radio(p, j) for j, p in msgs] == [RadioMsg(0, (b1,), zid), RadioMsg(1, (b0,), zid),
+                                                      RadioMsg(2, (b0,), zid), RadioMsg(3, (b0, b1), zid)]
+
+    big = [beacon(s, bytes(400)) for s in range(5)]
+    size = len(pack_beacon(big[0]))
+    rb = RadioBatches(zid, limit=2 * size)
+    msgs = rb.messages({9: [*big, beacon(5, bytes(5000))]})  # the last is larger than the limit: alone
+    parts = [decode_radio(p, 9).beacons for _, p in msgs]
+    assert [len(p) for p in parts] == [2, 2, 1, 1]
+    assert [b for p in parts for b in p] == [*big, beacon(5, bytes(5000))]
+    assert msgs[0][1] == encode(RadioMsg(9, tuple(big[:2]), zid))
+
+
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])
 def test_an_answer_for_a_past_tick_is_counted_late_in_both_clocks(tmp_path, clock):
     """``late_commands`` counts answers for a past tick whichever the clock: lockstep drops

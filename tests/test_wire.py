@@ -37,6 +37,8 @@ from antiflock_agents.wire import (
     decode_supervisor_request,
     decode_tick,
     encode,
+    encode_radio,
+    pack_beacon,
 )
 
 finite = st.floats(-1e6, 1e6, allow_nan=False)
@@ -62,7 +64,7 @@ def messages(draw):
     if kind == "cmd":
         return CommandMsg(3, b.tick, b.w, draw(finite), draw(finite), draw(st.integers(0, 10**6)), b, draw(zids))
     if kind == "radio":
-        return RadioMsg(3, b, draw(zids))
+        return RadioMsg(3, (b, *draw(st.lists(beacons(), max_size=3))), draw(zids))
     if kind == "status":
         return StatusMsg(draw(st.sampled_from(["ready", "ended"])), draw(st.integers(0, 10**6)),
                          draw(st.text(max_size=50)), draw(zids))
@@ -96,6 +98,29 @@ TYPE_OF = {TickMsg: "tick", CommandMsg: "cmd", RadioMsg: "radio", StatusMsg: "st
 @given(messages())
 def test_every_message_round_trips(msg):
     assert DECODERS[TYPE_OF[type(msg)]](encode(msg)) == msg
+
+
+@settings(max_examples=100)
+@given(st.lists(beacons(), min_size=1, max_size=20), st.integers(0, 100_000), zids)
+def test_a_radio_message_from_beacons_packed_once_is_the_one_encode_writes(bs, uav, world):
+    """The world packs a broadcast once and splices it into each receiver's message."""
+    assert encode_radio(uav, [pack_beacon(b) for b in bs], world) == encode(RadioMsg(uav, tuple(bs), world))
+
+
+@pytest.mark.parametrize("n", [1, 15, 16, 17, 65535, 65536])
+def test_a_radio_message_of_any_length_is_the_one_encode_writes(n):
+    b = Beacon(1, 5, 1.0, 2.0, 0.5, 3, False, (), b"", 0.0, 0)
+    assert encode_radio(3, [pack_beacon(b)] * n, ZID) == encode(RadioMsg(3, (b,) * n, ZID))
+
+
+def test_a_radio_message_holds_one_beacon_to_one_per_uav():
+    b = Beacon(1, 5, 1.0, 2.0, 0.5, 3, False, (), b"", 0.0, 0)
+    assert decode_radio(encode(RadioMsg(3, (b, b), ZID)), 3).beacons == (b, b)
+    assert len(decode_radio(encode(RadioMsg(3, (b,) * 20, ZID)), 3, max_uav=19).beacons) == 20
+    for bad, max_uav in (((), 19), ((b,) * 21, 19), ((b,) * 10_001, 100_000)):
+        with pytest.raises(ProtocolError) as err:
+            decode_radio(encode(RadioMsg(3, bad, ZID)), 3, max_uav=max_uav)
+        assert err.value.reason == "radio.beacons: not a list of 1 beacon to one per UAV"
 
 
 def _outcome(decoder, data: bytes) -> str | None:
