@@ -78,6 +78,7 @@ __all__ = ["EXIT_CLAIMED", "EXIT_NO_WORLD", "EXIT_OK", "EXIT_POLICY", "EXIT_SIGN
 log = logging.getLogger("antiflock.agent")
 EXIT_OK, EXIT_WORLD_GONE, EXIT_NO_WORLD, EXIT_CLAIMED, EXIT_POLICY, EXIT_SIGNAL = 0, 3, 4, 5, 6, 130
 MAX_SCENARIO_BYTES = 1024 * 1024
+MAX_PENDING_RADIO = 10_000  # realtime beacons held for their tick
 
 
 class _Stop(Exception):
@@ -205,7 +206,7 @@ class _Agent:
         self.ticks: BoundedQueue[Received] = BoundedQueue(256, "drop_oldest", max_bytes=64 * 1024 * 1024)
         self.radio: BoundedQueue[Received] = BoundedQueue(4096, "drop_oldest", max_bytes=32 * 1024 * 1024)
         self.control: BoundedQueue[Received | LivelinessChange] = BoundedQueue(256, max_bytes=1024 * 1024)
-        self.pending_radio: list[Beacon] = []
+        self.pending_radio: list[tuple[int, Beacon]] = []  # (tick it is heard at, beacon)
         self.last_tick = -1
         self.steps = 0
         self.step_s = 0.0  # time inside AgentCore.step, for "where does a tick go"
@@ -300,15 +301,16 @@ class _Agent:
             if len(ticks) < len(msgs):  # two messages for one tick in one batch
                 self.suspect("tick: a second message for a tick already seen")
             inbox = [b for m in msgs for b in m.beacons]
-            while not self.radio.empty():  # what arrived before this tick is heard at it, whichever task woke first
+            while not self.radio.empty():  # whichever task woke first
                 self._take_radio(self.radio.get_nowait())
             if self.pending_radio:
-                if newest.realtime:
-                    inbox += self.pending_radio
+                if newest.realtime:  # each beacon at the tick its message names, or the next one seen
+                    inbox += [b for t, b in self.pending_radio if t <= newest.tick]
+                    self.pending_radio = [(t, b) for t, b in self.pending_radio if t > newest.tick]
                 else:
                     for _ in self.pending_radio:
                         self.reject("radio: a beacon outside a tick in a lockstep run")
-                self.pending_radio = []
+                    self.pending_radio = []
             t0 = time.perf_counter()
             try:
                 cmd, beacon = self.core.step(newest.tick, Pose(newest.x, newest.y, newest.phi), inbox)
@@ -330,16 +332,15 @@ class _Agent:
 
     def _take_radio(self, r: Received) -> None:
         try:
-            m = decode_radio(r.payload, self.cfg.uav, self.max_uav)
+            m = decode_radio(r.payload, self.cfg.uav, self.max_uav, room=MAX_PENDING_RADIO - len(self.pending_radio),
+                             max_tick=self.spec.max_ticks)
         except ProtocolError as exc:
             self.reject(exc)
             return
         if m.world != self.world:
             self.reject("radio: not from this agent's world")
-        elif len(self.pending_radio) + len(m.beacons) > 10_000:
-            self.reject("radio: more beacons than one tick can take")
         else:
-            self.pending_radio.extend(m.beacons)
+            self.pending_radio += [(m.tick, b) for b in m.beacons]
 
     async def radio_loop(self) -> None:
         while True:

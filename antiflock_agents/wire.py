@@ -57,6 +57,7 @@ __all__ = [
     "encode",
     "encode_payload",
     "encode_radio",
+    "encode_tick",
     "pack_beacon",
 ]
 
@@ -143,9 +144,11 @@ class ReportMsg:
 @dataclass(frozen=True, slots=True)
 class RadioMsg:
     """World → agent ``uav`` in realtime mode: the beacons whose radio delay ends at one
-    instant (one timer of the world), in the order they were sent."""
+    instant between two ticks (one timer of the world), in the order they were sent, to be
+    heard at ``tick``, the first tick starting after they arrive."""
 
     uav: int
+    tick: int
     beacons: tuple[Beacon, ...]
     world: str
 
@@ -286,7 +289,7 @@ def encode(msg: TickMsg | CommandMsg | StatusMsg | ReportMsg | RadioMsg | Superv
         body = [SCHEMA_VERSION, T_REPORT, msg.uav, msg.tick, msg.digest, msg.map, msg.agent, list(msg.ages),
                 msg.age_sum]
     elif isinstance(msg, RadioMsg):
-        body = [SCHEMA_VERSION, T_RADIO, msg.uav, [_beacon_list(b) for b in msg.beacons], msg.world]
+        body = [SCHEMA_VERSION, T_RADIO, msg.uav, msg.tick, [_beacon_list(b) for b in msg.beacons], msg.world]
     else:  # local misuse
         raise TypeError(f"not a message: {msg!r}")
     return msgpack.packb(body, use_bin_type=True)
@@ -306,12 +309,22 @@ def _array_header(n: int) -> bytes:
     return b"\xdd" + n.to_bytes(4, "big")
 
 
-def encode_radio(uav: int, packed: list[bytes], world: str) -> bytes:
-    """``encode(RadioMsg(uav, beacons, world))``, byte for byte, from the beacons already
-    packed by :func:`pack_beacon`."""
-    head = msgpack.packb([SCHEMA_VERSION, T_RADIO, uav], use_bin_type=True)
-    return b"".join((_array_header(5), head[1:], _array_header(len(packed)), *packed,
+def encode_radio(uav: int, tick: int, packed: list[bytes], world: str) -> bytes:
+    """``encode(RadioMsg(uav, tick, beacons, world))``, byte for byte, from the beacons
+    already packed by :func:`pack_beacon`."""
+    head = msgpack.packb([SCHEMA_VERSION, T_RADIO, uav, tick], use_bin_type=True)
+    return b"".join((_array_header(6), head[1:], _array_header(len(packed)), *packed,
                      msgpack.packb(world, use_bin_type=True)))
+
+
+def encode_tick(uav: int, tick: int, x: float, y: float, phi: float, packed: list[bytes], world: str, agent: str,
+                realtime: bool) -> bytes:
+    """``encode(TickMsg(uav, tick, x, y, phi, beacons, world, agent, realtime))``, byte for
+    byte, from the beacons already packed by :func:`pack_beacon` (a beacon goes to each of
+    its receivers' ticks)."""
+    head = msgpack.packb([SCHEMA_VERSION, T_TICK, uav, tick, x, y, phi], use_bin_type=True)
+    tail = msgpack.packb([world, agent, realtime], use_bin_type=True)
+    return b"".join((_array_header(11), head[1:], _array_header(len(packed)), *packed, tail[1:]))
 
 
 # --- validation -------------------------------------------------------------------
@@ -467,15 +480,22 @@ def _age_histogram(counts: Any, total: Any) -> tuple[tuple[int, ...], int]:
     return hist, s
 
 
-def decode_radio(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV) -> RadioMsg:
-    b = _unpack(data, T_RADIO, 5)
+def decode_radio(data: bytes, key_uav: int | None = None, max_uav: int = MAX_UAV, room: int = MAX_BEACONS,
+                 max_tick: int = MAX_TICK) -> RadioMsg:
+    """A realtime delivery; ``room``: how many more beacons the receiver can hold (checked
+    before any beacon is), ``max_tick``: the mission's last tick."""
+    b = _unpack(data, T_RADIO, 6)
     uav = _int(b[2], "radio.uav", 0, max_uav)
     _key_uav(uav, key_uav, T_RADIO)
+    tick = _int(b[3], "radio.tick", 0, max_tick)
     # one instant delivers at most one beacon of each other UAV
-    if not isinstance(b[3], list) or not 0 < len(b[3]) <= min(MAX_BEACONS, max_uav + 1):
+    if not isinstance(b[4], list) or not 0 < len(b[4]) <= min(MAX_BEACONS, max_uav + 1):
         raise _bad("radio.beacons", "not a list of 1 beacon to one per UAV")
-    beacons = tuple(_beacon(v, "radio.beacon", max_uav) for v in b[3])
-    return RadioMsg(uav, beacons, _zid(b[4], "radio.world"))
+    if len(b[4]) > room:
+        raise ProtocolError(f"radio: {len(b[4])} beacons, room for {room}",
+                            "radio: more beacons than one tick can take")
+    beacons = tuple(_beacon(v, "radio.beacon", max_uav) for v in b[4])
+    return RadioMsg(uav, tick, beacons, _zid(b[5], "radio.world"))
 
 
 def decode_supervisor_request(data: bytes, max_uav: int = MAX_UAV) -> SupervisorRequest:

@@ -113,12 +113,14 @@ class RadioMedium(Generic[M]):
         return ms / 1000.0
 
     def send(self, tick: int, sender: int, message: M, size: int, x: np.ndarray, y: np.ndarray,
-             alive: np.ndarray) -> list[tuple[int, float]]:
+             alive: np.ndarray) -> list[tuple[int, float, int, bool]]:
         """Route one broadcast sent at ``tick`` (positions are those at send time).
 
         Each surviving reception is queued for ``deliver`` at its arrival tick (at least
-        k + 1); the list of ``(receiver, delay in seconds)`` is also returned, for a
-        realtime world that delivers by timers instead."""
+        k + 1). A realtime radio queues nothing and returns, per reception, ``(receiver,
+        delay in seconds, arrival tick, exact)`` for a world that delivers by timers: the
+        arrival tick is the first tick starting at or after the arrival (as ``deliver``
+        would give it), ``exact`` says the arrival is that tick's start."""
         c = self.config
         rc = c.range_m if c.range_m is not None else self.Rc
         self.sent += 1
@@ -137,7 +139,7 @@ class RadioMedium(Generic[M]):
         dy = y - y[sender]
         d = np.hypot(dx, dy)
         group = self.partition.get(sender, 0)
-        routed: list[tuple[int, float]] = []
+        routed: list[tuple[int, float, int, bool]] = []
         for j in np.flatnonzero(alive & (d < rc)).tolist():
             if j == sender or self.partition.get(j, 0) != group:
                 continue
@@ -148,7 +150,8 @@ class RadioMedium(Generic[M]):
                 self.dropped += 1
                 continue
             arrive = depart + self._latency_s()
-            at = max(tick + 1, math.ceil(arrive / self.T - 1e-9))
+            arrive_ticks = arrive / self.T
+            at = max(tick + 1, math.ceil(arrive_ticks - 1e-9))
             lat_ms = (at - tick) * self.T * 1000.0
             link.messages += 1
             link.bytes += size
@@ -157,7 +160,7 @@ class RadioMedium(Generic[M]):
             if self.realtime:
                 delay = max(arrive - now, 0.0)
                 self.latency.add(delay * 1000.0)
-                routed.append((j, delay))
+                routed.append((j, delay, at, abs(arrive_ticks - at) <= 1e-9))
             else:
                 self.latency.add(lat_ms)
                 self._queue[at].append((j, sender, message))

@@ -133,7 +133,7 @@ class WorldSim:
         self.event_counts: dict[str, int] = {}
         self.on_event: Callable[[dict[str, Any]], None] | None = None
         # realtime worlds deliver radio by timers: (receiver, beacon, delay s) per reception
-        self.on_route: Callable[[int, Beacon, float], None] | None = None
+        self.on_route: Callable[[int, Beacon, float, int, bool], None] | None = None
         self.event(0, "run_started", uavs=spec.uavs, seed=spec.seed, engine=engine)
 
     def pose(self, i: int) -> Pose:
@@ -348,8 +348,8 @@ class WorldSim:
             if b is not None and self.alive[i] and not self.failed[i]:
                 routed = self.radio.send(k, i, b, beacon_size(b), self.x, self.y, self.alive & ~self.failed)
                 if self.on_route is not None:
-                    for j, delay in routed:
-                        self.on_route(j, b, delay)
+                    for j, delay, at, exact in routed:
+                        self.on_route(j, b, delay, at, exact)
         reason = None
         if spec.stop_coverage is not None and m.coverage >= spec.stop_coverage:
             reason = "coverage_target"

@@ -43,6 +43,7 @@ import asyncio
 import base64
 import contextlib
 import hashlib
+import heapq
 import itertools
 import json
 import logging
@@ -74,13 +75,13 @@ from antiflock_agents.wire import (
     RADIO_BATCH_BYTES,
     StatusMsg,
     SupervisorRequest,
-    TickMsg,
     decode_agent_telemetry,
     decode_command,
     decode_report,
     decode_supervisor_reply,
     encode,
     encode_radio,
+    encode_tick,
     pack_beacon,
 )
 
@@ -147,50 +148,72 @@ class RealtimeMargin:
         return due + self.period - self.margin
 
 
-class RadioBatches:
-    """A realtime tick's radio deliveries, grouped (a sans-I/O piece: the radio's routes in,
-    deliveries out). Every beacon whose delay ends at the same instant reaches its receiver
-    at once, in the order the beacons were sent: in one ``RadioMsg`` per receiver (at most
-    ``limit`` bytes of beacons; a larger beacon goes alone), on one timer of the world, or,
-    arriving just as a tick starts, inside that tick's message. A broadcast is packed once
-    for all its receivers."""
+def _packed(cache: dict[int, tuple[Beacon, bytes]], b: Beacon) -> bytes:
+    """``pack_beacon(b)``, once per beacon object while ``cache`` lives (a broadcast reaches
+    many receivers)."""
+    hit = cache.get(id(b))
+    if hit is None or hit[0] is not b:
+        hit = cache[id(b)] = (b, pack_beacon(b))
+    return hit[1]
 
-    __slots__ = ("_due", "_packed", "limit", "world")
+
+class RadioBatches:
+    """A realtime world's radio deliveries, grouped (a sans-I/O piece: the radio's routes
+    in, deliveries out). A beacon is heard at the first tick starting at or after its
+    arrival, as in lockstep. One that arrives just as a tick starts (a latency of whole
+    ticks) goes inside that tick's message (:meth:`for_tick`), in lockstep's order (by
+    sender). The others are grouped by the instant they arrive at: every beacon of one
+    instant reaches its receiver in one ``RadioMsg`` naming the tick it is for, in the order
+    sent, at most ``limit`` bytes of beacons a message (a larger beacon goes alone), on one
+    timer of the world (:meth:`take`, :meth:`messages`)."""
+
+    __slots__ = ("_due", "_ticks", "limit", "world")
 
     def __init__(self, world: str, limit: int = RADIO_BATCH_BYTES) -> None:
         self.world, self.limit = world, limit
-        self._due: dict[float, dict[int, list[Beacon]]] = {}
-        self._packed: dict[int, tuple[Beacon, bytes]] = {}
+        self._due: dict[tuple[float, int], dict[int, list[Beacon]]] = {}
+        self._ticks: dict[int, dict[int, list[Beacon]]] = {}
 
-    def add(self, uav: int, beacon: Beacon, delay_s: float) -> None:
-        """The radio delivers ``beacon`` to ``uav`` after ``delay_s``."""
-        self._due.setdefault(delay_s, {}).setdefault(uav, []).append(beacon)
+    def add(self, uav: int, beacon: Beacon, delay_s: float, at: int, exact: bool) -> None:
+        """The radio delivers ``beacon`` to ``uav`` after ``delay_s``, to be heard at tick
+        ``at``; ``exact``: it arrives as ``at`` starts."""
+        into = self._ticks.setdefault(at, {}) if exact else self._due.setdefault((delay_s, at), {})
+        into.setdefault(uav, []).append(beacon)
 
-    def take(self) -> list[tuple[float, dict[int, list[Beacon]]]]:
-        """Everything added since the last call: per delay (in the order first seen), the
-        beacons per receiver."""
-        out, self._due = list(self._due.items()), {}
-        return out
+    def take(self) -> list[tuple[float, int, dict[int, list[Beacon]]]]:
+        """The deliveries between ticks added since the last call: per instant (delay, in
+        the order first seen) the tick they are for and the beacons per receiver."""
+        out, self._due = self._due, {}
+        return [(delay_s, at, per) for (delay_s, at), per in out.items()]
 
-    def messages(self, per: dict[int, list[Beacon]]) -> list[tuple[int, bytes]]:
-        """The radio messages (receiver, payload) carrying ``per``, receivers in increasing order."""
+    def for_tick(self, k: int) -> dict[int, list[Beacon]]:
+        """The beacons that arrive as tick ``k`` starts, per receiver, by sender."""
+        per = self._ticks.pop(k, {})
+        for bs in per.values():
+            bs.sort(key=lambda b: b.sender)
+        return per
+
+    def messages(self, at: int, per: dict[int, list[Beacon]]) -> list[tuple[int, bytes]]:
+        """The radio messages (receiver, payload) carrying ``per`` for tick ``at``,
+        receivers in increasing order."""
+        cache: dict[int, tuple[Beacon, bytes]] = {}
         msgs: list[tuple[int, bytes]] = []
         for uav in sorted(per):
             run: list[bytes] = []
             size = 0
             for b in per[uav]:
-                hit = self._packed.get(id(b))
-                if hit is None or hit[0] is not b:
-                    hit = self._packed[id(b)] = (b, pack_beacon(b))
-                part = hit[1]
+                part = _packed(cache, b)
                 if run and size + len(part) > self.limit:
-                    msgs.append((uav, encode_radio(uav, run, self.world)))
+                    msgs.append((uav, encode_radio(uav, at, run, self.world)))
                     run, size = [], 0
                 run.append(part)
                 size += len(part)
-            msgs.append((uav, encode_radio(uav, run, self.world)))
-        self._packed.clear()
+            msgs.append((uav, encode_radio(uav, at, run, self.world)))
         return msgs
+
+    def clear(self) -> None:
+        self._due.clear()
+        self._ticks.clear()
 
 
 @dataclass(frozen=True, slots=True)
@@ -485,12 +508,14 @@ class _World:
         rec = self.roster.recipients(range(sim.x.size))
         realtime = self.cfg.clock == "realtime"
         self.sent.clear()
+        cache: dict[int, tuple[Beacon, bytes]] = {}  # a beacon is packed once for all its receivers
         for i in rec:
             pose = sim.pose(i)
             zid = self.roster[i].zid
             assert zid is not None
-            data = self.sent[i] = encode(TickMsg(i, k, pose.x, pose.y, pose.phi, tuple(deliveries.get(i, ())),
-                                                 self.zid, zid, realtime))
+            data = self.sent[i] = encode_tick(i, k, pose.x, pose.y, pose.phi,
+                                              [_packed(cache, b) for b in deliveries.get(i, ())],
+                                              self.zid, zid, realtime)
             self._pub("tick", i).put(data)
         return rec
 
@@ -836,27 +861,29 @@ class _World:
         sim.radio.realtime = True
         radio_s = 0.0  # time spent publishing radio messages since the last tick started
         batches = RadioBatches(self.zid)
-        # deliveries in the air: number -> (when, messages, timer); and those that arrive just
-        # as a tick starts: tick -> receiver -> beacons, sent inside that tick (as in lockstep)
-        in_air: dict[int, tuple[float, list[tuple[int, bytes]], asyncio.TimerHandle]] = {}
-        at_tick: dict[int, dict[int, list[Beacon]]] = {}
+        # deliveries between ticks in the air: number -> (messages, timer), and by when
+        in_air: dict[int, tuple[list[tuple[int, bytes]], asyncio.TimerHandle]] = {}
+        by_when: list[tuple[float, int]] = []
         numbers = itertools.count()
 
-        def deliver(n: int) -> None:
+        def publish(msgs: list[tuple[int, bytes]]) -> None:
             nonlocal radio_s
-            _, msgs, _ = in_air.pop(n)
             t0 = time.perf_counter()
             for j, payload in msgs:
                 self._pub("radio", j).put(payload)
             radio_s += time.perf_counter() - t0
 
+        def deliver(n: int) -> None:
+            publish(in_air.pop(n)[0])
+
         def arrived_by(t: float) -> None:
             """Deliver now what arrives by ``t`` (a tick's start), its timer or not: a world
-            that starts a tick late must not send the tick before the beacons due at it (1 µs:
-            a delay of whole ticks, added in floating point, is due at the tick's start)."""
-            for n in sorted((n for n, (when, _, _) in in_air.items() if when <= t + 1e-6), key=lambda n: in_air[n][0]):
-                in_air[n][2].cancel()
-                deliver(n)
+            that starts a tick late sends first what was due by then (1 µs: floating point)."""
+            while by_when and by_when[0][0] <= t + 1e-6:
+                _, n = heapq.heappop(by_when)
+                if n in in_air:
+                    in_air[n][1].cancel()
+                    deliver(n)
 
         sim.on_route = batches.add
         t_start = loop.time()
@@ -876,9 +903,14 @@ class _World:
                 radio_s = 0.0
                 for index, ev in sim.due_events_indexed(k):
                     await self._inject(k, ev, index)
-                sim.deliver(k)  # nothing is queued in realtime: beacons go out by timers
+                sim.deliver(k)  # nothing is queued in realtime: beacons go inside ticks or by timers
                 arrived_by(due)
-                rec = self._send_ticks(k, at_tick.pop(k, {}))
+                deliveries = batches.for_tick(k)
+                rec = self._send_ticks(k, deliveries)
+                sent_to = set(rec)
+                # a frozen process is sent what it would have heard, as before there were
+                # ticks carrying beacons: it hears them when it thaws (lockstep holds them)
+                publish(batches.messages(k, {j: bs for j, bs in deliveries.items() if j not in sent_to}))
                 fresh: dict[int, Answer] = {}
                 # answers are taken until the world must end the tick for the next to start
                 # on time: its own work (milliseconds, growing with the swarm) comes out of
@@ -904,18 +936,14 @@ class _World:
                            for i, a in latest.items()}
                 m, end = sim.end_tick(k, answers)
                 # a delay counts from the tick's own time, when its beacons were sent, as in
-                # lockstep: a beacon arriving by a tick's start is heard at that tick. Arriving
-                # just as one starts (a latency of whole ticks), it goes inside that tick;
-                # otherwise on the radio key, one timer per instant
-                for delay_s, per in batches.take():
-                    ticks = round(delay_s / spec.params.T)
-                    if ticks > 0 and abs(delay_s - ticks * spec.params.T) <= 1e-9:
-                        dst = at_tick.setdefault(k + ticks, {})
-                        for j, bs in per.items():
-                            dst.setdefault(j, []).extend(bs)
-                        continue
+                # lockstep, and a beacon is heard at the first tick starting at or after its
+                # arrival: inside that tick when it arrives as the tick starts (a latency of
+                # whole ticks, RadioBatches.for_tick), else on the radio key, one timer per
+                # instant, the message naming that tick
+                for delay_s, at, per in batches.take():
                     n, when = next(numbers), due + delay_s / self.cfg.speed
-                    in_air[n] = (when, batches.messages(per), loop.call_at(when, deliver, n))
+                    in_air[n] = (batches.messages(at, per), loop.call_at(when, deliver, n))
+                    heapq.heappush(by_when, (when, n))
                 self._telemetry(k, m)
                 end_work = loop.time() - ended
                 if end:
@@ -924,10 +952,10 @@ class _World:
                     return self._ending(end)
             return "duration"
         finally:  # beacons still in the air when the run ends are not delivered
-            for _, _, timer in in_air.values():
+            for _, timer in in_air.values():
                 timer.cancel()
             in_air.clear()
-            at_tick.clear()
+            batches.clear()
             sim.on_route = None
 
     async def _recover_realtime(self) -> None:

@@ -95,7 +95,7 @@ class Rogue:
 
     def forge_radio(self, world: str) -> None:
         for w in (world, FAKE):  # lockstep takes beacons only inside ticks, whoever sends them
-            self.put("world/radio/3", msgpack.packb([V, "radio", 3, [_beacon(1, 5), _beacon(2, 5)], w]))
+            self.put("world/radio/3", msgpack.packb([V, "radio", 3, 6, [_beacon(1, 5), _beacon(2, 5)], w]))
 
     def forge_ticks(self, world: str, agent3: str) -> None:
         tick = [V, "tick", 3, 0, 100.0, 100.0, 0.0, [], world, agent3, False]

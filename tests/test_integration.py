@@ -390,6 +390,7 @@ async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
             sent[(i, t.tick)] = stamp[1]
         else:
             m = decode_radio(payload, i)
+            assert all(m.tick == b.tick + 2 for b in m.beacons)  # 1.5 ticks: heard at the next tick start
             radio += [(m.uav, b, stamp[1]) for b in m.beacons]
             batches.append((m.uav, {b.tick for b in m.beacons}, len(m.beacons)))
     assert sorted({k for _, k in sent}) == list(range(101))
@@ -416,6 +417,25 @@ async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
     # many were measured: (nearly) every message the world routed; no more than it routed
     # (a timer still running when it closed its session never fires)
     assert max(100, s["messages_delivered"] // 2) <= len(delays) <= s["messages_delivered"]
+
+
+async def test_a_realtime_beacon_arriving_just_after_a_tick_started_is_heard_at_the_next(tmp_path, pg):
+    """A latency of 201 ms: every beacon arrives a quarter of a millisecond (at 4×) after the
+    tick following its own started, often in the same batch as that tick's message; the
+    agents must still hear it only at the tick after (as lockstep does), never earlier."""
+    spec = MissionSpec(seed=9, duration_s=20.0, stop_coverage=None,
+                       radio=RadioConfig(latency="constant", latency_ms=201.0))
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        run.start_world(clock="realtime", speed=4.0)
+        for i in range(spec.uavs):
+            run.start_agent(i)
+        assert await run.wait_world(120) == 0
+    s = run.summary()
+    assert s["clock"] == "realtime" and s["messages_delivered"] > 0
+    hist = s["neighbour_age_ticks_hist"]  # ages of the neighbour poses the policies were given
+    assert hist[0] == hist[1] == 0 and hist[2] > 0, hist[:4]
 
 
 async def test_realtime_beacons_of_whole_tick_latency_travel_inside_the_ticks(tmp_path, pg):

@@ -605,9 +605,11 @@ def test_the_realtime_margin_does_not_ratchet_on_a_lateness_it_cannot_remove():
 
 
 def test_realtime_radio_deliveries_of_one_instant_go_in_one_message_per_receiver():
-    """Beacons whose delay ends at the same instant reach a receiver at once, in the order
-    they were sent; another delay is another delivery (and timer); a radio message never
-    holds more than the byte limit of beacons unless one beacon alone is larger."""
+    """Beacons arriving between ticks at the same instant reach a receiver in one message
+    naming the tick they are heard at, in the order they were sent; another instant is
+    another delivery (and timer); one arriving just as a tick starts goes inside that tick,
+    by sender as in lockstep; a radio message never holds more than the byte limit of
+    beacons unless one beacon alone is larger."""
     from antiflock_agents.beacon import Beacon
     from antiflock_agents.wire import RadioMsg, decode_radio, pack_beacon
     from sim_world.world_proc import RadioBatches
@@ -618,28 +620,35 @@ def test_realtime_radio_deliveries_of_one_instant_go_in_one_message_per_receiver
         return Beacon(sender, 7, 1.0, 2.0, 0.5, 3, False, (), delta, 0.0, 0)
 
     rb = RadioBatches(zid)
-    b0, b1, b2 = beacon(0), beacon(1), beacon(2)
+    b0, b1, b2, b3 = beacon(0), beacon(1), beacon(2), beacon(3)
     for j in (1, 2, 3):  # the radio routes one broadcast to each of its receivers in turn
-        rb.add(j, b0, 0.2)
-    rb.add(0, b1, 0.2)
-    rb.add(3, b1, 0.2)
-    rb.add(3, b2, 0.35)  # another delay (a bandwidth queue, a drawn latency)
+        rb.add(j, b0, 0.25, 9, False)
+    rb.add(0, b1, 0.25, 9, False)
+    rb.add(3, b1, 0.25, 9, False)
+    rb.add(3, b2, 0.35, 9, False)  # another instant (a bandwidth queue, a drawn latency)
+    rb.add(3, b3, 0.2, 8, True)  # arrives as tick 8 starts
+    rb.add(3, b0, 0.2, 8, True)
     out = rb.take()
-    assert [(d, per) for d, per in out] == [(0.2, {1: [b0], 2: [b0], 3: [b0, b1], 0: [b1]}), (0.35, {3: [b2]})]
+    assert out == [(0.25, 9, {1: [b0], 2: [b0], 3: [b0, b1], 0: [b1]}), (0.35, 9, {3: [b2]})]
     assert rb.take() == []  # taken once
-    msgs = rb.messages(out[0][1])
+    assert rb.for_tick(7) == {} and rb.for_tick(8) == {3: [b0, b3]} and rb.for_tick(8) == {}
+    msgs = rb.messages(9, out[0][2])
     assert [j for j, _ in msgs] == [0, 1, 2, 3]
-    assert [decode_radio(p, j) for j, p in msgs] == [RadioMsg(0, (b1,), zid), RadioMsg(1, (b0,), zid),
-                                                      RadioMsg(2, (b0,), zid), RadioMsg(3, (b0, b1), zid)]
+    assert [decode_radio(p, j) for j, p in msgs] == [RadioMsg(0, 9, (b1,), zid), RadioMsg(1, 9, (b0,), zid),
+                                                      RadioMsg(2, 9, (b0,), zid), RadioMsg(3, 9, (b0, b1), zid)]
+    rb.add(1, b1, 0.5, 12, False)
+    rb.add(1, b1, 0.4, 11, True)
+    rb.clear()
+    assert rb.take() == [] and rb.for_tick(11) == {}
 
     big = [beacon(s, bytes(400)) for s in range(5)]
     size = len(pack_beacon(big[0]))
     rb = RadioBatches(zid, limit=2 * size)
-    msgs = rb.messages({9: [*big, beacon(5, bytes(5000))]})  # the last is larger than the limit: alone
+    msgs = rb.messages(4, {9: [*big, beacon(5, bytes(5000))]})  # the last is larger than the limit: alone
     parts = [decode_radio(p, 9).beacons for _, p in msgs]
     assert [len(p) for p in parts] == [2, 2, 1, 1]
     assert [b for p in parts for b in p] == [*big, beacon(5, bytes(5000))]
-    assert msgs[0][1] == encode(RadioMsg(9, tuple(big[:2]), zid))
+    assert msgs[0][1] == encode(RadioMsg(9, 4, tuple(big[:2]), zid))
 
 
 @pytest.mark.parametrize("clock", ["lockstep", "realtime"])

@@ -32,6 +32,29 @@ def test_range_filter_at_send_time_and_one_tick_latency():
     assert m.sent == 1 and m.delivered == 2 and m.stats(5, 1.0)["latency_ms_p50"] == pytest.approx(200.0)
 
 
+@pytest.mark.parametrize(("cfg", "delay", "at", "exact"), [
+    ({}, 0.2, 4, True),  # one tick: heard at k + 1, arriving as it starts
+    ({"latency_ticks": 3}, 0.6, 6, True),
+    ({"latency": "constant", "latency_ms": 450.0}, 0.45, 6, False),  # between ticks: heard at the next
+    ({"latency": "constant", "latency_ms": 201.0}, 0.201, 5, False),  # just after a tick started: the next
+    ({"latency": "constant", "latency_ms": 0.0}, 0.0, 4, False),  # at once, heard at k + 1
+    ({"bandwidth_bps": 8000.0}, 0.3, 5, False),  # 100 bytes at 8 kbit/s leave after 0.1 s
+])
+def test_a_realtime_radio_says_when_each_reception_arrives_and_at_which_tick_it_is_heard(cfg, delay, at, exact):
+    """What a realtime world schedules by: the delay from the sending tick's time, the tick
+    it is heard at (lockstep's arrival tick), and whether it arrives as that tick starts."""
+    m = medium(**cfg)
+    m.realtime = True
+    routed = m.send(3, 0, "hello", 100, X, Y, ALIVE)
+    assert [j for j, *_ in routed] == [1, 2]
+    for _, d, a, e in routed:
+        assert d == pytest.approx(delay) and a == at and e is exact
+    assert m.deliver(at) == {}  # nothing is queued in realtime
+    lock = medium(**cfg)  # the same tick as lockstep's
+    lock.send(3, 0, "hello", 100, X, Y, ALIVE)
+    assert sorted(lock.deliver(at)) == [1, 2]
+
+
 @pytest.mark.parametrize(("cfg", "ticks"), [
     ({"latency_ticks": 3}, 3),
     ({"latency": "constant", "latency_ms": 450.0}, 3),  # rounded up to whole ticks

@@ -38,6 +38,7 @@ from antiflock_agents.wire import (
     decode_tick,
     encode,
     encode_radio,
+    encode_tick,
     pack_beacon,
 )
 
@@ -64,7 +65,7 @@ def messages(draw):
     if kind == "cmd":
         return CommandMsg(3, b.tick, b.w, draw(finite), draw(finite), draw(st.integers(0, 10**6)), b, draw(zids))
     if kind == "radio":
-        return RadioMsg(3, (b, *draw(st.lists(beacons(), max_size=3))), draw(zids))
+        return RadioMsg(3, draw(st.integers(0, 10**6)), (b, *draw(st.lists(beacons(), max_size=3))), draw(zids))
     if kind == "status":
         return StatusMsg(draw(st.sampled_from(["ready", "ended"])), draw(st.integers(0, 10**6)),
                          draw(st.text(max_size=50)), draw(zids))
@@ -101,26 +102,43 @@ def test_every_message_round_trips(msg):
 
 
 @settings(max_examples=100)
-@given(st.lists(beacons(), min_size=1, max_size=20), st.integers(0, 100_000), zids)
-def test_a_radio_message_from_beacons_packed_once_is_the_one_encode_writes(bs, uav, world):
+@given(st.lists(beacons(), min_size=1, max_size=20), st.integers(0, 100_000), st.integers(0, 2**40), zids)
+def test_a_radio_message_from_beacons_packed_once_is_the_one_encode_writes(bs, uav, tick, world):
     """The world packs a broadcast once and splices it into each receiver's message."""
-    assert encode_radio(uav, [pack_beacon(b) for b in bs], world) == encode(RadioMsg(uav, tuple(bs), world))
+    assert encode_radio(uav, tick, [pack_beacon(b) for b in bs], world) == encode(RadioMsg(uav, tick, tuple(bs), world))
+
+
+@settings(max_examples=100)
+@given(st.lists(beacons(), max_size=20), st.integers(0, 100_000), st.integers(0, 2**40), finite, finite,
+       st.floats(-3.2, 3.2), zids, zids, st.booleans())
+def test_a_tick_from_beacons_packed_once_is_the_one_encode_writes(bs, uav, tick, x, y, phi, world, agent, realtime):
+    packed = [pack_beacon(b) for b in bs]
+    assert encode_tick(uav, tick, x, y, phi, packed, world, agent, realtime) == encode(
+        TickMsg(uav, tick, x, y, phi, tuple(bs), world, agent, realtime))
 
 
 @pytest.mark.parametrize("n", [1, 15, 16, 17, 65535, 65536])
 def test_a_radio_message_of_any_length_is_the_one_encode_writes(n):
     b = Beacon(1, 5, 1.0, 2.0, 0.5, 3, False, (), b"", 0.0, 0)
-    assert encode_radio(3, [pack_beacon(b)] * n, ZID) == encode(RadioMsg(3, (b,) * n, ZID))
+    assert encode_radio(3, 9, [pack_beacon(b)] * n, ZID) == encode(RadioMsg(3, 9, (b,) * n, ZID))
+    assert encode_tick(3, 9, 1.0, 2.0, 0.0, [pack_beacon(b)] * n, ZID, ZID, True) == encode(
+        TickMsg(3, 9, 1.0, 2.0, 0.0, (b,) * n, ZID, ZID, True))
 
 
-def test_a_radio_message_holds_one_beacon_to_one_per_uav():
+def test_a_radio_message_holds_one_beacon_to_one_per_uav_for_a_tick_of_the_mission():
     b = Beacon(1, 5, 1.0, 2.0, 0.5, 3, False, (), b"", 0.0, 0)
-    assert decode_radio(encode(RadioMsg(3, (b, b), ZID)), 3).beacons == (b, b)
-    assert len(decode_radio(encode(RadioMsg(3, (b,) * 20, ZID)), 3, max_uav=19).beacons) == 20
+    assert decode_radio(encode(RadioMsg(3, 7, (b, b), ZID)), 3).beacons == (b, b)
+    assert len(decode_radio(encode(RadioMsg(3, 7, (b,) * 20, ZID)), 3, max_uav=19).beacons) == 20
     for bad, max_uav in (((), 19), ((b,) * 21, 19), ((b,) * 10_001, 100_000)):
         with pytest.raises(ProtocolError) as err:
-            decode_radio(encode(RadioMsg(3, bad, ZID)), 3, max_uav=max_uav)
+            decode_radio(encode(RadioMsg(3, 7, bad, ZID)), 3, max_uav=max_uav)
         assert err.value.reason == "radio.beacons: not a list of 1 beacon to one per UAV"
+    with pytest.raises(ProtocolError) as err:  # the receiver's room is checked before any beacon is
+        decode_radio(encode(RadioMsg(3, 7, (b, b, b), ZID)), 3, room=2)
+    assert err.value.reason == "radio: more beacons than one tick can take"
+    with pytest.raises(ProtocolError) as err:
+        decode_radio(encode(RadioMsg(3, 1501, (b,), ZID)), 3, max_tick=1500)
+    assert err.value.reason == "radio.tick: not an integer in [0, 1500]"
 
 
 def _outcome(decoder, data: bytes) -> str | None:
