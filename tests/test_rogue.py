@@ -26,12 +26,13 @@ import pytest
 
 from antiflock_agents.bus import zenoh_config
 from antiflock_agents.mission import MissionSpec
+from antiflock_agents.wire import SCHEMA_VERSION
 from deploy.launcher import start_router
 from deploy.scenario import load_scenario
 from sim_world.engine import InprocEngine
 from sim_world.world_proc import EXIT_INCOMPLETE
 
-from .rogue import FAKE, Rogue
+from .rogue import FAKE, Rogue, V
 from .zharness import Observer, Run, cli_child, exit_of, launcher_ready, leftover_pids, leftovers
 
 pytestmark = pytest.mark.integration
@@ -287,6 +288,12 @@ async def test_live_fuzz_of_every_key_changes_nothing_and_the_worlds_memory_stay
     assert s["messages_rejected"] > 1000 and len(s["rejected_reasons"]) <= 49
     assert rss, "the world's memory was never sampled"
     assert max(rss) - rss[0] < 150_000, (rss[0], max(rss))  # kB: bounded queues, nothing stored
+
+
+def test_the_rogue_forges_messages_of_the_schema_in_use():
+    """Forgeries of another schema version are all rejected for that one reason, and the
+    barrage's checks of every other reason (make test-long) would fail for it."""
+    assert V == SCHEMA_VERSION
 
 
 def test_rogue_module_has_no_antiflock_imports():
