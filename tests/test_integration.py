@@ -468,11 +468,8 @@ async def test_realtime_beacons_of_whole_tick_latency_travel_inside_the_ticks(tm
 
 
 def _launched_run(out: Path) -> contextlib.AbstractContextManager[subprocess.Popen[str]]:
-    """`antiflock run` for two hours of simulated mission (36 000 ticks, longer than any
-    test's timeout at this machine's speed; the tests stop it at tick 30–50). A 600 s
-    mission (3 000 ticks, 10–20 s) once ended by itself before a Ctrl-C test's signal came,
-    and the launcher exited 0; world and agents name ``out``."""
-    return cli_child([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "7200",
+    """`antiflock run` for 600 s of simulated mission; world and agents name ``out``."""
+    return cli_child([sys.executable, "-m", "deploy.cli", "run", "--seed", "1", "--duration", "600",
                    "--target", "0", "--out", str(out), "--quiet", "--no-plots"], leftovers_of=str(out))
 
 

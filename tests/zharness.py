@@ -213,9 +213,19 @@ def cli_child(argv: list[str], leftovers_of: str | None = None,
               env: dict[str, str] | None = None) -> Iterator[subprocess.Popen[str]]:
     """A CLI process of the test with its stderr piped; on the way out it is killed and
     reaped, and so is anything still alive whose command line names ``leftovers_of``.
-    ``env``: variables added to the test's environment."""
-    proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
-                            env={**os.environ, **env} if env else None)
+    ``env``: variables added to the test's environment. The child gets SIGINT at its
+    default, as a terminal's foreground job does: a test suite run as a script's background
+    job (``make test &``) ignores SIGINT, a child would inherit that, and Python then
+    installs no Ctrl-C handler (the Ctrl-C tests would find nothing to interrupt)."""
+    ignored = signal.getsignal(signal.SIGINT) == signal.SIG_IGN
+    if ignored:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        proc = subprocess.Popen(argv, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                                env={**os.environ, **env} if env else None)
+    finally:
+        if ignored:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         yield proc
     finally:
