@@ -61,7 +61,8 @@ __all__ = [
     "pack_beacon",
 ]
 
-# 7: a radio message carries every beacon one timer delivers to its UAV (a list); 6: the final
+# 7: a radio message carries every beacon one timer delivers to its UAV (a list) and the tick
+# they are heard at, and realtime ticks carry the beacons arriving as they start; 6: the final
 # report carries the agent's neighbour-age histogram; 5: a dense delta is sent as
 # ages (form 0x03); 4: beacons carry a custom payload; 3: messages name the sending (or bound)
 # process by its Zenoh id
@@ -309,12 +310,16 @@ def _array_header(n: int) -> bytes:
     return b"\xdd" + n.to_bytes(4, "big")
 
 
+def _spliced(head: list[Any], packed: list[bytes], tail: list[Any]) -> bytes:
+    """``packb([*head, [beacon…], *tail])`` with the beacons already packed."""
+    return b"".join((_array_header(len(head) + 1 + len(tail)), msgpack.packb(head, use_bin_type=True)[1:],
+                     _array_header(len(packed)), *packed, msgpack.packb(tail, use_bin_type=True)[1:]))
+
+
 def encode_radio(uav: int, tick: int, packed: list[bytes], world: str) -> bytes:
     """``encode(RadioMsg(uav, tick, beacons, world))``, byte for byte, from the beacons
     already packed by :func:`pack_beacon`."""
-    head = msgpack.packb([SCHEMA_VERSION, T_RADIO, uav, tick], use_bin_type=True)
-    return b"".join((_array_header(6), head[1:], _array_header(len(packed)), *packed,
-                     msgpack.packb(world, use_bin_type=True)))
+    return _spliced([SCHEMA_VERSION, T_RADIO, uav, tick], packed, [world])
 
 
 def encode_tick(uav: int, tick: int, x: float, y: float, phi: float, packed: list[bytes], world: str, agent: str,
@@ -322,9 +327,7 @@ def encode_tick(uav: int, tick: int, x: float, y: float, phi: float, packed: lis
     """``encode(TickMsg(uav, tick, x, y, phi, beacons, world, agent, realtime))``, byte for
     byte, from the beacons already packed by :func:`pack_beacon` (a beacon goes to each of
     its receivers' ticks)."""
-    head = msgpack.packb([SCHEMA_VERSION, T_TICK, uav, tick, x, y, phi], use_bin_type=True)
-    tail = msgpack.packb([world, agent, realtime], use_bin_type=True)
-    return b"".join((_array_header(11), head[1:], _array_header(len(packed)), *packed, tail[1:]))
+    return _spliced([SCHEMA_VERSION, T_TICK, uav, tick, x, y, phi], packed, [world, agent, realtime])
 
 
 # --- validation -------------------------------------------------------------------

@@ -132,7 +132,8 @@ class WorldSim:
         self.incidents: dict[str, int] = {}  # other reasons the run is not what its scenario and seed say
         self.event_counts: dict[str, int] = {}
         self.on_event: Callable[[dict[str, Any]], None] | None = None
-        # realtime worlds deliver radio by timers: (receiver, beacon, delay s) per reception
+        # realtime worlds deliver radio themselves: (receiver, beacon, delay s, tick heard at,
+        # arriving as that tick starts) per reception
         self.on_route: Callable[[int, Beacon, float, int, bool], None] | None = None
         self.event(0, "run_started", uavs=spec.uavs, seed=spec.seed, engine=engine)
 

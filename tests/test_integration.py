@@ -347,6 +347,12 @@ async def test_two_runs_on_one_router_do_not_hear_each_other(tmp_path, pg):
         assert trajectory(run.out) == inproc_trajectory(spec, tmp_path / run.name)
 
 
+def _tick_and_radio_keys(run: Run, uavs: int) -> dict[str, tuple[str, int]]:
+    """The world's tick and radio keys of a run, each to its kind and UAV."""
+    keys = RunKeys(run.run_id)
+    return {keys.tick(i): ("tick", i) for i in range(uavs)} | {keys.radio(i): ("radio", i) for i in range(uavs)}
+
+
 async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
     """Deliveries measured on the bus, not the latency the world says it drew: sender j's
     tick k and every radio message carrying j's beacon of tick k, each with the time the
@@ -357,9 +363,7 @@ async def test_realtime_run_delays_radio_by_timers(tmp_path, pg):
     async with asyncio.timeout(150):
         ep = start_router(pg)
         run = Run(tmp_path, spec, pg, ep)
-        keys = RunKeys(run.run_id)
-        kind = {keys.tick(i): ("tick", i) for i in range(spec.uavs)} | {
-            keys.radio(i): ("radio", i) for i in range(spec.uavs)}
+        kind = _tick_and_radio_keys(run, spec.uavs)
         with Stamped(ep, list(kind)) as bus:  # subscribed before the world exists: it sees tick 0
             async with Observer(ep, run.run_id) as obs:
                 # realtime at 4x: 20 s simulated in about 5 s of wall time
@@ -446,9 +450,7 @@ async def test_realtime_beacons_of_whole_tick_latency_travel_inside_the_ticks(tm
     async with asyncio.timeout(150):
         ep = start_router(pg)
         run = Run(tmp_path, spec, pg, ep)
-        keys = RunKeys(run.run_id)
-        kind = {keys.tick(i): ("tick", i) for i in range(spec.uavs)} | {
-            keys.radio(i): ("radio", i) for i in range(spec.uavs)}
+        kind = _tick_and_radio_keys(run, spec.uavs)
         with Stamped(ep, list(kind)) as bus:
             run.start_world(clock="realtime", speed=4.0)
             for i in range(spec.uavs):
