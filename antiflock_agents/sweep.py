@@ -30,7 +30,10 @@ left out, unless this UAV's bid beats the claim; when every open task is claimed
 claimed one is taken from its other end (the two meet in the middle). A task with fewer
 than ``min_open`` open cells is bid on only when no other is open. With ``regret`` > 0
 every bid is lowered by that fraction of the nearest other bidder's (off by default: it
-did not help).
+did not help). With ``col_min`` > 1 a lane's column counts as open only with at least that
+many open cells; columns with fewer (slivers the others' flights left) wait until no column
+anywhere has that many (off by default, 1: every open cell counts; 3 measured better at
+N = 20 and no better at N = 5 and 10: docs/policies/tuning.md).
 
 **Claims.** A UAV drops its task when another claims it, in the same direction, at a
 lower cost (ties: the lower id); claims from opposite ends do not conflict.
@@ -101,6 +104,7 @@ class SweepPolicy(Policy):
         "auction": True,  # leave tasks to UAVs better placed (the greedy auction)
         "forget_s": 20.0,  # s: what is known of a UAV is dropped after this long unheard
         "regret": 0.0,  # × the nearest other bidder's cost, taken off every bid (0: off)
+        "col_min": 1,  # open cells a lane's column needs to be swept; fewer wait for the end (1: off)
     }
 
     @classmethod
@@ -111,6 +115,8 @@ class SweepPolicy(Policy):
             raise ValueError(f"tasks_per_uav: must be > 0, got {o['tasks_per_uav']}")
         if o["min_open"] < 0:
             raise ValueError(f"min_open: must be >= 0, got {o['min_open']}")
+        if o["col_min"] < 1:
+            raise ValueError(f"col_min: must be >= 1, got {o['col_min']}")
         if o["regret"] < 0:
             raise ValueError(f"regret: must be >= 0, got {o['regret']}")
         if not o["forget_s"] > 0:
@@ -262,8 +268,13 @@ class SweepPolicy(Policy):
         if not self.horizontal:
             open2d = open2d.T  # rows: across, columns: along
         lane_open = self.lane_onehot @ open2d  # m × n_along: open cells per lane and column
-        counts = (lane_open @ self.seg_onehot).ravel()  # per task (lane-major)
-        lane_cols = lane_open > 0
+        col_min = opts["col_min"]
+        lane_cols = lane_open >= col_min if col_min > 1 else lane_open > 0
+        if col_min > 1 and lane_cols.any():  # slivers wait until nothing wider is open
+            counts = (np.where(lane_cols, lane_open, 0.0) @ self.seg_onehot).ravel()
+        else:
+            lane_cols = lane_open > 0
+            counts = (lane_open @ self.seg_onehot).ravel()  # per task (lane-major)
 
         def open_cols(t: int) -> np.ndarray:
             cols = self.seg_cols[t % self.k]
