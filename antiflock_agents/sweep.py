@@ -30,10 +30,10 @@ left out, unless this UAV's bid beats the claim; when every open task is claimed
 claimed one is taken from its other end (the two meet in the middle). A task with fewer
 than ``min_open`` open cells is bid on only when no other is open. With ``regret`` > 0
 every bid is lowered by that fraction of the nearest other bidder's (off by default: it
-did not help). With ``col_min`` > 1 a lane's column counts as open only with at least that
-many open cells; columns with fewer (slivers the others' flights left) wait until no column
-anywhere has that many (off by default, 1: every open cell counts; 3 measured better at
-N = 20 and no better at N = 5 and 10: docs/policies/tuning.md).
+did not help). A lane's column counts as open only with at least ``col_min`` open cells
+(3); columns with fewer (slivers that the others' flights left, which their later flights
+often cover) wait until no column anywhere has that many (1: every open cell counts; what
+3 gained: docs/policies/tuning.md).
 
 **Claims.** A UAV drops its task when another claims it, in the same direction, at a
 lower cost (ties: the lower id); claims from opposite ends do not conflict.
@@ -104,7 +104,7 @@ class SweepPolicy(Policy):
         "auction": True,  # leave tasks to UAVs better placed (the greedy auction)
         "forget_s": 20.0,  # s: what is known of a UAV is dropped after this long unheard
         "regret": 0.0,  # × the nearest other bidder's cost, taken off every bid (0: off)
-        "col_min": 1,  # open cells a lane's column needs to be swept; fewer wait for the end (1: off)
+        "col_min": 3,  # open cells a lane's column needs to be swept; fewer wait for the end (1: off)
     }
 
     @classmethod

@@ -683,10 +683,12 @@ def _sweep_choice(col_min: int, block: bool) -> int:
 
 
 def test_sweep_leaves_slivers_for_the_end_only_when_told_to():
-    assert _sweep_choice(1, block=True) == 0  # default: the nearest open cells, however few per column
+    from antiflock_agents.sweep import SweepPolicy
+
+    assert SweepPolicy.options["col_min"] == 3
+    assert _sweep_choice(1, block=True) == 0  # col_min 1: the nearest open cells, however few per column
     assert _sweep_choice(3, block=True) == 6  # col_min 3: the wide patch first, the sliver waits
     assert _sweep_choice(3, block=False) == 0  # ... and is swept once nothing wider is open
-    from antiflock_agents.sweep import SweepPolicy
 
     with pytest.raises(ValueError, match="col_min: must be >= 1, got 0"):
         SweepPolicy.validate_options(dict(SweepPolicy.options, col_min=0))
