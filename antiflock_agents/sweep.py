@@ -32,8 +32,10 @@ than ``min_open`` open cells is bid on only when no other is open. With ``regret
 every bid is lowered by that fraction of the nearest other bidder's (off by default: it
 did not help). A lane's column counts as open only with at least ``col_min`` open cells
 (3); columns with fewer (slivers that the others' flights left, which their later flights
-often cover) wait until no column anywhere has that many (1: every open cell counts; what
-3 gained: docs/policies/tuning.md).
+often cover) wait until no column anywhere has that many, or until every task with wider
+ones is claimed (1: every open cell counts; what 3 gained: docs/policies/tuning.md). With
+``col_min`` ≥ ``min_open`` every task still open has at least ``min_open`` cells until the
+slivers' turn, so ``min_open`` acts only then.
 
 **Claims.** A UAV drops its task when another claims it, in the same direction, at a
 lower cost (ties: the lower id); claims from opposite ends do not conflict.
@@ -158,6 +160,7 @@ class SweepPolicy(Policy):
         self.cand_c = self.lane_at[self.cand_task // k]
         self.cand_h = np.where(self.cand_dir > 0, 0.0, math.pi)
         self.task: int | None = None
+        self.on_slivers = False  # the task was taken from the slivers (every wider one was claimed)
         self.cost = 0.0
         self.direction = 1
         self.sweeping = False
@@ -268,13 +271,17 @@ class SweepPolicy(Policy):
         if not self.horizontal:
             open2d = open2d.T  # rows: across, columns: along
         lane_open = self.lane_onehot @ open2d  # m × n_along: open cells per lane and column
+        all_cols = lane_open > 0
+        all_counts = (lane_open @ self.seg_onehot).ravel()  # open cells per task (lane-major)
+        wide_cols, wide_counts = all_cols, all_counts
         col_min = opts["col_min"]
-        lane_cols = lane_open >= col_min if col_min > 1 else lane_open > 0
-        if col_min > 1 and lane_cols.any():  # slivers wait until nothing wider is open
-            counts = (np.where(lane_cols, lane_open, 0.0) @ self.seg_onehot).ravel()
-        else:
-            lane_cols = lane_open > 0
-            counts = (lane_open @ self.seg_onehot).ravel()  # per task (lane-major)
+        if col_min > 1:  # slivers wait until nothing wider is open
+            wide = lane_open >= col_min
+            if wide.any():
+                wide_cols, wide_counts = wide, (np.where(wide, lane_open, 0.0) @ self.seg_onehot).ravel()
+        slivers_wait = wide_cols is not all_cols
+        # the columns the task held is swept by: all of them for a task taken from the slivers
+        lane_cols = all_cols if self.task is not None and self.on_slivers else wide_cols
 
         def open_cols(t: int) -> np.ndarray:
             cols = self.seg_cols[t % self.k]
@@ -316,7 +323,13 @@ class SweepPolicy(Policy):
             if self.task is None:
                 self.sweeping = False
         if self.task is None:
-            self._choose(obs, a, c, h, counts, lane_cols, beaten)
+            self.on_slivers = False
+            lane_cols = wide_cols
+            self._choose(obs, a, c, h, wide_counts, wide_cols, beaten)
+            if self.task is None and slivers_wait:  # every wider task is taken: the slivers, then
+                lane_cols = all_cols
+                self._choose(obs, a, c, h, all_counts, all_cols, beaten)
+                self.on_slivers = self.task is not None
         if self.task is None:  # nothing open that is not claimed: loiter towards the centre
             cx, cy = p.area_w / 2, p.area_h / 2
             return Decision(heading=self._avoid(obs, math.atan2(cy - obs.y, cx - obs.x)), target=(cx, cy),

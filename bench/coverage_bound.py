@@ -2,12 +2,16 @@
 
 LB assumes every UAV sweeps new ground from the first tick, wherever it starts. This bound
 also uses the starting poses of a seed (``sim_world.initial``): by time t a UAV can have
-sensed only cells within v·t + Rs of where it started, and at most π Rs² + 2 Rs v t of
-area. For 99 % coverage every rectangle R of the area may keep at most 1 % of the area's
-cells unsensed, so Σ_i min(that area, R's cells within reach of UAV i) must reach
-|R| − 1 %. The bound is the largest, over rectangles on a 100 m lattice, of the first t
-(in steps of 0.01 LB) at which that holds. Turning, the lanes and the radio are ignored,
-so any policy's t99 is above it; how far above says how much is left to gain.
+sensed only cells whose centres lie within v·t + Rs of where it started, and at most as
+many cells as a disc of radius r = Rs + cell·√2/2 sweeps along a path of v·t (area
+π r² + 2 r v t: the cell squares whose centres the sensor's disc reaches lie in the disc
+grown by half a cell's diagonal). For 99 % coverage every rectangle R of the area may keep
+at most 1 % of the area's cells unsensed, so Σ_i min(that many cells, R's cells within
+reach of UAV i) must reach |R| − 1 %. The figure is, over rectangles on a 100 m lattice,
+the largest t (in steps of 0.01 LB) at which that still fails for some rectangle. Turning,
+the lanes and the radio are ignored, so any policy's t99 is above it; how far above says
+how much is left to gain. (LB itself is not a bound on t99: it leaves out the 1 % and the
+area sensed at the first tick.)
 
     python bench/coverage_bound.py [--uavs 5,10,20] [--seeds 10]
 """
@@ -32,8 +36,9 @@ def lower_bound(p: Params, n: int) -> float:
     return p.area_w * p.area_h / (n * 2.0 * p.Rs * p.v)
 
 
-def position_bound(p: Params, n: int, seed: int, step_cells: int = 4) -> float:
-    """The bound for ``seed``'s starting poses, in units of LB."""
+def position_bound(p: Params, n: int, seed: int, step_cells: int = 4, limit: float = 10.0) -> float:
+    """The bound for ``seed``'s starting poses, in units of LB (``limit`` if it still fails
+    there: the bound is then at least that)."""
     g = Grid.from_params(p)
     cx, cy = g.cx.reshape(g.ny, g.nx), g.cy.reshape(g.ny, g.nx)
     poses = initial_poses(p, n, seed)
@@ -48,9 +53,11 @@ def position_bound(p: Params, n: int, seed: int, step_cells: int = 4) -> float:
     ry = np.tile(ys, (len(xs), 1))
     need = (rx[:, 1] - rx[:, 0]) * (ry[:, 1] - ry[:, 0]) - 0.01 * g.size
     first = np.full(len(rx), np.nan)
-    for f in np.arange(0.01, 4.0, 0.01):
+    r = p.Rs + g.cell * np.sqrt(0.5)
+    failed = 0.0  # the last step at which some rectangle could not yet be covered
+    for f in np.arange(0.01, limit, 0.01):
         t = f * lb
-        cap = (np.pi * p.Rs ** 2 + 2.0 * p.Rs * p.v * t) / g.cell ** 2
+        cap = (np.pi * r ** 2 + 2.0 * r * p.v * t) / g.cell ** 2
         total = np.zeros(len(rx))
         for x, y, _ in poses:
             reach = ((cx - x) ** 2 + (cy - y) ** 2 <= (p.v * t + p.Rs) ** 2).astype(np.int64)
@@ -60,9 +67,11 @@ def position_bound(p: Params, n: int, seed: int, step_cells: int = 4) -> float:
             total += np.minimum(cells, cap)
         now = np.isnan(first) & (total >= need)
         first[now] = f
-        if not np.isnan(first).any():
+        if np.isnan(first).any():
+            failed = float(f)
+        else:
             break
-    return float(np.nanmax(first)) if not np.isnan(first).any() else float("inf")
+    return failed if not np.isnan(first).any() else limit
 
 
 def main(argv: list[str] | None = None) -> None:

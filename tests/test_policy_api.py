@@ -663,22 +663,26 @@ def test_sweep_keeps_a_bounded_table_whatever_its_neighbours_claim():
     assert len(core.policy.known) == 4 * 5 + 64  # it filled up to the bound, and no further
 
 
-def _sweep_choice(col_min: int, block: bool) -> int:
-    """The lane sweep picks from its own map: covered everywhere but a two-cell sliver along
-    the top of lane 0, where it is, and (``block``) a wide open patch in the last lane."""
-    from antiflock_agents.sweep import SweepPolicy
+def _sweep_choice(col_min: int, block: bool, sliver_rows: int = 2, block_claimed: bool = False) -> int:
+    """The lane sweep picks from its own map: covered everywhere but a sliver of
+    ``sliver_rows`` cells along the top of lane 0, where it is, and (``block``) a wide open
+    patch in the last lane (``block_claimed``: two other UAVs sweep it, one from each end)."""
+    from antiflock_agents.sweep import SweepPolicy, _Known
 
     p = Params()
     g = Grid.from_params(p)
     cov = np.ones(g.size, dtype=np.uint32)
     grid2d = cov.reshape(g.ny, g.nx)
-    grid2d[9:11, 4:30] = 0  # rows 9-10 (y 225-275 m) lie in lane 0 (y < 285.7 m)
+    grid2d[11 - sliver_rows:11, 4:30] = 0  # rows up to 10 (y < 275 m) lie in lane 0 (y < 285.7 m)
     if block:
         grid2d[72:78, 50:70] = 0  # lane 6 (y > 1714 m)
     pol = SweepPolicy()
     pol.start(Context(0, p, g, (), np.random.default_rng(1), dict(SweepPolicy.options, col_min=col_min), swarm=1))
+    if block_claimed:
+        pol.known = {1: _Known(0, 1300.0, 1857.0, 0.0, 6, 1, True, 0.0),
+                     2: _Known(0, 1700.0, 1857.0, math.pi, 6, -1, True, 0.0)}
     pol.decide(Observation(0, 0.0, 100.0, 150.0, 0.0, (), cov))
-    assert pol.task is not None
+    assert pol.task is not None, "it loitered with open cells left"
     return pol.task // pol.k
 
 
@@ -689,6 +693,9 @@ def test_sweep_leaves_slivers_for_the_end_only_when_told_to():
     assert _sweep_choice(1, block=True) == 0  # col_min 1: the nearest open cells, however few per column
     assert _sweep_choice(3, block=True) == 6  # col_min 3: the wide patch first, the sliver waits
     assert _sweep_choice(3, block=False) == 0  # ... and is swept once nothing wider is open
+    assert _sweep_choice(3, block=True, sliver_rows=3) == 0  # three open cells in a column: not a sliver
+    # the wide patch swept from both ends by two others: the sliver now, not a loiter
+    assert _sweep_choice(3, block=True, block_claimed=True) == 0
 
     with pytest.raises(ValueError, match="col_min: must be >= 1, got 0"):
         SweepPolicy.validate_options(dict(SweepPolicy.options, col_min=0))
