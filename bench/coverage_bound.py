@@ -29,11 +29,8 @@ import numpy as np
 from antiflock_agents.geometry import Grid
 from antiflock_agents.params import Params
 from bench._common import machine, table
+from deploy.policy_study import lower_bound
 from sim_world.initial import initial_poses
-
-
-def lower_bound(p: Params, n: int) -> float:
-    return p.area_w * p.area_h / (n * 2.0 * p.Rs * p.v)
 
 
 def position_bound(p: Params, n: int, seed: int, step_cells: int = 4, limit: float = 10.0) -> float:
@@ -52,7 +49,7 @@ def position_bound(p: Params, n: int, seed: int, step_cells: int = 4, limit: flo
     rx = np.repeat(xs, len(ys), axis=0)
     ry = np.tile(ys, (len(xs), 1))
     need = (rx[:, 1] - rx[:, 0]) * (ry[:, 1] - ry[:, 0]) - 0.01 * g.size
-    first = np.full(len(rx), np.nan)
+    done = np.zeros(len(rx), dtype=bool)  # rectangles that could be covered by now
     r = p.Rs + g.cell * np.sqrt(0.5)
     failed = 0.0  # the last step at which some rectangle could not yet be covered
     for f in np.arange(0.01, limit, 0.01):
@@ -65,13 +62,11 @@ def position_bound(p: Params, n: int, seed: int, step_cells: int = 4, limit: flo
             s[1:, 1:] = reach.cumsum(0).cumsum(1)
             cells = s[ry[:, 1], rx[:, 1]] - s[ry[:, 0], rx[:, 1]] - s[ry[:, 1], rx[:, 0]] + s[ry[:, 0], rx[:, 0]]
             total += np.minimum(cells, cap)
-        now = np.isnan(first) & (total >= need)
-        first[now] = f
-        if np.isnan(first).any():
-            failed = float(f)
-        else:
-            break
-    return failed if not np.isnan(first).any() else limit
+        done |= total >= need
+        if done.all():
+            return failed
+        failed = float(f)
+    return limit
 
 
 def main(argv: list[str] | None = None) -> None:
