@@ -10,15 +10,19 @@ planner, knowing every pose, hands out the lanes?
 The model (pessimistic where it is not exact):
 
 - the lanes of `sweep`: ``ceil(short side / 2 Rs)`` along the longer side; a UAV flying a
-  lane's centre line senses the lane's whole width;
+  lane's centre line senses the lane's whole width; as in `sweep`, it flies a lane only a
+  turn radius inside the area's ends (the U-turn after it stays inside), and the corner
+  cells no such run senses stay open;
 - what is open: every cell not sensed at the first tick (the sensors' discs at the seeded
   starting poses, ``sim_world.initial``); in each lane, each run of columns with an open
   cell (runs more than ``--gap`` columns apart are separate) is cut into pieces at most
   ``L / --segments`` long: a *task*, flown from its first open column to its last in either
-  direction; the smallest tasks, together at most 1 % of the cells, may be left (t99);
+  direction; runs with more than ``--gap`` open-free columns between them are separate; the
+  smallest tasks may be left, so long as they and the corner cells are at most 1 % of the
+  cells (t99);
 - a UAV flies from its pose, and from the end of one task to the start of the next, by the
   shortest path of bounded turning radius v / w_max (Dubins, ``bench/dubins.py``; it may
-  leave the area); nothing sensed on the way counts;
+  leave the area, which ``--fly`` reports); nothing sensed on the way counts;
 - the plan: each task (in one direction) given to one UAV, in an order; its time is the
   longest UAV's flight / v. OR-tools' vehicle-routing solver minimises that (a global span
   cost), from a cheapest-insertion start improved by guided local search for ``--seconds``
@@ -79,6 +83,9 @@ class Instance:
     sweep: F
     lanes: F
     horizontal: bool
+    cells: F  # open cells of each task (J: the same for both directions)
+    unreachable: int  # open cells no lane's run senses (they count against the 1 %)
+    left_open: int  # those and the open cells of the tasks left out: at most 1 % of the grid
     lb_m: float  # LB as a flight, m
 
     @property
@@ -102,10 +109,17 @@ def instance(p: Params, n: int, seed: int, segments: int = 6, gap: int = 2) -> I
     width = short / m
     lane_of = np.minimum((cy[:, 0] / width).astype(np.int64), m - 1)
     along = cx[0]
+    r = p.v / p.w_max
+    # as in `sweep`, a lane is flown a turn radius inside the area's ends, so that the U-turn
+    # that follows stays inside; the cells that no point of that run senses stay open
+    run_lo, run_hi = min(r, long_side / 2), max(long_side - r, long_side / 2)
+    centre = (lane_of[:, None] + 0.5) * width
+    sensable = np.hypot(np.maximum(np.maximum(run_lo - cx, cx - run_hi), 0.0), cy - centre) < p.Rs
+    unreachable = int((~sensed & ~sensable).sum())
     piece = long_side / segments
     rows: list[tuple[float, float, float, float, int]] = []  # start, across, heading, end, open cells
     for lane in range(m):
-        open_ = ~sensed[lane_of == lane]
+        open_ = (~sensed & sensable)[lane_of == lane]
         cols = np.flatnonzero(open_.any(axis=0))
         if not cols.size:
             continue
@@ -118,19 +132,25 @@ def instance(p: Params, n: int, seed: int, segments: int = 6, gap: int = 2) -> I
                 inside = (along >= a0) & ((along <= a1) if q == k - 1 else (along < a1))
                 n_open = int(open_[:, inside].sum())
                 c = float((lane + 0.5) * width)
-                rows += [(a0, c, 0.0, a1, n_open), (a1, c, math.pi, a0, n_open)]
+                f0, f1 = (min(max(a, run_lo), run_hi) for a in (a0, a1))  # flown within the run
+                rows += [(f0, c, 0.0, f1, n_open), (f1, c, math.pi, f0, n_open)]
     t = np.array(rows).reshape(-1, 5)
     cells = t[::2, 4]
     order = np.argsort(cells, kind="stable")
-    left = order[np.cumsum(cells[order]) <= 0.01 * g.size]  # t99: these may stay open
+    # t99: the smallest pieces may stay open, with the cells no run senses, up to 1 % in all
+    left = order[np.cumsum(cells[order]) <= 0.01 * g.size - unreachable]
     keep = np.setdiff1d(np.arange(len(cells)), left)
+    left_open = unreachable + int(cells[left].sum())
     t = t[np.sort(np.concatenate([2 * keep, 2 * keep + 1]))]
     r = p.v / p.w_max
     hop = dubins.length(t[:, 3][:, None], t[:, 1][:, None], t[:, 2][:, None], t[:, 0][None], t[:, 1][None],
                         t[:, 2][None], r)
     start = dubins.length(poses[:, 0][:, None], poses[:, 1][:, None], poses[:, 2][:, None], t[:, 0][None],
                           t[:, 1][None], t[:, 2][None], r)
-    return Instance(start, hop, np.abs(t[:, 3] - t[:, 0]), t[:, :4].copy(), horizontal, lower_bound(p, n) * p.v)
+    if not (np.isfinite(start).all() and np.isfinite(hop).all()):
+        raise ValueError("a transit of the instance is not finite")
+    return Instance(start, hop, np.abs(t[:, 3] - t[:, 0]), t[:, :4].copy(), horizontal, t[:, 4].copy(), unreachable,
+                    left_open, lower_bound(p, n) * p.v)
 
 
 def solve(inst: Instance, seconds: int) -> tuple[list[float], list[list[int]]]:
@@ -195,7 +215,8 @@ class PlannedRoute(Policy):
         self.sweeping = False
         self.r = p.v / p.w_max
         self.width = p.area_h / max(1, math.ceil(p.area_h / (2.0 * p.Rs) - 1e-9))
-        self.row_lane = np.floor(np.asarray(g.cy).reshape(g.ny, g.nx)[:, 0] / self.width)
+        self.m = max(1, math.ceil(p.area_h / (2.0 * p.Rs) - 1e-9))
+        self.row_lane = np.minimum(np.floor(np.asarray(g.cy).reshape(g.ny, g.nx)[:, 0] / self.width), self.m - 1)
         self.col_x = np.asarray(g.cx).reshape(g.ny, g.nx)[0]
 
     def _open_ahead(self, obs: Observation, lane: tuple[float, float, float, float]) -> bool:
@@ -206,7 +227,7 @@ class PlannedRoute(Policy):
             lo, hi = (max(lo, obs.x - 20.0), hi) if d > 0 else (lo, min(hi, obs.x + 20.0))
         half = self.ctx.grid.cell / 2 + 0.1
         cols = (self.col_x >= lo - half) & (self.col_x <= hi + half)
-        rows = self.row_lane == math.floor(c / self.width)
+        rows = self.row_lane == min(math.floor(c / self.width), self.m - 1)
         g = self.ctx.grid
         seen = obs.coverage.reshape(g.ny, g.nx)[np.ix_(rows, cols)]
         return bool((seen == 0).any())
@@ -223,7 +244,7 @@ class PlannedRoute(Policy):
             if not self.sweeping:
                 u, rest = dubins.first_turn(obs.x, obs.y, obs.phi, a0, c, h, self.r, p.v * p.T)
                 on_lane = abs(obs.y - c) < 25.0 and abs(math.remainder(obs.phi - h, math.tau)) < 0.35 \
-                    and (obs.x - a0) * d > -40.0
+                    and -40.0 < (obs.x - a0) * d < 40.0
                 if rest >= 30.0 and not on_lane:
                     return Decision(w=u * p.w_max, target=(a0, c))
                 self.sweeping = True
@@ -231,8 +252,10 @@ class PlannedRoute(Policy):
         return Decision(w=p.w_max)
 
 
-def fly(p: Params, n: int, seed: int, inst: Instance, routes: list[list[int]]) -> float:
-    """t99 / LB of the plan flown (nan if 99 % was not reached in 20 minutes)."""
+def fly(p: Params, n: int, seed: int, inst: Instance, routes: list[list[int]]) -> dict[str, float]:
+    """The plan flown: t99 / LB (nan if 99 % was not reached in 20 minutes), the time spent
+    out of the area (s, all UAVs) and the separation violations (``PlannedRoute`` has no
+    collision term)."""
     if not inst.horizontal:
         sys.exit("--fly needs lanes along x (area_w >= area_h)")
     from bench import central_plan  # the engine loads the class from there, also when this runs as __main__
@@ -241,8 +264,10 @@ def fly(p: Params, n: int, seed: int, inst: Instance, routes: list[list[int]]) -
     central_plan.PlannedRoute.routes = {u: [lanes[j] for j in r] for u, r in enumerate(routes)}
     spec = MissionSpec(duration_s=1200.0, name="central-plan", uavs=n, seed=seed, params=p,
                        policies=("bench.central_plan:PlannedRoute",))
-    t99 = InprocEngine(spec).run().summary.get("t99_s")
-    return float(t99) / lower_bound(p, n) if t99 else float("nan")
+    s = InprocEngine(spec).run().summary
+    t99 = s.get("t99_s")
+    return {"t99": float(t99) / lower_bound(p, n) if t99 else float("nan"),
+            "out_of_area_s": float(s["out_of_area_s"]), "violations": float(s["separation_violations"])}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -259,21 +284,32 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     for n in (int(s) for s in a.uavs.split(",")):
         out: list[float] = []
-        flown: list[float] = []
+        flown: list[dict[str, float]] = []
         for seed in range(1, a.seeds + 1):
             inst = instance(p, n, seed, a.segments, a.gap)
             flights, routes = solve(inst, a.seconds)
             out.append(max(flights) / inst.lb_m)
-            flown.append(fly(p, n, seed, inst, routes) if a.fly else float("nan"))
-            print(f"N = {n}, seed {seed}: {inst.tasks} tasks, plan {out[-1]:.2f} × LB "
-                  f"(mean UAV flight {np.mean(flights) / inst.lb_m:.2f} × LB)"
-                  + (f", flown: t99 {flown[-1]:.2f} × LB" if a.fly else ""), flush=True)
-        row = [n, a.seeds, f"{np.mean(out):.2f}", f"{min(out):.2f}–{max(out):.2f}"]
+            line = (f"N = {n}, seed {seed}: {inst.tasks} tasks, plan {out[-1]:.2f} × LB "
+                    f"(mean UAV flight {np.mean(flights) / inst.lb_m:.2f} × LB)")
+            if a.fly:
+                flown.append(fly(p, n, seed, inst, routes))
+                f = flown[-1]
+                line += (f", flown: t99 {f['t99']:.2f} × LB, {f['out_of_area_s']:.1f} s out of the area, "
+                         f"{f['violations']:.0f} separation violations")
+            print(line, flush=True)
+        row: list[object] = [n, a.seeds, f"{np.mean(out):.2f}", f"{min(out):.2f}–{max(out):.2f}"]
         if a.fly:
-            row += [f"{np.mean(flown):.2f}", f"{min(flown):.2f}–{max(flown):.2f}"]
+            t = np.array([f["t99"] for f in flown])
+            ok = t[np.isfinite(t)]
+            row += [f"{ok.mean():.2f}" if ok.size else "—", f"{ok.min():.2f}–{ok.max():.2f}" if ok.size else "—",
+                    int((~np.isfinite(t)).sum()), f"{np.mean([f['out_of_area_s'] for f in flown]):.1f}",
+                    int(sum(f["violations"] for f in flown))]
         rows.append(row)
     head = ["N", "seeds", "central plan, mean × LB", "range"]
-    print(table(head + (["flown: t99, mean × LB", "range"] if a.fly else []), rows))
+    if a.fly:
+        head += ["flown: t99, mean × LB", "range", "not at 99 %", "out of the area, s per run",
+                 "separation violations"]
+    print(table(head, rows))
     return 0
 
 

@@ -23,12 +23,16 @@ TAU = 2.0 * math.pi
 WORDS = ((1, 0, 1), (-1, 0, -1), (1, 0, -1), (-1, 0, 1), (-1, 1, -1), (1, -1, 1))
 
 
+_EPS = 1e-9  # rad: an arc rounded just below a full turn is no turn
+
+
 def paths(x0: Any, y0: Any, h0: Any, x1: Any, y1: Any, h1: Any, r: float,
-          slack: float = 0.0) -> npt.NDArray[np.float64]:
+          slack: float = _EPS) -> npt.NDArray[np.float64]:
     """Every word's parts (t, p, q), shape (6, 3, …broadcast shape); NaN where a word does
-    not exist. Arcs are in [0, 2π), or with ``slack`` in [−slack, 2π − slack): a vehicle
-    that flies in steps overshoots a turn's end by a little, and the exact path then loops
-    back (2πr longer); for steering, the small turn back is meant."""
+    not exist. Arcs are in [−slack, 2π − slack). The default slack is a hair, so that an arc
+    of 0 that rounding puts just below 2π is not taken for a full turn. A larger one is for
+    steering: a vehicle that flies in steps overshoots a turn's end by a little, the exact
+    path then loops back (2πr longer), and the small turn back is what is meant."""
 
     def _mod(v: Any) -> Any:
         return np.mod(v + slack, TAU) - slack
@@ -69,11 +73,13 @@ def paths(x0: Any, y0: Any, h0: Any, x1: Any, y1: Any, h1: Any, r: float,
 
 
 def length(x0: Any, y0: Any, h0: Any, x1: Any, y1: Any, h1: Any, r: float,
-           slack: float = 0.0) -> npt.NDArray[np.float64]:
-    """The shortest path's length, m (broadcast shape)."""
+           slack: float = _EPS) -> npt.NDArray[np.float64]:
+    """The shortest path's length, m (broadcast shape; NaN where an input is NaN)."""
     w = np.abs(paths(x0, y0, h0, x1, y1, h1, r, slack))
     lens = np.where(np.isnan(w).any(axis=1), np.inf, np.nansum(w, axis=1))
-    return np.asarray(lens.min(axis=0) * r)
+    bad = np.isnan(np.asarray(x0, float) + np.asarray(y0, float) + np.asarray(h0, float)
+                   + np.asarray(x1, float) + np.asarray(y1, float) + np.asarray(h1, float))
+    return np.asarray(np.where(bad, np.nan, lens.min(axis=0) * r))
 
 
 _SLACK = 0.06  # rad: for steering, an arc this far the wrong way is a short one back, not a full loop

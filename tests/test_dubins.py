@@ -49,14 +49,20 @@ def test_known_lengths_and_the_shortest_of_the_words():
     assert got[0] == 300.0
     assert abs(got[1] - (math.pi * R + 286.0 - 2 * R)) < 1e-6
     assert got[2] > 2 * math.pi * R  # a full turn at least
+    assert float(dubins.length(5.0, 7.0, 0.7, 5.0, 7.0, 0.7, R)) < 1e-9  # already there
+    assert math.isnan(float(dubins.length(math.nan, 0.0, 0.0, 1.0, 0.0, 0.0, R)))
     rng = np.random.default_rng(4)
-    a = rng.uniform(-400, 400, (4, 50))
-    h = rng.uniform(-math.pi, math.pi, (2, 50))
+    a = rng.uniform(-400, 400, (4, 2000))
+    h = rng.uniform(-math.pi, math.pi, (2, 2000))
     lens = dubins.length(a[0], a[1], h[0], a[2], a[3], h[1], R)
-    w = dubins.paths(a[0], a[1], h[0], a[2], a[3], h[1], R)
-    each = np.where(np.isnan(w).any(axis=1), np.inf, np.nansum(w, axis=1)) * R
-    assert np.array_equal(lens, each.min(axis=0))
     assert (lens >= np.hypot(a[2] - a[0], a[3] - a[1]) - 1e-9).all()  # never shorter than the straight line
+    # flown backwards, a path is a path between the poses turned round: the same length
+    back = dubins.length(a[2], a[3], h[1] + math.pi, a[0], a[1], h[0] + math.pi, R)
+    assert np.allclose(lens, back, atol=1e-6)
+    # straight ahead: exactly the distance, whatever the heading (no spurious loop)
+    far = rng.uniform(1.0, 500.0, 2000)
+    ahead = dubins.length(a[0], a[1], h[0], a[0] + far * np.cos(h[0]), a[1] + far * np.sin(h[0]), h[0], R)
+    assert np.allclose(ahead, far, atol=1e-6)
 
 
 def test_broadcasts_poses_against_goals():
@@ -81,4 +87,5 @@ def test_first_turn_flies_the_shortest_path_to_within_a_step():
             flown += 3.6
             assert flown < 2 * best + 100, "it loops"
         ratios.append(flown / best)
-    assert max(ratios) < 1.1 and np.median(ratios) < 1.01
+    # not shorter than the shortest either, but for where it may stop (15 m, 0.3 rad early)
+    assert max(ratios) < 1.1 and np.median(ratios) < 1.01 and min(ratios) > 0.9
