@@ -15,11 +15,10 @@ The model (pessimistic where it is not exact):
   cells no such run senses stay open;
 - what is open: every cell not sensed at the first tick (the sensors' discs at the seeded
   starting poses, ``sim_world.initial``); in each lane, each run of columns with an open
-  cell (runs more than ``--gap`` columns apart are separate) is cut into pieces at most
-  ``L / --segments`` long: a *task*, flown from its first open column to its last in either
-  direction; runs with more than ``--gap`` open-free columns between them are separate; the
-  smallest tasks may be left, so long as they and the corner cells are at most 1 % of the
-  cells (t99);
+  cell (runs with at least ``--gap`` columns without one between them are separate) is cut
+  into pieces at most ``L / --segments`` long: a *task*, flown from its first open column to
+  its last in either direction; the smallest tasks may be left, so long as they and the
+  corner cells are at most 1 % of the cells (t99);
 - a UAV flies from its pose, and from the end of one task to the start of the next, by the
   shortest path of bounded turning radius v / w_max (Dubins, ``bench/dubins.py``; it may
   leave the area, which ``--fly`` reports); nothing sensed on the way counts;
@@ -202,7 +201,8 @@ def solve(inst: Instance, seconds: int) -> tuple[list[float], list[list[int]]]:
 class PlannedRoute(Policy):
     """Flies the lanes ``routes[uav]`` hands it, in order (lanes along x): to each lane's
     start by ``dubins.first_turn``, then along the centre line to its end; a lane with no
-    open cell left ahead on the UAV's own map is skipped; at the end it circles."""
+    open cell left ahead on the UAV's own map is skipped; at the end it circles. ``routes``
+    is a class attribute that ``fly`` sets, so it flies only in the single-process engine."""
 
     name: ClassVar[str] = "planned-route"
     options: ClassVar[dict[str, Any]] = {}
