@@ -48,10 +48,9 @@ import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, ClassVar
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-
-from typing import Any, ClassVar
 
 import numpy as np
 import numpy.typing as npt
@@ -122,6 +121,7 @@ def instance(p: Params, n: int, seed: int, segments: int = 6, gap: int = 2) -> I
         cols = np.flatnonzero(open_.any(axis=0))
         if not cols.size:
             continue
+        c = float((lane + 0.5) * width)
         for run in np.split(cols, np.flatnonzero(np.diff(cols) > gap) + 1):
             lo, hi = float(along[run[0]]), float(along[run[-1]])
             k = max(1, math.ceil((hi - lo) / piece - 1e-9))
@@ -130,7 +130,6 @@ def instance(p: Params, n: int, seed: int, segments: int = 6, gap: int = 2) -> I
                 a0, a1 = float(cuts[q]), float(cuts[q + 1])
                 inside = (along >= a0) & ((along <= a1) if q == k - 1 else (along < a1))
                 n_open = int(open_[:, inside].sum())
-                c = float((lane + 0.5) * width)
                 f0, f1 = (min(max(a, run_lo), run_hi) for a in (a0, a1))  # flown within the run
                 rows += [(f0, c, 0.0, f1, n_open), (f1, c, math.pi, f0, n_open)]
     t = np.array(rows).reshape(-1, 5)
@@ -141,7 +140,6 @@ def instance(p: Params, n: int, seed: int, segments: int = 6, gap: int = 2) -> I
     keep = np.setdiff1d(np.arange(len(cells)), left)
     left_open = unreachable + int(cells[left].sum())
     t = t[np.sort(np.concatenate([2 * keep, 2 * keep + 1]))]
-    r = p.v / p.w_max
     hop = dubins.length(t[:, 3][:, None], t[:, 1][:, None], t[:, 2][:, None], t[:, 0][None], t[:, 1][None],
                         t[:, 2][None], r)
     start = dubins.length(poses[:, 0][:, None], poses[:, 1][:, None], poses[:, 2][:, None], t[:, 0][None],
@@ -214,8 +212,8 @@ class PlannedRoute(Policy):
         self.route = list(self.routes.get(ctx.uav, []))
         self.sweeping = False
         self.r = p.v / p.w_max
-        self.width = p.area_h / max(1, math.ceil(p.area_h / (2.0 * p.Rs) - 1e-9))
         self.m = max(1, math.ceil(p.area_h / (2.0 * p.Rs) - 1e-9))
+        self.width = p.area_h / self.m
         self.row_lane = np.minimum(np.floor(np.asarray(g.cy).reshape(g.ny, g.nx)[:, 0] / self.width), self.m - 1)
         self.col_x = np.asarray(g.cx).reshape(g.ny, g.nx)[0]
 
