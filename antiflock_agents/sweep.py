@@ -45,7 +45,11 @@ beyond the UAV's projection on the lane (the look-ahead at least ``lookahead`` a
 distance to the lane), in the sweep's direction and no nearer the start than the task's
 first open cell; far from the start it aims at a point a look-ahead before it. The
 framework's control law (eq. 6) turns it into a turn rate, with the paper's collision
-term (eq. 7) added when a neighbour or an obstacle is nearer than ``d_o``.
+term (eq. 7) added when a neighbour or an obstacle is nearer than ``d_o``. A UAV that is
+past the start without sweeping (beside the lane, or facing another way) aims at that
+point before the start too: a target a look-ahead beyond its own projection moves on with
+it, and a UAV that had passed a task's end flew along the lane and out of the area while
+the task stayed open (docs/policies/tuning.md).
 
 **Done.** A task is done when the map holds no open cell of it ahead of the UAV, or when
 the UAV reaches the end of the lane's run (a turn radius short of the area's edge, so that
@@ -346,7 +350,12 @@ class SweepPolicy(Policy):
             self.cost = 0.0
         look = max(opts["lookahead"], abs(c - lane_c))
         s = (a - start) * direction  # progress past the start
-        prog = max(s, 0.0) + look if self.sweeping else max(s + look, -look)
+        if self.sweeping:
+            prog = max(s, 0.0) + look
+        elif s > 0.0:  # past the start, not sweeping (beside the lane or facing away): back to a
+            prog = -look  # point before the start; a target ahead would move on with the UAV
+        else:
+            prog = max(s + look, -look)
         tx, ty = self._xy(start + direction * prog, lane_c)
         heading = math.atan2(ty - obs.y, tx - obs.x)
         return Decision(heading=self._avoid(obs, heading), target=(tx, ty),

@@ -699,3 +699,41 @@ def test_sweep_leaves_slivers_for_the_end_only_when_told_to():
 
     with pytest.raises(ValueError, match="col_min: must be >= 1, got 0"):
         SweepPolicy.validate_options(dict(SweepPolicy.options, col_min=0))
+
+
+def _sweep_target(x: float, y: float, phi: float, direction: int) -> tuple[float, float, float]:
+    """Where the lane sweep aims when it holds the one open task (lane 0, open from x = 100 to
+    600 m) in ``direction`` and is at (x, y) heading ``phi``, not sweeping: (target x, target
+    y, the task's start along the lane)."""
+    from antiflock_agents.sweep import SweepPolicy
+
+    p = Params()
+    g = Grid.from_params(p)
+    cov = np.ones(g.size, dtype=np.uint32)
+    cov.reshape(g.ny, g.nx)[0:11, 4:24] = 0  # lane 0 (y < 285.7 m), x from 100 to 600 m
+    pol = SweepPolicy()
+    pol.start(Context(0, p, g, (), np.random.default_rng(1), dict(SweepPolicy.options), swarm=1))
+    pol.task, pol.direction, pol.sweeping = 0, direction, False
+    d = pol.decide(Observation(0, 0.0, x, y, phi, (), cov))
+    assert pol.task == 0 and pol.direction == direction and not pol.sweeping and d.target is not None
+    cols = np.asarray(g.cx).reshape(g.ny, g.nx)[0, 4:24]
+    first = float(cols.min() if direction > 0 else cols.max())
+    return d.target[0], d.target[1], pol._start_point(0, first, direction)
+
+
+@pytest.mark.parametrize("direction", [1, -1])
+def test_sweep_past_a_task_s_start_flies_back_to_it_rather_than_on(direction):
+    """A UAV beside its task's lane but past the task's start (or past its end), facing the
+    sweep's direction, aims at a point before the start. Aiming a look-ahead beyond its own
+    position along the lane, as it did, sent it on along the lane and out of the area with a
+    target that moved with it, while its task stayed open."""
+    lane_y = 2000.0 / 7 / 2
+    phi = 0.0 if direction > 0 else math.pi
+    for x in ((400.0, 900.0, 1950.0) if direction > 0 else (300.0, 50.0)):  # mid-task, past its end
+        tx, ty, start = _sweep_target(x, lane_y + 120.0, phi, direction)
+        assert (tx - start) * direction < 0, (x, tx, start)  # before the start: back, not on
+        assert (tx - x) * direction < 0 and ty == pytest.approx(lane_y)
+    # before the start, it joins the lane ahead of itself as before
+    x0 = 0.0 if direction > 0 else 700.0
+    tx, _, start = _sweep_target(x0, lane_y + 120.0, phi, direction)
+    assert (tx - x0) * direction > 0 and (tx - start) * direction > 0
