@@ -46,10 +46,13 @@ distance to the lane), in the sweep's direction and no nearer the start than the
 first open cell; far from the start it aims at a point a look-ahead before it. The
 framework's control law (eq. 6) turns it into a turn rate, with the paper's collision
 term (eq. 7) added when a neighbour or an obstacle is nearer than ``d_o``. A UAV that is
-past the start without sweeping (beside the lane, or facing another way) aims at that
-point before the start too: a target a look-ahead beyond its own projection moves on with
-it, and a UAV that had passed a task's end flew along the lane and out of the area while
-the task stayed open (docs/policies/tuning.md).
+past the start without sweeping (beside the lane, or facing another way; one on the lane
+and facing along it sweeps from where it is) aims at that point before the start too:
+aiming a look-ahead beyond its own projection, a UAV that had passed a task's end flew on
+along the lane and out of the area while the task stayed open. The switch of target at
+the start can make a UAV circle it (it passes the start too far off the lane, turns, and
+passes it again); its own sensing eats into the task's cells on each pass, so the circle
+ends, but the rule has no bound of its own (docs/policies/tuning.md).
 
 **Done.** A task is done when the map holds no open cell of it ahead of the UAV, or when
 the UAV reaches the end of the lane's run (a turn radius short of the area's edge, so that
@@ -353,7 +356,7 @@ class SweepPolicy(Policy):
         if self.sweeping:
             prog = max(s, 0.0) + look
         elif s > 0.0:  # past the start, not sweeping (beside the lane or facing away): back to a
-            prog = -look  # point before the start; a target ahead would move on with the UAV
+            prog = -look  # point before the start, not on along the lane past the task
         else:
             prog = max(s + look, -look)
         tx, ty = self._xy(start + direction * prog, lane_c)

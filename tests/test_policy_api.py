@@ -725,8 +725,10 @@ def _sweep_target(x: float, y: float, phi: float, direction: int) -> tuple[float
 def test_sweep_past_a_task_s_start_flies_back_to_it_rather_than_on(direction):
     """A UAV beside its task's lane but past the task's start (or past its end), facing the
     sweep's direction, aims at a point before the start. Aiming a look-ahead beyond its own
-    position along the lane, as it did, sent it on along the lane and out of the area with a
-    target that moved with it, while its task stayed open."""
+    position along the lane, as it did, a UAV past the task's end flew on along the lane,
+    away from the task, with a target that moved with it; one beside the lane mid-task joined
+    it further on and left the cells before. (This checks the target at one moment, not the
+    flight: docs/policies/tuning.md has the cycle the rule can fly.)"""
     lane_y = 2000.0 / 7 / 2
     phi = 0.0 if direction > 0 else math.pi
     for x in ((400.0, 900.0, 1950.0) if direction > 0 else (300.0, 50.0)):  # mid-task, past its end
