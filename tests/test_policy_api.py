@@ -12,7 +12,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import msgpack
 import numpy as np
@@ -663,21 +663,29 @@ def test_sweep_keeps_a_bounded_table_whatever_its_neighbours_claim():
     assert len(core.policy.known) == 4 * 5 + 64  # it filled up to the bound, and no further
 
 
+def _lone_sweep(**options: Any) -> tuple[Any, Grid, np.ndarray]:
+    """A lane sweep started alone on the paper's grid with these options, its grid, and a map
+    covered everywhere (the caller opens cells)."""
+    from antiflock_agents.sweep import SweepPolicy
+
+    p = Params()
+    g = Grid.from_params(p)
+    pol = SweepPolicy()
+    pol.start(Context(0, p, g, (), np.random.default_rng(1), dict(SweepPolicy.options, **options), swarm=1))
+    return pol, g, np.ones(g.size, dtype=np.uint32)
+
+
 def _sweep_choice(col_min: int, block: bool, sliver_rows: int = 2, block_claimed: bool = False) -> int:
     """The lane sweep picks from its own map: covered everywhere but a sliver of
     ``sliver_rows`` cells along the top of lane 0, where it is, and (``block``) a wide open
     patch in the last lane (``block_claimed``: two other UAVs sweep it, one from each end)."""
-    from antiflock_agents.sweep import SweepPolicy, _Known
+    from antiflock_agents.sweep import _Known
 
-    p = Params()
-    g = Grid.from_params(p)
-    cov = np.ones(g.size, dtype=np.uint32)
+    pol, g, cov = _lone_sweep(col_min=col_min)
     grid2d = cov.reshape(g.ny, g.nx)
     grid2d[11 - sliver_rows:11, 4:30] = 0  # rows up to 10 (y < 275 m) lie in lane 0 (y < 285.7 m)
     if block:
         grid2d[72:78, 50:70] = 0  # lane 6 (y > 1714 m)
-    pol = SweepPolicy()
-    pol.start(Context(0, p, g, (), np.random.default_rng(1), dict(SweepPolicy.options, col_min=col_min), swarm=1))
     if block_claimed:
         pol.known = {1: _Known(0, 1300.0, 1857.0, 0.0, 6, 1, True, 0.0),
                      2: _Known(0, 1700.0, 1857.0, math.pi, 6, -1, True, 0.0)}
@@ -705,14 +713,8 @@ def _sweep_target(x: float, y: float, phi: float, direction: int) -> tuple[float
     """Where the lane sweep aims when it holds the one open task (lane 0, open from x = 100 to
     600 m) in ``direction`` and is at (x, y) heading ``phi``, not sweeping: (target x, target
     y, the task's start along the lane)."""
-    from antiflock_agents.sweep import SweepPolicy
-
-    p = Params()
-    g = Grid.from_params(p)
-    cov = np.ones(g.size, dtype=np.uint32)
+    pol, g, cov = _lone_sweep()
     cov.reshape(g.ny, g.nx)[0:11, 4:24] = 0  # lane 0 (y < 285.7 m), x from 100 to 600 m
-    pol = SweepPolicy()
-    pol.start(Context(0, p, g, (), np.random.default_rng(1), dict(SweepPolicy.options), swarm=1))
     pol.task, pol.direction, pol.sweeping = 0, direction, False
     d = pol.decide(Observation(0, 0.0, x, y, phi, (), cov))
     assert pol.task == 0 and pol.direction == direction and not pol.sweeping and d.target is not None
