@@ -206,6 +206,7 @@ def load_policy(name: str) -> type:
 
 
 _OPTION_TYPES = (bool, int, float, str)
+_MAX_INT = 2**63 - 1
 
 
 def check_options(name: str, cls: type, given: Mapping[str, Any] | None, where: str = "policy") -> dict[str, Any]:
@@ -231,6 +232,8 @@ def check_options(name: str, cls: type, given: Mapping[str, Any] | None, where: 
                                      f"got {value!r:.40}")
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(field, f"must be finite, got {value!r}")
+        if type(value) is int and abs(value) > _MAX_INT:  # beyond a float's range, numpy's integers
+            raise ConfigError(field, f"must be an integer within ±{_MAX_INT}, got one of {len(str(abs(value)))} digits")
         out[key] = float(value) if isinstance(default, float) else value
     validate = getattr(cls, "validate_options", None)
     if callable(validate):

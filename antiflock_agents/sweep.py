@@ -51,8 +51,9 @@ and facing along it sweeps from where it is) aims at that point before the start
 aiming a look-ahead beyond its own projection, a UAV that had passed a task's end flew on
 along the lane and out of the area while the task stayed open. The switch of target at
 the start can make a UAV circle it (it passes the start too far off the lane, turns, and
-passes it again); its own sensing eats into the task's cells on each pass, so the circle
-ends, but the rule has no bound of its own (docs/policies/tuning.md).
+passes it again), so the flight back has a bound: after ``fly_backs`` passes of one task's
+start without sweeping, the UAV joins the lane ahead of itself, as it did before the flight
+back existed (docs/policies/tuning.md).
 
 **Done.** A task is done when the map holds no open cell of it ahead of the UAV, or when
 the UAV reaches the end of the lane's run (a turn radius short of the area's edge, so that
@@ -79,6 +80,7 @@ __all__ = ["SweepPolicy"]
 _TAG = "sw2"
 # one UAV in the payload's table: id, age (ticks), x, y (m), heading (1/128 of π), task
 # (−1: none), direction, sweeping, cost to the task's start (m)
+_MAX_COUNT = 1_000_000  # the cell counts of options: more than any lane's column or task holds
 _ENTRY = np.dtype([("id", "<u2"), ("age", "<u2"), ("x", "<i2"), ("y", "<i2"), ("phi", "i1"),
                    ("task", "<i2"), ("dir", "i1"), ("sw", "u1"), ("cost", "<u2")])
 
@@ -114,6 +116,7 @@ class SweepPolicy(Policy):
         "forget_s": 20.0,  # s: what is known of a UAV is dropped after this long unheard
         "regret": 0.0,  # × the nearest other bidder's cost, taken off every bid (0: off)
         "col_min": 3,  # open cells a lane's column needs to be swept; fewer wait for the end (1: off)
+        "fly_backs": 3,  # passes of a task's start without sweeping flown back; then it joins ahead
     }
 
     @classmethod
@@ -124,8 +127,13 @@ class SweepPolicy(Policy):
             raise ValueError(f"tasks_per_uav: must be > 0, got {o['tasks_per_uav']}")
         if o["min_open"] < 0:
             raise ValueError(f"min_open: must be >= 0, got {o['min_open']}")
+        for key in ("min_open", "col_min", "fly_backs"):
+            if o[key] > _MAX_COUNT:
+                raise ValueError(f"{key}: must be <= {_MAX_COUNT}, got {o[key]}")
         if o["col_min"] < 1:
             raise ValueError(f"col_min: must be >= 1, got {o['col_min']}")
+        if o["fly_backs"] < 0:
+            raise ValueError(f"fly_backs: must be >= 0, got {o['fly_backs']}")
         if o["regret"] < 0:
             raise ValueError(f"regret: must be >= 0, got {o['regret']}")
         if not o["forget_s"] > 0:
@@ -171,6 +179,8 @@ class SweepPolicy(Policy):
         self.cost = 0.0
         self.direction = 1
         self.sweeping = False
+        self.passes = 0  # times this UAV went past its task's start without sweeping
+        self.was_past = False
         self.known: dict[int, _Known] = {}
         self.forget = max(1, round(ctx.options["forget_s"] / p.T))
 
@@ -353,11 +363,15 @@ class SweepPolicy(Policy):
             self.cost = 0.0
         look = max(opts["lookahead"], abs(c - lane_c))
         s = (a - start) * direction  # progress past the start
+        past = not self.sweeping and s > 0.0
+        if past and not self.was_past:
+            self.passes += 1
+        self.was_past = past
         if self.sweeping:
             prog = max(s, 0.0) + look
-        elif s > 0.0:  # past the start, not sweeping (beside the lane or facing away): back to a
-            prog = -look  # point before the start, not on along the lane past the task
-        else:
+        elif past and self.passes <= opts["fly_backs"]:  # past the start, not sweeping (beside the
+            prog = -look  # lane or facing away): back to a point before the start, not on along it
+        else:  # before the start; or past it too often: join the lane ahead
             prog = max(s + look, -look)
         tx, ty = self._xy(start + direction * prog, lane_c)
         heading = math.atan2(ty - obs.y, tx - obs.x)
@@ -453,6 +467,7 @@ class SweepPolicy(Policy):
         i = int(cand[best])
         self.task, self.direction, self.cost = int(self.cand_task[i]), int(self.cand_dir[i]), float(my[best])
         self.sweeping = False
+        self.passes, self.was_past = 0, False
 
     def _avoid(self, obs: Observation, heading: float) -> float:
         """The heading with the paper's collision term (eq. 7) added when something is near."""

@@ -289,6 +289,18 @@ def test_options_are_checked_against_the_defaults():
         assert str(err.value).startswith(needle), str(err.value)
     with pytest.raises(ConfigError, match="lookahead: must be > 0"):
         check_options("sweep", load_policy("sweep"), {"lookahead": -1.0})
+    # an integer no float or numpy integer holds (a TOML file may write one) is refused here,
+    # not by an OverflowError in the policy's first decision
+    for key in ("rate", "size"):
+        with pytest.raises(ConfigError, match=rf"^policy\.s\.{key}: must be an integer within ±9223372036854775807, "
+                                              r"got one of 401 digits$"):
+            check_options("s", Straight, {key: 10**400})
+    assert check_options("s", Straight, {"size": -(2**63 - 1)})["size"] == -(2**63 - 1)
+    for key in ("min_open", "col_min", "fly_backs"):
+        with pytest.raises(ConfigError, match=rf"^policy\.sweep: {key}: must be <= 1000000, got 1000001$"):
+            check_options("sweep", load_policy("sweep"), {key: 1_000_001})
+    with pytest.raises(ConfigError, match=r"^policy\.sweep: fly_backs: must be >= 0, got -1$"):
+        check_options("sweep", load_policy("sweep"), {"fly_backs": -1})
 
 
 def test_a_scenario_names_policies_per_uav_with_their_options(tmp_path):
@@ -741,3 +753,47 @@ def test_sweep_past_a_task_s_start_flies_back_to_it_rather_than_on(direction):
     x0 = 0.0 if direction > 0 else 700.0
     tx, _, start = _sweep_target(x0, lane_y + 120.0, phi, direction)
     assert (tx - x0) * direction > 0 and (tx - start) * direction > 0
+
+
+def _fly_lone_sweep(x: float, y: float, phi: float, *, sensing: bool, ticks: int, **options: Any) -> int | None:
+    """Fly the lane sweep alone, in closed loop (the world's kinematics and the framework's
+    control law), from (x, y, φ) with the one open task of ``_sweep_target``; returns the
+    tick at which it starts sweeping (``sensing`` off: the map never changes) or at which
+    the task's cells are all sensed (``sensing`` on), None if not within ``ticks``."""
+    from antiflock_agents.api import steer
+    from sim_world.kinematics import step_unicycle
+
+    pol, g, cov = _lone_sweep(**options)
+    p = Params()
+    task_cells = cov.reshape(g.ny, g.nx)[0:11, 4:24]
+    task_cells[:] = 0
+    X, Y, F = np.array([x]), np.array([y]), np.array([phi])
+    for k in range(ticks):
+        if sensing:
+            cov[g.disk_indices(float(X[0]), float(Y[0]), p.Rs)] = k + 1
+            if not (task_cells == 0).any():
+                return k
+        d = pol.decide(Observation(k, k * p.T, float(X[0]), float(Y[0]), float(F[0]), (), cov))
+        if pol.sweeping and not sensing:
+            return k
+        assert d.heading is not None
+        X, Y, F = step_unicycle(X, Y, F, np.array([steer(p, float(F[0]), d.heading)]), p.v, p.T, p.w_max)
+    return None
+
+
+# poses from which the flight back to the task's start circles it for good when nothing is
+# sensed (it passes the start too far off the lane, turns, and passes it again), beside
+# poses before, beside and past the task
+_CIRCLING = [(0.0, 0.0, 0.0), (0.0, 0.0, -math.pi / 4), (0.0, 0.0, -math.pi / 2)]
+_OTHERS = [(600.0, 450.0, math.pi), (400.0, 260.0, 0.0), (1000.0, 143.0, 0.0), (200.0, 900.0, -math.pi / 2)]
+
+
+@pytest.mark.parametrize("pose", _CIRCLING + _OTHERS)
+def test_sweep_flying_back_to_a_start_it_passed_is_bounded(pose):
+    """However it comes to its task, a UAV starts sweeping it — after at most ``fly_backs``
+    flights back to the start — and, sensing as it flies, covers it. With the flight back
+    unbounded (``fly_backs`` huge) the circling poses never start sweeping in 400 s."""
+    assert _fly_lone_sweep(*pose, sensing=False, ticks=2000) is not None, pose
+    assert _fly_lone_sweep(*pose, sensing=True, ticks=2000) is not None, pose
+    if pose in _CIRCLING:
+        assert _fly_lone_sweep(*pose, sensing=False, ticks=2000, fly_backs=1_000_000) is None, pose
