@@ -113,3 +113,15 @@ def test_a_launcher_compiles_its_packages_once_so_children_load_bytecode(tmp_pat
     out = subprocess.run([sys.executable, "-c", "import probe_pkg; print(probe_pkg.X)"], env=env,
                          capture_output=True, text=True, timeout=30, check=True).stdout
     assert out.strip() == "1"
+
+
+def test_the_packages_compiled_for_children_are_the_packages_the_project_installs():
+    """`compile_once` names the project's packages itself (an installed wheel has no
+    pyproject.toml to read them from); this keeps the two lists one."""
+    import tomllib
+
+    from deploy import procs
+
+    project = tomllib.loads((Path(__file__).resolve().parent.parent / "pyproject.toml").read_text())
+    assert sorted(procs._PACKAGES) == sorted(project["tool"]["setuptools"]["packages"])
+    assert sorted(procs._PACKAGES) == sorted(project["tool"]["mypy"]["packages"])
