@@ -227,13 +227,13 @@ def check_options(name: str, cls: type, given: Mapping[str, Any] | None, where: 
             ok = type(value) in (int, float)
         else:
             ok = type(value) is type(default)
+        if type(value) is int and abs(value) > _MAX_INT:  # beyond numpy's int64 (and, far on, a float)
+            raise ConfigError(field, f"must be an integer within ±{_MAX_INT}, got one of {value.bit_length()} bits")
         if not ok:
             raise ConfigError(field, f"must be {type(default).__name__} like its default {default!r:.40}, "
                                      f"got {value!r:.40}")
         if isinstance(value, float) and not math.isfinite(value):
             raise ConfigError(field, f"must be finite, got {value!r}")
-        if type(value) is int and abs(value) > _MAX_INT:  # beyond a float's range, numpy's integers
-            raise ConfigError(field, f"must be an integer within ±{_MAX_INT}, got one of {len(str(abs(value)))} digits")
         out[key] = float(value) if isinstance(default, float) else value
     validate = getattr(cls, "validate_options", None)
     if callable(validate):

@@ -51,9 +51,9 @@ and facing along it sweeps from where it is) aims at that point before the start
 aiming a look-ahead beyond its own projection, a UAV that had passed a task's end flew on
 along the lane and out of the area while the task stayed open. The switch of target at
 the start can make a UAV circle it (it passes the start too far off the lane, turns, and
-passes it again), so the flight back has a bound: after ``fly_backs`` passes of one task's
-start without sweeping, the UAV joins the lane ahead of itself, as it did before the flight
-back existed (docs/policies/tuning.md).
+passes it again), so the flight back has a bound: the UAV flies back on each of the first
+``fly_backs`` passes of one task's start without sweeping, and on the next it joins the lane
+ahead of itself, as it did before the flight back existed (docs/policies/tuning.md).
 
 **Done.** A task is done when the map holds no open cell of it ahead of the UAV, or when
 the UAV reaches the end of the lane's run (a turn radius short of the area's edge, so that
@@ -81,6 +81,7 @@ _TAG = "sw2"
 # one UAV in the payload's table: id, age (ticks), x, y (m), heading (1/128 of π), task
 # (−1: none), direction, sweeping, cost to the task's start (m)
 _MAX_COUNT = 1_000_000  # the cell counts of options: more than any lane's column or task holds
+_MAX_OPTION = {"lookahead": 1e5, "tasks_per_uav": 1e4, "turn_weight": 1e3, "regret": 1e3, "forget_s": 1e6}
 _ENTRY = np.dtype([("id", "<u2"), ("age", "<u2"), ("x", "<i2"), ("y", "<i2"), ("phi", "i1"),
                    ("task", "<i2"), ("dir", "i1"), ("sw", "u1"), ("cost", "<u2")])
 
@@ -130,6 +131,9 @@ class SweepPolicy(Policy):
         for key in ("min_open", "col_min", "fly_backs"):
             if o[key] > _MAX_COUNT:
                 raise ValueError(f"{key}: must be <= {_MAX_COUNT}, got {o[key]}")
+        for key, hi in _MAX_OPTION.items():  # far beyond any use; larger ones overflow a cost or a tick count
+            if o[key] > hi:
+                raise ValueError(f"{key}: must be <= {hi:g}, got {o[key]:g}")
         if o["col_min"] < 1:
             raise ValueError(f"col_min: must be >= 1, got {o['col_min']}")
         if o["fly_backs"] < 0:
@@ -268,7 +272,7 @@ class SweepPolicy(Policy):
             rows[i] = (j & 0xFFFF, min(max(age, 0), 0xFFFF), min(max(round(x), -32768), 32767),
                        min(max(round(y), -32768), 32767),
                        max(-127, min(127, round(math.remainder(phi, math.tau) * 127 / math.pi))),
-                       task, d, int(sw), min(max(round(cost), 0), 0xFFFF))
+                       task, d, int(sw), round(min(max(cost, 0.0), 65535.0)) if cost == cost else 0)
 
         put(0, self.ctx.uav, 0, obs.x, obs.y, obs.phi, -1 if self.task is None else self.task,
             self.direction, self.sweeping, 0.0 if self.sweeping else self.cost)

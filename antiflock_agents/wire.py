@@ -523,6 +523,14 @@ def decode_supervisor_reply(data: bytes) -> SupervisorReply:
 # --- JSON ---------------------------------------------------------------------------
 
 
+def _int64(text: str) -> int:
+    """A JSON integer, refused beyond 64 bits (no field holds one; a float conversion of a
+    huge one raises far from where it was read)."""
+    if len(text.lstrip("-")) > 20 or not -2**63 <= (v := int(text)) < 2**64:
+        raise ValueError(f"an integer beyond 64 bits ({len(text)} characters)")
+    return v
+
+
 def _no_constants(name: str) -> Any:
     raise ValueError(f"{name} is not a number")
 
@@ -536,8 +544,8 @@ def decode_json(data: bytes, what: str, max_bytes: int, *, nonfinite: bool = Fal
         raise ProtocolError(f"{what}: {len(data)} bytes exceed {max_bytes}", f"{what}: oversized")
     try:
         if nonfinite:
-            return json.loads(data.decode("utf-8"))
-        return json.loads(data.decode("utf-8"), parse_constant=_no_constants)
+            return json.loads(data.decode("utf-8"), parse_int=_int64)
+        return json.loads(data.decode("utf-8"), parse_constant=_no_constants, parse_int=_int64)
     except (ValueError, RecursionError) as exc:  # UnicodeDecodeError is a ValueError
         raise ProtocolError(f"{what}: not JSON ({type(exc).__name__}: {str(exc)[:60]})",
                             f"{what}: not JSON") from None

@@ -45,8 +45,9 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.bus import BoundedQueue, Received, ZenohBus, zenoh_config
-from antiflock_agents.errors import ConfigError, RunError
+from antiflock_agents.errors import ConfigError, ProtocolError, RunError
 from antiflock_agents.keys import RunKeys
+from antiflock_agents.wire import MAX_TICK, decode_json
 
 from .procs import Child, ProcessGroup, free_port, live_processes, python_cmd
 
@@ -133,6 +134,10 @@ def scenario_toml(seed: int, duration_s: float, uavs: int, schedule: list[Fault]
 # -- running it -----------------------------------------------------------------------------
 
 
+#: the largest telemetry sample the watch reads (the swarm's, of a large swarm, included)
+MAX_WATCHED_BYTES = 8 * 1024 * 1024
+
+
 class _Watch:
     """The run's swarm telemetry and events, seen from a plain client of the router."""
 
@@ -140,6 +145,7 @@ class _Watch:
         self.endpoint = endpoint
         self.tick = -1
         self.events: list[dict[str, Any]] = []
+        self.rejected = 0  # samples on the watched keys that were not the world's telemetry
         self.q: BoundedQueue[Received] = BoundedQueue(100_000, "drop_oldest")
         self.bus: ZenohBus | None = None
 
@@ -149,8 +155,8 @@ class _Watch:
         keys = RunKeys(run_id)
         self.swarm_key, self.events_key = keys.telemetry_swarm, keys.telemetry_events
         self.bus = ZenohBus(zenoh_config(connect=[self.endpoint]))
-        self.bus.subscribe(keys.telemetry_swarm, self.q)
-        self.bus.subscribe(keys.telemetry_events, self.q)
+        self.bus.subscribe(keys.telemetry_swarm, self.q, MAX_WATCHED_BYTES)
+        self.bus.subscribe(keys.telemetry_events, self.q, MAX_WATCHED_BYTES)
 
     async def until_tick(self, k: int, launcher: Child) -> bool:
         """Until the run reaches tick ``k``; False if the launcher ended first."""
@@ -159,13 +165,28 @@ class _Watch:
                 return False
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(0.5):  # to notice a launcher that ended
-                    r = await self.q.get()
-                    data = json.loads(r.payload)
-                    if r.key == self.swarm_key:
-                        self.tick = max(self.tick, int(data["tick"]))
-                    else:
-                        self.events.append(data)
+                    self._take(await self.q.get())
         return True
+
+    def _take(self, r: Received) -> None:
+        """One sample of the run's telemetry; one that is not what the world publishes there
+        (anybody on the router may publish on those keys) is counted and left out."""
+        try:
+            data = decode_json(r.payload, "telemetry", MAX_WATCHED_BYTES)
+        except ProtocolError:
+            data = None
+        if not isinstance(data, dict):
+            self.rejected += 1
+        elif r.key == self.swarm_key:
+            tick = data.get("tick")
+            if type(tick) is int and 0 <= tick <= MAX_TICK:
+                self.tick = max(self.tick, tick)
+            else:
+                self.rejected += 1
+        elif isinstance(data.get("event"), str):
+            self.events.append(data)
+        else:
+            self.rejected += 1
 
     def close(self) -> None:
         if self.bus is not None:

@@ -31,6 +31,8 @@ __all__ = ["MAX_FILE_BYTES", "MAX_SPEED", "Scenario", "ScenarioError", "load_sce
 MAX_FILE_BYTES = 1024 * 1024
 #: the fastest a realtime run may be asked to go (simulated seconds per wall second)
 MAX_SPEED = 1000.0
+#: the largest integer a file may hold (numpy's and msgpack's 64 bits; every setting is far below)
+MAX_INTEGER = 2**63 - 1
 
 
 def preflight(spec: MissionSpec, *, policies: bool = True) -> None:
@@ -250,11 +252,34 @@ def read_toml(path: Path) -> dict[str, Any]:
     if len(data) > MAX_FILE_BYTES:
         raise ScenarioError(name, [("(file)", f"more than the limit of {MAX_FILE_BYTES} bytes")])
     try:
-        return tomllib.loads(data.decode("utf-8"))
+        table = tomllib.loads(data.decode("utf-8"))
     except UnicodeDecodeError as exc:
         raise ScenarioError(name, [("(file)", f"not UTF-8 text (byte {exc.start}): is it a TOML file?")]) from None
     except tomllib.TOMLDecodeError as exc:
         raise ScenarioError(name, [("(syntax)", str(exc))]) from None
+    except RecursionError:
+        raise ScenarioError(name, [("(syntax)", "nested too deeply")]) from None
+    except ValueError as exc:  # an integer of more digits than Python converts
+        why = "an integer of more than 4300 digits" if "integer string conversion" in str(exc) else str(exc)[:120]
+        raise ScenarioError(name, [("(syntax)", why)]) from None
+    if (where := _huge_integer(table)) is not None:
+        raise ScenarioError(name, [(where, f"an integer beyond ±{MAX_INTEGER}")])
+    return table
+
+
+def _huge_integer(table: dict[str, Any]) -> str | None:
+    """The key path of the first integer beyond ±:data:`MAX_INTEGER` in a parsed file, if
+    any (a float conversion of one raises OverflowError, far from where it was read)."""
+    stack: list[tuple[str, Any]] = [("", table)]
+    while stack:
+        where, v = stack.pop()
+        if type(v) is int and abs(v) > MAX_INTEGER:
+            return where or "(file)"
+        if isinstance(v, dict):
+            stack += [(f"{where}.{k}" if where else str(k), x) for k, x in reversed(v.items())]
+        elif isinstance(v, list):
+            stack += [(f"{where}[{i}]", x) for i, x in reversed(list(enumerate(v)))]
+    return None
 
 
 def _settings(c: _Checker, table: dict[str, Any], section: str, only: set[str] | None = None) -> list[Change]:

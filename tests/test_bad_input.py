@@ -161,6 +161,8 @@ def resolved_json(tmp_path: Path, change: str) -> Path:
     elif change == "unknown":
         d["no_such_field"] = 1
     text = json.dumps(d, indent=2)
+    if change == "bigint":
+        text = text.replace('"duration_s": 10.0', '"duration_s": 1' + "0" * 400)
     if change == "nan":
         assert '"duration_s": 10.0' in text
         text = text.replace('"duration_s": 10.0', '"duration_s": NaN')
@@ -212,11 +214,27 @@ def test_run_bad_set(tmp_path, setting, needles):
     assert_refused(tmp_path, run_args(tmp_path, "--set", setting), *needles)
 
 
+BIG = "1" + "0" * 400  # an integer no float holds: a float conversion of it raises OverflowError
+ODD_TOML = {  # valid TOML (or nearly) that Python's reader or a float conversion chokes on
+    "bigint-param": (f"[params]\nv = {BIG}\n", ["params.v", "an integer beyond"]),
+    "bigint-count": (f"[uavs]\ncount = {BIG}\n", ["uavs.count", "an integer beyond"]),
+    "bigint-option": (f'[uavs]\npolicy = "sweep"\n[policy.sweep]\ncol_min = {BIG}\n',
+                      ["policy.sweep.col_min", "an integer beyond"]),
+    "digits": (f"[mission]\nduration = 1{'0' * 5000}\n", ["(syntax)", "more than 4300 digits"]),
+    "deep": ("x = " + "[" * 20_000 + "]" * 20_000 + "\n", ["(syntax)", "nested too deeply"]),
+}
+
+
 @pytest.mark.parametrize("command", ["check", "run"])
-@pytest.mark.parametrize("kind", ["binary", "covered", "huge"])
+@pytest.mark.parametrize("kind", ["binary", "covered", "huge", *ODD_TOML])
 def test_bad_scenario_file(tmp_path, request, kind, command):
     if kind == "binary":
         path, needles = binary_toml(tmp_path), ["x.toml", "(file)", "not UTF-8"]
+    elif kind in ODD_TOML:
+        text, needles = ODD_TOML[kind]
+        path = tmp_path / f"{kind}.toml"
+        path.write_text(text)
+        needles = [path.name, *needles]
     elif kind == "covered":
         path, needles = covered_toml(tmp_path), ["covered.toml", "obstacles", "cover the whole area"]
     else:
@@ -286,6 +304,7 @@ def test_monitor_port_out_of_range(tmp_path):
     pytest.param("k_s", ["params.k_s", "must be a number"], id="k_s-string"),
     pytest.param("unknown", ["no_such_field", "unknown field"], id="unknown-field"),
     pytest.param("nan", ["duration_s", "nan"], id="nan"),
+    pytest.param("bigint", ["not JSON", "an integer beyond 64 bits"], id="bigint"),
 ])
 def test_world_bad_resolved_scenario(tmp_path, change, needles):
     scenario = resolved_json(tmp_path, change)

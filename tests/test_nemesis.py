@@ -76,6 +76,28 @@ def _nemesis(tmp_path, *args: str, timeout: float) -> dict:
     return report
 
 
+def test_the_watch_counts_what_is_not_the_worlds_telemetry_and_keeps_the_rest():
+    """Anybody on the router can publish on the telemetry keys the nemesis watches: what is
+    not JSON, not an object, or lacks a sound tick or event name is counted, not fatal."""
+    from antiflock_agents.bus import Received
+    from antiflock_agents.keys import RunKeys
+    from deploy.nemesis import _Watch
+
+    w = _Watch("tcp/127.0.0.1:1")
+    keys = RunKeys("r1")
+    w.swarm_key, w.events_key = keys.telemetry_swarm, keys.telemetry_events
+    bad = [b"\xff", b"[1, 2]", b"{\"tick\": \"7\"}", b"{\"tick\": true}", b"{\"tick\": -1}",
+           b"{\"tick\": 1" + b"0" * 400 + b"}", b"[" * 100_000, b"{\"tick\": NaN}"]
+    for payload in bad:
+        w._take(Received(w.swarm_key, payload))
+    w._take(Received(w.events_key, b"{\"event\": 3}"))
+    assert (w.rejected, w.tick, w.events) == (len(bad) + 1, -1, [])
+    w._take(Received(w.swarm_key, json.dumps({"tick": 12}).encode()))
+    w._take(Received(w.swarm_key, json.dumps({"tick": 5}).encode()))  # late: the tick never goes back
+    w._take(Received(w.events_key, json.dumps({"event": "healed", "tick": 12}).encode()))
+    assert (w.rejected, w.tick, w.events) == (len(bad) + 1, 12, [{"event": "healed", "tick": 12}])
+
+
 @pytest.mark.long
 @pytest.mark.integration
 def test_a_short_nemesis_run_keeps_every_invariant(tmp_path):

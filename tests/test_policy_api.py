@@ -8,6 +8,7 @@ from __future__ import annotations
 import json
 import math
 import random
+import re
 import subprocess
 import sys
 import time
@@ -293,7 +294,7 @@ def test_options_are_checked_against_the_defaults():
     # not by an OverflowError in the policy's first decision
     for key in ("rate", "size"):
         with pytest.raises(ConfigError, match=rf"^policy\.s\.{key}: must be an integer within ±9223372036854775807, "
-                                              r"got one of 401 digits$"):
+                                              r"got one of 1329 bits$"):
             check_options("s", Straight, {key: 10**400})
     assert check_options("s", Straight, {"size": -(2**63 - 1)})["size"] == -(2**63 - 1)
     for key in ("min_open", "col_min", "fly_backs"):
@@ -301,6 +302,14 @@ def test_options_are_checked_against_the_defaults():
             check_options("sweep", load_policy("sweep"), {key: 1_000_001})
     with pytest.raises(ConfigError, match=r"^policy\.sweep: fly_backs: must be >= 0, got -1$"):
         check_options("sweep", load_policy("sweep"), {"fly_backs": -1})
+    # finite but huge: each overflowed a cost or a tick count in the policy, some only at a
+    # later pose, in the middle of a mission
+    for key, hi in (("lookahead", "100000"), ("tasks_per_uav", "10000"), ("turn_weight", "1000"),
+                    ("regret", "1000"), ("forget_s", "1e+06")):
+        with pytest.raises(ConfigError, match=rf"^policy\.sweep: {key}: must be <= {re.escape(hi)}, got 1e\+306$"):
+            check_options("sweep", load_policy("sweep"), {key: 1e306})
+    with pytest.raises(ConfigError, match=r"one of 16610 bits$"):  # no digits printed: str() of one raises
+        check_options("sweep", load_policy("sweep"), {"min_open": 10**5000})
 
 
 def test_a_scenario_names_policies_per_uav_with_their_options(tmp_path):
@@ -781,9 +790,9 @@ def _fly_lone_sweep(x: float, y: float, phi: float, *, sensing: bool, ticks: int
     return None
 
 
-# poses from which the flight back to the task's start circles it for good when nothing is
-# sensed (it passes the start too far off the lane, turns, and passes it again), beside
-# poses before, beside and past the task
+# poses from which the unbounded flight back to the task's start circles it for good when
+# nothing is sensed (it passes the start too far off the lane, turns, and passes it again),
+# beside poses before, beside and past the task (the second of those circles too)
 _CIRCLING = [(0.0, 0.0, 0.0), (0.0, 0.0, -math.pi / 4), (0.0, 0.0, -math.pi / 2)]
 _OTHERS = [(600.0, 450.0, math.pi), (400.0, 260.0, 0.0), (1000.0, 143.0, 0.0), (200.0, 900.0, -math.pi / 2)]
 
@@ -792,7 +801,9 @@ _OTHERS = [(600.0, 450.0, math.pi), (400.0, 260.0, 0.0), (1000.0, 143.0, 0.0), (
 def test_sweep_flying_back_to_a_start_it_passed_is_bounded(pose):
     """However it comes to its task, a UAV starts sweeping it — after at most ``fly_backs``
     flights back to the start — and, sensing as it flies, covers it. With the flight back
-    unbounded (``fly_backs`` huge) the circling poses never start sweeping in 400 s."""
+    unbounded (``fly_backs`` huge) the circling poses never start sweeping in 400 s. (With
+    sensing the circle ends after one pass, bound or not: that half checks the flight's
+    outcome, not the bound.)"""
     assert _fly_lone_sweep(*pose, sensing=False, ticks=2000) is not None, pose
     assert _fly_lone_sweep(*pose, sensing=True, ticks=2000) is not None, pose
     if pose in _CIRCLING:
