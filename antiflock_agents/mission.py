@@ -50,6 +50,12 @@ LIMITS: dict[str, int] = {
 }
 
 
+#: the radio's settings at most: far beyond any use, small enough that no conversion or
+#: tick count overflows (a latency of 10⁹ ticks, 10⁹ ms: longer than any mission)
+RADIO_LIMITS: dict[str, float] = {"latency_ticks": 10**9, "latency_ms": 1e9, "bandwidth_bps": 1e12, "queue_s": 1e6,
+                                  "range_m": 1e9}
+
+
 @dataclass(frozen=True, slots=True)
 class RadioConfig:
     latency: str = "ticks"
@@ -64,23 +70,26 @@ class RadioConfig:
 
     def __post_init__(self) -> None:
         if self.latency not in LATENCY_KINDS:
-            raise ConfigError("radio.latency", f"must be one of {', '.join(LATENCY_KINDS)}, got {self.latency!r}")
-        if not isinstance(self.latency_ticks, int) or self.latency_ticks < 1:
-            raise ConfigError("radio.latency_ticks", f"must be an integer >= 1, got {self.latency_ticks!r}")
+            raise ConfigError("radio.latency", f"must be one of {', '.join(LATENCY_KINDS)}, got {self.latency!r:.40}")
+        top = RADIO_LIMITS
+        if not isinstance(self.latency_ticks, int) or not 1 <= self.latency_ticks <= top["latency_ticks"]:
+            raise ConfigError("radio.latency_ticks", f"must be an integer in [1, {top['latency_ticks']:g}], "
+                                                     f"got {self.latency_ticks!r:.40}")
         for name in ("latency_ms", "latency_ms_max", "queue_s"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ConfigError(f"radio.{name}", f"must be a finite number >= 0, got {v!r}")
+            hi = top["queue_s" if name == "queue_s" else "latency_ms"]
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0 <= v <= hi):
+                raise ConfigError(f"radio.{name}", f"must be a number in [0, {hi:g}], got {v!r:.40}")
         if self.latency == "uniform" and self.latency_ms_max < self.latency_ms:
             raise ConfigError("radio.latency_ms_max", "must be >= radio.latency_ms for a uniform latency")
         for name in ("loss", "loss_edge"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v <= 1):
                 raise ConfigError(f"radio.{name}", f"must be in [0, 1], got {v!r}")
-        if self.bandwidth_bps is not None and not self.bandwidth_bps > 0:
-            raise ConfigError("radio.bandwidth_bps", f"must be > 0, got {self.bandwidth_bps!r}")
-        if self.range_m is not None and not self.range_m > 0:
-            raise ConfigError("radio.range_m", f"must be > 0, got {self.range_m!r}")
+        for name in ("bandwidth_bps", "range_m"):
+            v = getattr(self, name)
+            if v is not None and not 0 < v <= top[name]:
+                raise ConfigError(f"radio.{name}", f"must be in (0, {top[name]:g}], got {v!r:.40}")
 
     @property
     def ideal(self) -> bool:
@@ -283,7 +292,8 @@ class MissionSpec:
 
     def __post_init__(self) -> None:
         if isinstance(self.uavs, bool) or not isinstance(self.uavs, int) or not 1 <= self.uavs <= LIMITS["uavs"]:
-            raise ConfigError("uavs", f"must be an integer from 1 to {LIMITS['uavs']} (the limit), got {self.uavs!r}")
+            raise ConfigError("uavs", f"must be an integer from 1 to {LIMITS['uavs']} (the limit), "
+                                      f"got {self.uavs!r:.40}")
         cells = self.params.nx * self.params.ny
         if cells > LIMITS["cells"]:
             raise ConfigError("cell", f"the {self.params.area_w:g} × {self.params.area_h:g} m area in "
@@ -294,8 +304,8 @@ class MissionSpec:
                                            f"{LIMITS['obstacles']}")
         if len(self.events) > LIMITS["events"]:
             raise ConfigError("events", f"{len(self.events)} events, more than the limit of {LIMITS['events']}")
-        if not isinstance(self.seed, int) or self.seed < 0:
-            raise ConfigError("seed", f"must be an integer >= 0, got {self.seed!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed <= 2**63:
+            raise ConfigError("seed", f"must be an integer in [0, 2**63], got {self.seed!r:.40}")
         if not (isinstance(self.duration_s, (int, float)) and self.duration_s > 0):
             raise ConfigError("duration", f"must be > 0 s, got {self.duration_s!r}")
         if not self.duration_s <= LIMITS["duration_s"]:
@@ -310,7 +320,7 @@ class MissionSpec:
                 raise ConfigError("policy", why)
         _check_policy_options(self.policy_options)
         if self.on_failure not in ("remove", "fly_on"):
-            raise ConfigError("on_failure", f"must be remove or fly_on, got {self.on_failure!r}")
+            raise ConfigError("on_failure", f"must be remove or fly_on, got {self.on_failure!r:.40}")
         if not self.deadline_s > 0:
             raise ConfigError("deadline", f"must be > 0 s, got {self.deadline_s!r}")
         problems = timeline_problems(self.events, self.uavs)

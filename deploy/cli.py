@@ -68,7 +68,7 @@ def _number(lo: float, hi: float, *, integer: bool = False, lo_open: bool = Fals
         except ValueError:
             raise argparse.ArgumentTypeError(f"{'an integer' if integer else 'a number'} expected, "
                                              f"got {text!r:.40}") from None
-        if not math.isfinite(v) or v > hi or (v <= lo if lo_open else v < lo):
+        if (not integer and not math.isfinite(v)) or v > hi or (v <= lo if lo_open else v < lo):
             raise argparse.ArgumentTypeError(f"must be {'an integer' if integer else 'a number'} in "
                                              f"{'(' if lo_open else '['}{lo:g}, {hi:g}], got {text!r:.40}")
         return v

@@ -35,7 +35,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from antiflock_agents.errors import ConfigError
-from antiflock_agents.mission import MissionSpec, RadioConfig
+from antiflock_agents.mission import RADIO_LIMITS, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
 from antiflock_agents.policy import policy_name_problem
 
@@ -65,14 +65,16 @@ def _params_settings() -> list[Setting]:
     return out
 
 
-_RADIO_KINDS = {"latency_ticks": ("integer", 1.0, None), "latency_ms": ("number", 0.0, None),
-                "latency_ms_max": ("number", 0.0, None), "loss": ("number", 0.0, 1.0),
-                "loss_edge": ("number", 0.0, 1.0), "bandwidth_bps": ("number", 0.0, None),
-                "queue_s": ("number", 0.0, None), "range_m": ("number", 0.0, None)}
+_RADIO_KINDS = {"latency_ticks": ("integer", 1.0, RADIO_LIMITS["latency_ticks"]),
+                "latency_ms": ("number", 0.0, RADIO_LIMITS["latency_ms"]),
+                "latency_ms_max": ("number", 0.0, RADIO_LIMITS["latency_ms"]), "loss": ("number", 0.0, 1.0),
+                "loss_edge": ("number", 0.0, 1.0), "bandwidth_bps": ("number", 0.0, RADIO_LIMITS["bandwidth_bps"]),
+                "queue_s": ("number", 0.0, RADIO_LIMITS["queue_s"]),
+                "range_m": ("number", 0.0, RADIO_LIMITS["range_m"])}
 
 SETTINGS: dict[str, Setting] = {s.name: s for s in [
     Setting("uavs", "integer", "swarm size", 1, None),
-    Setting("seed", "integer", "random seed", 0, None),
+    Setting("seed", "integer", "random seed", 0, 2**63),
     Setting("duration_s", "number", "simulated seconds at most", 0, None, lo_open=True),
     Setting("stop_coverage", "fraction", "stop at this cumulative coverage (false / 0: run the whole duration)"),
     Setting("on_failure", "choice", "a killed agent's UAV", choices=("remove", "fly_on")),
@@ -132,12 +134,14 @@ def parse_latency(text: Any) -> dict[str, Any]:
 def _number(s: Setting, v: Any, integer: bool = False) -> float:
     if isinstance(v, bool) or not isinstance(v, (int, float)) or (integer and not isinstance(v, int)):
         raise ConfigError(s.name, f"must be {'an integer' if integer else 'a number'}, got {v!r:.40}")
-    if not math.isfinite(v):
+    if isinstance(v, float) and not math.isfinite(v):  # an integer is compared exactly, however large
         raise ConfigError(s.name, f"must be finite, got {v!r}")
     if s.lo is not None and (v <= s.lo if s.lo_open else v < s.lo):
-        raise ConfigError(s.name, f"must be {'>' if s.lo_open else '>='} {s.lo:g}, got {v!r}")
+        raise ConfigError(s.name, f"must be {'>' if s.lo_open else '>='} {s.lo:g}, got {v!r:.40}")
     if s.hi is not None and v > s.hi:
-        raise ConfigError(s.name, f"must be <= {s.hi:g}, got {v!r}")
+        raise ConfigError(s.name, f"must be <= {s.hi:g}, got {v!r:.40}")
+    if isinstance(v, int) and not integer and abs(v) > 2**63 - 1:  # a float conversion would overflow
+        raise ConfigError(s.name, f"must be a number within ±{2**63 - 1}, got an integer of {v.bit_length()} bits")
     return v
 
 

@@ -174,6 +174,7 @@ def resolved_json(tmp_path: Path, change: str) -> Path:
 # -- the cases ------------------------------------------------------------------------------
 
 SPEED_RANGE = f"(0, {MAX_SPEED:g}]"
+BIG = "1" + "0" * 400  # an integer no float holds: a float conversion of it raises OverflowError
 
 
 @pytest.mark.parametrize(("args", "needles"), [
@@ -185,6 +186,11 @@ SPEED_RANGE = f"(0, {MAX_SPEED:g}]"
     pytest.param(["--target", "2"], ["--target", "[0, 1]"], id="target-2"),
     pytest.param(["--radio-loss", "1.5"], ["--radio-loss", "[0, 1]"], id="radio-loss-1.5"),
     pytest.param(["--deadline", "0"], ["--deadline", "(0, "], id="deadline-0"),
+    # integers no float holds: compared exactly, not converted (an OverflowError before)
+    pytest.param(["--uavs", BIG], ["--uavs", f"[1, {LIMITS['uavs']}]"], id="uavs-huge"),
+    pytest.param(["--seed", BIG], ["--seed", "[0, 9.22337e+18]"], id="seed-huge"),
+    # a latency of that many ticks was accepted and overflowed in the middle of the run
+    pytest.param(["--radio-latency", f"{BIG}t"], ["radio.latency", "[1, 1e+09]"], id="latency-ticks-huge"),
 ])
 def test_run_flag_out_of_range(tmp_path, args, needles):
     assert_refused(tmp_path, run_args(tmp_path, *args), *needles)
@@ -209,12 +215,15 @@ def test_run_area_over_the_cells_limit(tmp_path):
 @pytest.mark.parametrize(("setting", "needles"), [
     pytest.param("nosuchparam=1", ["nosuchparam", "not a setting"], id="unknown-param"),
     pytest.param("k_s=abc", ["k_s", "must be a number", "abc"], id="k_s-not-a-number"),
+    pytest.param(f"uavs={BIG}", ["uavs", "from 1 to"], id="uavs-huge"),
+    pytest.param(f"seed={BIG}", ["seed", "must be <="], id="seed-huge"),
+    pytest.param("radio.range_m=1e300", ["radio.range_m", "must be <= 1e+09"], id="range-huge"),
+    pytest.param("radio.queue_s=1e300", ["radio.queue_s", "must be <= 1e+06"], id="queue-huge"),
 ])
 def test_run_bad_set(tmp_path, setting, needles):
     assert_refused(tmp_path, run_args(tmp_path, "--set", setting), *needles)
 
 
-BIG = "1" + "0" * 400  # an integer no float holds: a float conversion of it raises OverflowError
 ODD_TOML = {  # valid TOML (or nearly) that Python's reader or a float conversion chokes on
     "bigint-param": (f"[params]\nv = {BIG}\n", ["params.v", "an integer beyond"]),
     "bigint-count": (f"[uavs]\ncount = {BIG}\n", ["uavs.count", "an integer beyond"]),
