@@ -47,6 +47,7 @@ LIMITS: dict[str, int] = {
     "obstacles": 1_000,
     "events": 10_000,
     "duration_s": 10 * 24 * 3600,
+    "ticks": 100_000_000,  # a mission's ticks (duration / T): a tiny T must not make a run that never ends
 }
 
 
@@ -54,6 +55,8 @@ LIMITS: dict[str, int] = {
 #: tick count overflows (a latency of 10⁹ ticks, 10⁹ ms: longer than any mission)
 RADIO_LIMITS: dict[str, float] = {"latency_ticks": 10**9, "latency_ms": 1e9, "bandwidth_bps": 1e12, "queue_s": 1e6,
                                   "range_m": 1e9}
+#: the least bandwidth a radio may have, bits per second (less made a beacon's queueing time infinite)
+MIN_BANDWIDTH_BPS = 1.0
 
 
 @dataclass(frozen=True, slots=True)
@@ -86,10 +89,11 @@ class RadioConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0 <= v <= 1):
                 raise ConfigError(f"radio.{name}", f"must be in [0, 1], got {v!r}")
-        for name in ("bandwidth_bps", "range_m"):
-            v = getattr(self, name)
-            if v is not None and not 0 < v <= top[name]:
-                raise ConfigError(f"radio.{name}", f"must be in (0, {top[name]:g}], got {v!r:.40}")
+        if self.bandwidth_bps is not None and not MIN_BANDWIDTH_BPS <= self.bandwidth_bps <= top["bandwidth_bps"]:
+            raise ConfigError("radio.bandwidth_bps", f"must be in [{MIN_BANDWIDTH_BPS:g}, {top['bandwidth_bps']:g}] "
+                                                     f"bits/s, got {self.bandwidth_bps!r:.40}")
+        if self.range_m is not None and not 0 < self.range_m <= top["range_m"]:
+            raise ConfigError("radio.range_m", f"must be in (0, {top['range_m']:g}], got {self.range_m!r:.40}")
 
     @property
     def ideal(self) -> bool:
@@ -311,6 +315,9 @@ class MissionSpec:
         if not self.duration_s <= LIMITS["duration_s"]:
             raise ConfigError("duration", f"must be at most {LIMITS['duration_s']:g} s (the limit), "
                                           f"got {self.duration_s!r}")
+        if self.duration_s / self.params.T > LIMITS["ticks"]:
+            raise ConfigError("duration", f"{self.duration_s:g} s of {self.params.T:g} s ticks are more than "
+                                          f"{LIMITS['ticks']:g} ticks (the limit)")
         if self.stop_coverage is not None and not 0 < self.stop_coverage <= 1:
             raise ConfigError("stop_coverage", f"must be in (0, 1], got {self.stop_coverage!r}")
         if len(self.policies) not in (1, self.uavs):

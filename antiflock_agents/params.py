@@ -19,7 +19,12 @@ from .errors import ConfigError
 __all__ = ["PAPER", "Params"]
 
 
-def _f(default: float, lo: float | None = None, hi: float | None = None, *,
+#: every parameter's upper bound unless it names its own: far beyond any mission (metres,
+#: seconds, gains), small enough that nothing computed from it overflows
+MAX_PARAM = 1e7
+
+
+def _f(default: float, lo: float | None = None, hi: float = MAX_PARAM, *,
        lo_open: bool = False, doc: str = "") -> Any:
     return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc})
 

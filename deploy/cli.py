@@ -116,7 +116,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="paper: the three obstacles of §4.3")
     r.add_argument("--radio-latency", metavar="L", help="3t (ticks), 200ms, uniform:100-300ms or exp:150ms")
     r.add_argument("--radio-loss", type=_number(0, 1), metavar="P", help="Bernoulli loss per reception, 0..1")
-    r.add_argument("--radio-bandwidth", type=_number(0, 1e12, lo_open=True), metavar="BPS",
+    r.add_argument("--radio-bandwidth", type=_number(1, 1e12), metavar="BPS",
                    help="per-sender cap, bits per second")
     r.add_argument("--deadline", type=_number(0, 3600, lo_open=True), default=None,
                    help="lockstep: seconds the world waits for an agent's answer (default 5)")
@@ -222,7 +222,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--cluster", type=_cluster, metavar="tcp://HOST:PORT",
                     help="run on the workers of this Dask scheduler (needs the extra antiflock[cluster]; "
                          "docs/scenarios.md#experiments)")
-    ex.add_argument("--seeds", type=_number(1, 10_000, integer=True),
+    ex.add_argument("--seeds", type=_number(1, 10_000, integer=True),  # deploy.experiment.MAX_SEEDS
                     help="paper, safety, policies / comms: seeds per point (default 10 / 20)")
     ex.add_argument("--table1-runs", type=_number(1, 10_000, integer=True), default=50,
                     help="paper: runs per Table 1 column (default 50)")

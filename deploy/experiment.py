@@ -129,6 +129,7 @@ def job_row(job: Job, run_dir: Path) -> dict[str, Any]:
 
 
 FAILED = "failed.json"
+MAX_SEEDS = 10_000  # seeds of one experiment, as --seeds allows
 FAILURE_LOG = "failure.log"
 
 
@@ -377,12 +378,14 @@ def load_experiment(path: str | Path) -> ExperimentSpec:
     if engine not in ("inproc", "zenoh"):
         problems.append(("engine", f"must be inproc or zenoh, got {engine!r}"))
     seeds_raw = raw.get("seeds", 3)
-    if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool) and seeds_raw >= 1:
+    if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool) and 1 <= seeds_raw <= MAX_SEEDS:
         seeds = list(range(1, seeds_raw + 1))
-    elif isinstance(seeds_raw, list) and seeds_raw and all(type(s) is int and s >= 0 for s in seeds_raw):
+    elif (isinstance(seeds_raw, list) and 0 < len(seeds_raw) <= MAX_SEEDS
+          and all(type(s) is int and 0 <= s <= 2**63 for s in seeds_raw)):
         seeds = list(seeds_raw)
     else:
-        problems.append(("seeds", f"must be a count >= 1 or a list of seeds >= 0, got {seeds_raw!r}"))
+        problems.append(("seeds", f"must be a count in [1, {MAX_SEEDS}] or a list of at most {MAX_SEEDS} seeds "
+                                  f"in [0, 2**63], got {seeds_raw!r:.40}"))
         seeds = []
     scen = raw.get("scenarios", [])
     base_dir = path.parent

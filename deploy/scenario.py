@@ -31,8 +31,8 @@ __all__ = ["MAX_FILE_BYTES", "MAX_SPEED", "Scenario", "ScenarioError", "load_sce
 MAX_FILE_BYTES = 1024 * 1024
 #: the fastest a realtime run may be asked to go (simulated seconds per wall second)
 MAX_SPEED = 1000.0
-#: the largest integer a file may hold (numpy's and msgpack's 64 bits; every setting is far below)
-MAX_INTEGER = 2**63 - 1
+#: the largest integer a file may hold (msgpack's 64 bits; every setting is far below, a seed at most 2**63)
+MAX_INTEGER = 2**64 - 1
 
 
 def preflight(spec: MissionSpec, *, policies: bool = True) -> None:

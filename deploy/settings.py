@@ -35,7 +35,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from antiflock_agents.errors import ConfigError
-from antiflock_agents.mission import RADIO_LIMITS, MissionSpec, RadioConfig
+from antiflock_agents.mission import MIN_BANDWIDTH_BPS, RADIO_LIMITS, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
 from antiflock_agents.policy import policy_name_problem
 
@@ -68,7 +68,8 @@ def _params_settings() -> list[Setting]:
 _RADIO_KINDS = {"latency_ticks": ("integer", 1.0, RADIO_LIMITS["latency_ticks"]),
                 "latency_ms": ("number", 0.0, RADIO_LIMITS["latency_ms"]),
                 "latency_ms_max": ("number", 0.0, RADIO_LIMITS["latency_ms"]), "loss": ("number", 0.0, 1.0),
-                "loss_edge": ("number", 0.0, 1.0), "bandwidth_bps": ("number", 0.0, RADIO_LIMITS["bandwidth_bps"]),
+                "loss_edge": ("number", 0.0, 1.0),
+                "bandwidth_bps": ("number", MIN_BANDWIDTH_BPS, RADIO_LIMITS["bandwidth_bps"]),
                 "queue_s": ("number", 0.0, RADIO_LIMITS["queue_s"]),
                 "range_m": ("number", 0.0, RADIO_LIMITS["range_m"])}
 
@@ -85,7 +86,7 @@ SETTINGS: dict[str, Setting] = {s.name: s for s in [
     Setting("obstacles", "list", "the obstacles (a grid may vary whole lists)"),
     Setting("events", "list", "the timeline (a grid may vary whole lists)"),
     Setting("radio.latency", "latency", "3t (ticks), 200ms, uniform:100-300ms or exp:150ms"),
-    *(Setting(f"radio.{name}", kind, "", lo, hi, lo_open=name == "bandwidth_bps" or name == "range_m")
+    *(Setting(f"radio.{name}", kind, "", lo, hi, lo_open=name == "range_m")
       for name, (kind, lo, hi) in _RADIO_KINDS.items()),
     *_params_settings(),
 ]}

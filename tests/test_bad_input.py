@@ -25,6 +25,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -209,7 +210,7 @@ def test_run_uavs_over_the_process_limit(tmp_path):
 
 
 def test_run_area_over_the_cells_limit(tmp_path):
-    assert_refused(tmp_path, run_args(tmp_path, "--set", "area_w=1e12"), "cells", f"limit of {LIMITS['cells']}")
+    assert_refused(tmp_path, run_args(tmp_path, "--set", "area_w=1e7"), "cells", f"limit of {LIMITS['cells']}")
 
 
 @pytest.mark.parametrize(("setting", "needles"), [
@@ -327,3 +328,52 @@ def test_valid_resolved_scenario_is_valid():
 
     d = MissionSpec(duration_s=10.0).to_dict() | {"engine": "zenoh"}
     assert read_scenario(json.loads(json.dumps(d))).duration_s == 10.0
+
+
+def _extremes() -> list[Any]:
+    from dataclasses import fields
+
+    from antiflock_agents.params import Params
+
+    out = []
+    for f in fields(Params):
+        if f.type in ("bool", bool):
+            continue
+        lo, hi, lo_open = f.metadata["lo"], f.metadata["hi"], f.metadata["lo_open"]
+        values = [hi] + ([] if lo is None else [lo * 1.000001 + 1e-300 if lo_open else lo])
+        out += [pytest.param(f.name, v, policy, id=f"{f.name}-{v:g}-{policy}")
+                for v in values for policy in ("antiflock", "sweep", "sweep-safe")]
+    return out
+
+
+@pytest.mark.parametrize(("name", "value", "policy"), _extremes())
+def test_every_parameter_at_its_bounds_flies_or_is_refused_before_the_start(tmp_path, capsys, name, value, policy):
+    """A value a parameter's own bounds allow either flies a short mission to its end or is
+    refused in one line before anything starts (another bound it breaks): never a traceback,
+    a numpy warning (an overflow on the way) or a run that dies part-way."""
+    from deploy.cli import main
+
+    safe = ["--set", "safe=true"] if policy.endswith("-safe") else []
+    code = main(["run", "--engine", "inproc", "--uavs", "3", "--duration", "2", "--target", "0", "--no-plots",
+                 "--quiet", "--policy", policy.removesuffix("-safe"), *safe, "--set", f"{name}={value!r}",
+                 "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    if code == 0:
+        summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+        assert summary["complete"] and summary["end_reason"] == "duration", (name, value, summary["end_reason"])
+    else:
+        assert code == 2 and len(err) == 1 and err[0].startswith("antiflock run: error:"), (name, value, code, err)
+
+
+def test_a_scenario_seed_may_be_as_large_as_the_resolved_reader_takes(tmp_path):
+    """2**63, the largest seed the resolved scenario (and --seed) takes, loads from a file too;
+    one more is refused naming the seed."""
+    from antiflock_agents.errors import ConfigError
+    from deploy.scenario import load_scenario
+
+    f = tmp_path / "s.toml"
+    f.write_text(f"seed = {2**63}\n")
+    assert load_scenario(f).spec.seed == 2**63
+    f.write_text(f"seed = {2**63 + 1}\n")
+    with pytest.raises(ConfigError, match=r"^seed: must be an integer in \[0, 2\*\*63\], got 9223372036854775809$"):
+        load_scenario(f)
