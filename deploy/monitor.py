@@ -20,10 +20,11 @@ from collections import deque
 from pathlib import Path
 from typing import Any, TextIO
 
+import numpy as np
 import zenoh
 
 from antiflock_agents.bus import open_session
-from antiflock_agents.errors import ProtocolError
+from antiflock_agents.errors import ConfigError, ProtocolError
 from antiflock_agents.keys import RunKeys, any_run, run_of
 from antiflock_agents.wire import decode_json
 
@@ -154,23 +155,84 @@ def monitor_live(conf: zenoh.Config, run: str | None, *, frames: int | None = No
         session.close()
 
 
+#: the largest file of a run directory the monitor reads whole (summary, events)
+MAX_RUN_FILE = 256 * 1024 * 1024
+
+
+def _run_json(path: Path) -> Any:
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise ConfigError(str(path), f"cannot read: {exc.strerror}") from None
+    try:
+        return decode_json(data, path.name, MAX_RUN_FILE)
+    except ProtocolError as exc:
+        raise ConfigError(str(path), exc.reason) from None
+
+
+def _finite(v: Any) -> bool:
+    return type(v) in (int, float) and math.isfinite(v)
+
+
 def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
-    """The last state of a finished (or dead) run, from its directory."""
+    """The last state of a finished (or dead) run, from its directory. A file that is
+    missing, damaged or not what a run writes is one :class:`ConfigError` naming it; an
+    event line or an agent entry that is not one is left out."""
     from sim_world.recording import read_csv
 
-    s = json.loads((run_dir / "summary.json").read_text())
-    tr = read_csv(run_dir / "trajectory.csv")
-    m = read_csv(run_dir / "metrics.csv")
+    s = _run_json(run_dir / "summary.json")
+    if not isinstance(s, dict):
+        raise ConfigError(str(run_dir / "summary.json"), "not a JSON object")
+    cols: dict[str, dict[str, Any]] = {}
+    for name, need in (("trajectory.csv", ("tick", "uav", "x", "y", "phi", "w", "alive")),
+                       ("metrics.csv", ("tick", "t", "coverage", "instantaneous", "alive"))):
+        path = run_dir / name
+        try:
+            c = read_csv(path)
+        except (OSError, ValueError, UnicodeDecodeError) as exc:
+            raise ConfigError(str(path), f"cannot read: {str(exc)[:80]}") from None
+        missing = [k for k in need if k not in c]
+        if missing:
+            raise ConfigError(str(path), f"not a run's table (no column {missing[0]!r:.40})")
+        whole = ("tick", "uav") if name == "trajectory.csv" else ("tick", "alive")  # read as integers
+        if not len(c["tick"]) or not all(np.isfinite(c[k]).all() and (np.abs(c[k]) < 2**53).all() for k in whole):
+            raise ConfigError(str(path), "not a run's table (no rows, or a tick, UAV or count that is no integer)")
+        cols[name] = c
+    tr, m = cols["trajectory.csv"], cols["metrics.csv"]
     last = tr["tick"] == tr["tick"].max()
     uavs = [{"id": int(i), "x": float(x), "y": float(y), "phi": float(p), "w": float(w),
              "status": "active" if al else "failed"}
             for i, x, y, p, w, al in zip(tr["uav"][last], tr["x"][last], tr["y"][last], tr["phi"][last],
                                          tr["w"][last], tr["alive"][last], strict=True)]
+    radio = {k: v if _finite(v) else 0 for k, v in (("sent", s.get("messages_sent", 0)),
+                                                     ("delivered", s.get("messages_delivered", 0)),
+                                                     ("dropped", s.get("messages_dropped", 0)))}
     swarm = {"tick": int(m["tick"][-1]), "t": float(m["t"][-1]), "coverage": float(m["coverage"][-1]),
              "instantaneous": float(m["instantaneous"][-1]), "alive": int(m["alive"][-1]), "uavs": uavs,
-             "radio": {"sent": s.get("messages_sent", 0), "delivered": s.get("messages_delivered", 0),
-                       "dropped": s.get("messages_dropped", 0)}}
-    agents = {int(k): v for k, v in s.get("agents", {}).items()}
-    events = deque(json.loads(x) for x in (run_dir / "events.jsonl").read_text().splitlines())
+             "radio": radio}
+    agents: dict[int, dict[str, Any]] = {}
+    raw_agents = s.get("agents", {})
+    for k, v in (raw_agents.items() if isinstance(raw_agents, dict) else ()):
+        if not (isinstance(k, str) and k.isdigit() and len(k) <= 6 and isinstance(v, dict)):
+            continue
+        a: dict[str, Any] = {}
+        if _finite(v.get("known")):
+            a["known"] = v["known"]
+        nb = v.get("neighbours")
+        if isinstance(nb, list) and all(type(j) is int for j in nb):
+            a["neighbours"] = nb[:64]
+        agents[int(k)] = a
+    events: deque[dict[str, Any]] = deque(maxlen=8)
+    try:
+        lines = (run_dir / "events.jsonl").read_bytes()[-MAX_RUN_FILE:].splitlines()
+    except OSError:
+        lines = []
+    for line in lines:
+        try:
+            e = decode_json(line, "event", MAX_RUN_FILE)
+        except ProtocolError:
+            continue
+        if isinstance(e, dict) and isinstance(e.get("event"), str) and _finite(e.get("t")):
+            events.append(e)
     out.write(render(str(run_dir), swarm, agents, events, set(), ended=True) + "\n")
     return 0

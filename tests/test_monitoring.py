@@ -102,3 +102,42 @@ def test_monitor_shows_a_finished_run(tmp_path):
     text = buf.getvalue()
     assert "(ended)" in text and "tick 150" in text and "live UAVs 4" in text
     assert re.search(r"^\s+3 .* failed", text, re.M) and "uav_failed" in text
+
+
+def test_monitor_of_a_damaged_run_directory_is_one_line_naming_the_file(tmp_path, capfd):
+    """A run directory's files may be damaged or written by anybody: a summary, a table that
+    is not a run's is one line naming the file (exit 2); event lines and agent entries that
+    are not a run's are left out, and the rest is shown."""
+    import shutil
+
+    from deploy.cli import main
+    from sim_world.engine import InprocEngine
+
+    InprocEngine(MissionSpec(uavs=2, duration_s=2.0, stop_coverage=None), out=tmp_path / "r").run()
+    cases = {"summary.json": [b"[[[[", b"NaN", b"[1]", b"{\"a\": 1" + b"0" * 400 + b"}"],
+             "trajectory.csv": [b"", b"tick,uav\n1,2\n", b"\xff\xfe",
+                                b"tick,t,uav,x,y,phi,w,alive\nnan,0,0,0,0,0,0,1\n"],
+             "metrics.csv": [b"tick,t\n", b"tick,t,coverage,instantaneous,alive\n"]}
+    for name, payloads in cases.items():
+        for payload in payloads:
+            d = tmp_path / "bad"
+            shutil.rmtree(d, ignore_errors=True)
+            shutil.copytree(tmp_path / "r", d)
+            (d / name).write_bytes(payload)
+            assert main(["monitor", str(d)]) == 2, (name, payload)
+            err = capfd.readouterr().err.strip().splitlines()
+            assert len(err) == 1 and name in err[0] and "Traceback" not in err[0], (name, payload, err)
+    d = tmp_path / "odd"
+    shutil.copytree(tmp_path / "r", d)
+    summary = json.loads((d / "summary.json").read_text())
+    summary["agents"] = {"0": {"known": "x", "neighbours": "y"}, "x": 1, "1": [2]}
+    (d / "summary.json").write_text(json.dumps(summary))
+    with open(d / "events.jsonl", "ab") as f:
+        f.write(b"not json\n[1]\n{\"event\": 3, \"t\": 1}\n{\"event\": \"late\", \"t\": \"x\"}\n"
+                b"{\"event\": \"forged_but_well_formed\", \"t\": 1.5, \"tick\": 7}\n")
+    import io
+
+    buf = io.StringIO()
+    assert show_finished(d, buf) == 0
+    text = buf.getvalue()
+    assert "(ended)" in text and "forged_but_well_formed" in text and "late" not in text
