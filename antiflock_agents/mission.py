@@ -48,6 +48,7 @@ LIMITS: dict[str, int] = {
     "events": 10_000,
     "duration_s": 10 * 24 * 3600,
     "ticks": 100_000_000,  # a mission's ticks (duration / T): a tiny T must not make a run that never ends
+    "seed": 2**63,  # the largest seed (NumPy takes any; every reader and the command line hold to this)
 }
 
 
@@ -308,7 +309,7 @@ class MissionSpec:
                                            f"{LIMITS['obstacles']}")
         if len(self.events) > LIMITS["events"]:
             raise ConfigError("events", f"{len(self.events)} events, more than the limit of {LIMITS['events']}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed <= 2**63:
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed <= LIMITS["seed"]:
             raise ConfigError("seed", f"must be an integer in [0, 2**63], got {self.seed!r:.40}")
         if not (isinstance(self.duration_s, (int, float)) and self.duration_s > 0):
             raise ConfigError("duration", f"must be > 0 s, got {self.duration_s!r}")
@@ -425,7 +426,7 @@ class MissionSpec:
         try:
             return cls(
                 params=p, uavs=_integer(d["uavs"], f"{where}.uavs", 1, LIMITS["uavs"]),
-                seed=_integer(d["seed"], f"{where}.seed", 0, 2**63),
+                seed=_integer(d["seed"], f"{where}.seed", 0, LIMITS["seed"]),
                 duration_s=_number(d["duration_s"], f"{where}.duration_s", 0.0, LIMITS["duration_s"]),
                 stop_coverage=None if stop is None else _number(stop, f"{where}.stop_coverage", 0.0, 1.0),
                 obstacles=tuple(obstacle_from_dict(o, f"{where}.obstacles[{i}]") for i, o in enumerate(obstacles)),

@@ -104,7 +104,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--speed", type=_number(0, MAX_SPEED, lo_open=True), default=None,
                    help="realtime speed factor (default 1)")
     r.add_argument("--uavs", type=_number(1, LIMITS["uavs"], integer=True), default=None, help="swarm size (default 5)")
-    r.add_argument("--seed", type=_number(0, 2**63, integer=True), default=None, help="random seed (default 1)")
+    r.add_argument("--seed", type=_number(0, LIMITS["seed"], integer=True), default=None,
+                   help="random seed (default 1)")
     r.add_argument("--duration", type=_number(0, LIMITS["duration_s"], lo_open=True), default=None,
                    help="simulated seconds at most (default 1200)")
     r.add_argument("--target", type=_number(0, 1), default=None,

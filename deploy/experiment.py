@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.errors import ConfigError, RunError
-from antiflock_agents.mission import MissionSpec
+from antiflock_agents.mission import LIMITS, MissionSpec
 from sim_world.recording import read_csv, write_json_atomic
 
 from .progress import bar, note
@@ -381,7 +381,7 @@ def load_experiment(path: str | Path) -> ExperimentSpec:
     if isinstance(seeds_raw, int) and not isinstance(seeds_raw, bool) and 1 <= seeds_raw <= MAX_SEEDS:
         seeds = list(range(1, seeds_raw + 1))
     elif (isinstance(seeds_raw, list) and 0 < len(seeds_raw) <= MAX_SEEDS
-          and all(type(s) is int and 0 <= s <= 2**63 for s in seeds_raw)):
+          and all(type(s) is int and 0 <= s <= LIMITS["seed"] for s in seeds_raw)):
         seeds = list(seeds_raw)
     else:
         problems.append(("seeds", f"must be a count in [1, {MAX_SEEDS}] or a list of at most {MAX_SEEDS} seeds "

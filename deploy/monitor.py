@@ -161,7 +161,8 @@ MAX_RUN_FILE = 256 * 1024 * 1024
 
 def _run_json(path: Path) -> Any:
     try:
-        data = path.read_bytes()
+        with open(path, "rb") as f:
+            data = f.read(MAX_RUN_FILE + 1)  # one byte more than decode_json takes: an oversized file says so
     except OSError as exc:
         raise ConfigError(str(path), f"cannot read: {exc.strerror}") from None
     try:
@@ -224,7 +225,9 @@ def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
         agents[int(k)] = a
     events: deque[dict[str, Any]] = deque(maxlen=8)
     try:
-        lines = (run_dir / "events.jsonl").read_bytes()[-MAX_RUN_FILE:].splitlines()
+        with open(run_dir / "events.jsonl", "rb") as f:  # the last MAX_RUN_FILE bytes at most
+            f.seek(max(0, f.seek(0, 2) - MAX_RUN_FILE))
+            lines = f.read().splitlines()
     except OSError:
         lines = []
     for line in lines:

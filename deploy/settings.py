@@ -35,7 +35,7 @@ from dataclasses import dataclass, fields, replace
 from typing import Any
 
 from antiflock_agents.errors import ConfigError
-from antiflock_agents.mission import MIN_BANDWIDTH_BPS, RADIO_LIMITS, MissionSpec, RadioConfig
+from antiflock_agents.mission import LIMITS, MIN_BANDWIDTH_BPS, RADIO_LIMITS, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
 from antiflock_agents.policy import policy_name_problem
 
@@ -75,7 +75,7 @@ _RADIO_KINDS = {"latency_ticks": ("integer", 1.0, RADIO_LIMITS["latency_ticks"])
 
 SETTINGS: dict[str, Setting] = {s.name: s for s in [
     Setting("uavs", "integer", "swarm size", 1, None),
-    Setting("seed", "integer", "random seed", 0, 2**63),
+    Setting("seed", "integer", "random seed", 0, LIMITS["seed"]),
     Setting("duration_s", "number", "simulated seconds at most", 0, None, lo_open=True),
     Setting("stop_coverage", "fraction", "stop at this cumulative coverage (false / 0: run the whole duration)"),
     Setting("on_failure", "choice", "a killed agent's UAV", choices=("remove", "fly_on")),

@@ -730,16 +730,19 @@ def test_sweep_leaves_slivers_for_the_end_only_when_told_to():
         SweepPolicy.validate_options(dict(SweepPolicy.options, col_min=0))
 
 
+_ONE_TASK = (slice(0, 11), slice(4, 24))  # the fixtures' one open task: lane 0 (y < 285.7 m), x 100…600 m
+
+
 def _sweep_target(x: float, y: float, phi: float, direction: int) -> tuple[float, float, float]:
     """Where the lane sweep aims when it holds the one open task (lane 0, open from x = 100 to
     600 m) in ``direction`` and is at (x, y) heading ``phi``, not sweeping: (target x, target
     y, the task's start along the lane)."""
     pol, g, cov = _lone_sweep()
-    cov.reshape(g.ny, g.nx)[0:11, 4:24] = 0  # lane 0 (y < 285.7 m), x from 100 to 600 m
+    cov.reshape(g.ny, g.nx)[_ONE_TASK] = 0
     pol.task, pol.direction, pol.sweeping = 0, direction, False
     d = pol.decide(Observation(0, 0.0, x, y, phi, (), cov))
     assert pol.task == 0 and pol.direction == direction and not pol.sweeping and d.target is not None
-    cols = np.asarray(g.cx).reshape(g.ny, g.nx)[0, 4:24]
+    cols = np.asarray(g.cx).reshape(g.ny, g.nx)[0, _ONE_TASK[1]]
     first = float(cols.min() if direction > 0 else cols.max())
     return d.target[0], d.target[1], pol._start_point(0, first, direction)
 
@@ -774,7 +777,7 @@ def _fly_lone_sweep(x: float, y: float, phi: float, *, sensing: bool, ticks: int
 
     pol, g, cov = _lone_sweep(**options)
     p = Params()
-    task_cells = cov.reshape(g.ny, g.nx)[0:11, 4:24]
+    task_cells = cov.reshape(g.ny, g.nx)[_ONE_TASK]
     task_cells[:] = 0
     X, Y, F = np.array([x]), np.array([y]), np.array([phi])
     for k in range(ticks):
