@@ -49,6 +49,7 @@ LIMITS: dict[str, int] = {
     "duration_s": 10 * 24 * 3600,
     "ticks": 100_000_000,  # a mission's ticks (duration / T): a tiny T must not make a run that never ends
     "seed": 2**63,  # the largest seed (NumPy takes any; every reader and the command line hold to this)
+    "seeds": 10_000,  # seeds of one experiment (a file's ``seeds``, ``experiment --seeds``)
 }
 
 

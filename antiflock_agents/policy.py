@@ -50,8 +50,8 @@ from .control import (
 from .errors import ConfigError
 from .targets import select_target
 
-__all__ = ["BUILTIN", "ENTRY_POINTS", "AntiFlockPolicy", "RandomSearchPolicy", "check_options", "known_policies",
-           "load_policy", "policy_name_problem"]
+__all__ = ["BUILTIN", "ENTRY_POINTS", "MAX_INT", "AntiFlockPolicy", "RandomSearchPolicy", "check_options",
+           "known_policies", "load_policy", "policy_name_problem"]
 
 ENTRY_POINTS = "antiflock.policies"
 
@@ -206,7 +206,9 @@ def load_policy(name: str) -> type:
 
 
 _OPTION_TYPES = (bool, int, float, str)
-_MAX_INT = 2**63 - 1
+#: the largest integer a policy option (and a number setting given as an integer) may be:
+#: what NumPy's int64 holds, far beyond any use
+MAX_INT = 2**63 - 1
 
 
 def check_options(name: str, cls: type, given: Mapping[str, Any] | None, where: str = "policy") -> dict[str, Any]:
@@ -227,8 +229,8 @@ def check_options(name: str, cls: type, given: Mapping[str, Any] | None, where: 
             ok = type(value) in (int, float)
         else:
             ok = type(value) is type(default)
-        if type(value) is int and abs(value) > _MAX_INT:  # beyond numpy's int64 (and, far on, a float)
-            raise ConfigError(field, f"must be an integer within ±{_MAX_INT}, got one of {value.bit_length()} bits")
+        if type(value) is int and abs(value) > MAX_INT:  # beyond numpy's int64 (and, far on, a float)
+            raise ConfigError(field, f"must be an integer within ±{MAX_INT}, got one of {value.bit_length()} bits")
         if not ok:
             raise ConfigError(field, f"must be {type(default).__name__} like its default {default!r:.40}, "
                                      f"got {value!r:.40}")

@@ -223,7 +223,7 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--cluster", type=_cluster, metavar="tcp://HOST:PORT",
                     help="run on the workers of this Dask scheduler (needs the extra antiflock[cluster]; "
                          "docs/scenarios.md#experiments)")
-    ex.add_argument("--seeds", type=_number(1, 10_000, integer=True),  # deploy.experiment.MAX_SEEDS
+    ex.add_argument("--seeds", type=_number(1, LIMITS["seeds"], integer=True),
                     help="paper, safety, policies / comms: seeds per point (default 10 / 20)")
     ex.add_argument("--table1-runs", type=_number(1, 10_000, integer=True), default=50,
                     help="paper: runs per Table 1 column (default 50)")

@@ -129,7 +129,7 @@ def job_row(job: Job, run_dir: Path) -> dict[str, Any]:
 
 
 FAILED = "failed.json"
-MAX_SEEDS = 10_000  # seeds of one experiment, as --seeds allows
+MAX_SEEDS = LIMITS["seeds"]  # seeds of one experiment, as --seeds allows
 FAILURE_LOG = "failure.log"
 
 

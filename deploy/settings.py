@@ -37,7 +37,7 @@ from typing import Any
 from antiflock_agents.errors import ConfigError
 from antiflock_agents.mission import LIMITS, MIN_BANDWIDTH_BPS, RADIO_LIMITS, MissionSpec, RadioConfig
 from antiflock_agents.params import Params
-from antiflock_agents.policy import policy_name_problem
+from antiflock_agents.policy import MAX_INT, policy_name_problem
 
 __all__ = ["ALIASES", "SETTINGS", "Setting", "apply_settings", "canonical", "parse_latency", "parse_text"]
 
@@ -141,8 +141,8 @@ def _number(s: Setting, v: Any, integer: bool = False) -> float:
         raise ConfigError(s.name, f"must be {'>' if s.lo_open else '>='} {s.lo:g}, got {v!r:.40}")
     if s.hi is not None and v > s.hi:
         raise ConfigError(s.name, f"must be <= {s.hi:g}, got {v!r:.40}")
-    if isinstance(v, int) and not integer and abs(v) > 2**63 - 1:  # a float conversion would overflow
-        raise ConfigError(s.name, f"must be a number within ±{2**63 - 1}, got an integer of {v.bit_length()} bits")
+    if isinstance(v, int) and not integer and abs(v) > MAX_INT:  # a float conversion would overflow
+        raise ConfigError(s.name, f"must be a number within ±{MAX_INT}, got an integer of {v.bit_length()} bits")
     return v
 
 
