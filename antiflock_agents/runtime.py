@@ -332,7 +332,7 @@ class _Agent:
 
     def _take_radio(self, r: Received) -> None:
         try:
-            m = decode_radio(r.payload, self.cfg.uav, self.max_uav, room=MAX_PENDING_RADIO - len(self.pending_radio),
+            m = decode_radio(r.payload, self.cfg.uav, self.max_uav, room=MAX_PENDING_RADIO,
                              max_tick=self.spec.max_ticks)
         except ProtocolError as exc:
             self.reject(exc)
@@ -340,7 +340,27 @@ class _Agent:
         if m.world != self.world:
             self.reject("radio: not from this agent's world")
         else:
-            self.pending_radio += [(m.tick, b) for b in m.beacons]
+            self._hold(m.tick, m.beacons)
+
+    def _hold(self, tick: int, beacons: tuple[Beacon, ...]) -> None:
+        """Hold realtime beacons until the tick they are heard at, at most MAX_PENDING_RADIO
+        of them. When that room is full, beacons heard sooner displace the ones held for the
+        latest ticks (each counted): a sender that fills the room with beacons for the
+        mission's last tick cannot keep the world's own out for the rest of the run. Beacons
+        heard no sooner than every one held are refused when there is no room for them."""
+        pending = self.pending_radio
+        over = len(pending) + len(beacons) - MAX_PENDING_RADIO
+        if over > 0:
+            pending.sort(key=lambda tb: tb[0])  # stable: the order of arrival within a tick is kept
+            later = sum(1 for t, _ in pending if t > tick)
+            if later < over:
+                self.reject(ProtocolError(f"radio: {len(beacons)} beacons, room for {MAX_PENDING_RADIO - len(pending)}",
+                                          "radio: more beacons than one tick can take"))
+                return
+            del pending[len(pending) - over:]
+            for _ in range(over):
+                self.reject("radio: a held beacon displaced by one heard sooner")
+        pending += [(tick, b) for b in beacons]
 
     async def radio_loop(self) -> None:
         while True:

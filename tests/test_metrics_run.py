@@ -689,3 +689,43 @@ def test_an_answer_for_a_past_tick_is_counted_late_in_both_clocks(tmp_path, cloc
         assert took == 0 and answers[0].w == 0.1
         assert w._on_command(5, command(5, 0.2), answers) == 0 and answers[0].w == 0.2
         assert w.extra()["late_commands"] == 1
+
+
+def test_a_full_radio_room_gives_way_to_beacons_heard_sooner(monkeypatch):
+    """An agent holds realtime beacons until the tick they are heard at, in a bounded room.
+    A sender that fills the room with beacons for the mission's last tick (in an open run
+    anyone who knows the world's id can) must not keep the world's own beacons out: beacons
+    heard sooner displace those held for the latest ticks, each counted; a message heard no
+    sooner than everything held, with no room left, is refused and counted."""
+    from antiflock_agents import runtime as rt
+    from antiflock_agents.beacon import Beacon
+    from antiflock_agents.bus import Received
+    from antiflock_agents.wire import RadioMsg
+
+    world = "fedcba9876543210"
+
+    class Bus:
+        zid = ZID
+
+    monkeypatch.setattr(rt, "MAX_PENDING_RADIO", 6)  # the room, scaled down for the test
+    spec = MissionSpec(uavs=3, seed=1, duration_s=10.0, stop_coverage=None)
+    last = spec.max_ticks
+
+    def radio(tick: int, *senders: int) -> Received:
+        beacons = tuple(Beacon(j, max(tick - 1, 0), 10.0 * j, 5.0, 0.1, tick + 1, False, (), b"\x01") for j in senders)
+        return Received("antiflock/r1/world/radio/0", encode(RadioMsg(0, tick, beacons, world)))
+
+    async def go() -> rt._Agent:
+        agent = rt._Agent(rt.AgentConfig(0, "r1", None), spec, Bus())  # type: ignore[arg-type]
+        agent.world = world
+        for _ in range(3):  # the room filled with beacons for the last tick
+            agent._take_radio(radio(last, 1, 2))
+        assert len(agent.pending_radio) == 6 and agent.rejected.total == 0
+        agent._take_radio(radio(5, 1, 2))  # the world's, heard at tick 5: two of the last tick's give way
+        agent._take_radio(radio(last, 1))  # heard no sooner than anything held, and no room: refused
+        return agent
+
+    agent = asyncio.run(go())
+    assert sorted(t for t, _ in agent.pending_radio) == [5, 5, last, last, last, last]
+    assert agent.rejected.as_dict() == {"radio: a held beacon displaced by one heard sooner": 2,
+                                        "radio: more beacons than one tick can take": 1}
