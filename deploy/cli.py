@@ -192,7 +192,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     sc = sub.add_parser("scenario", help="scenario files")
     scs = sc.add_subparsers(dest="scenario_command", required=True)
-    chk = scs.add_parser("check", help="validate scenario files without running them")
+    chk = scs.add_parser("check", help="validate scenario files without running them; exit 1 if a file has problems")
     chk.add_argument("files", nargs="+")
     chk.set_defaults(func=cmd_scenario_check)
     res = scs.add_parser("resolve", help="write the resolved scenario JSON for world, agents and hosts")
