@@ -196,12 +196,12 @@ def _load_scenario_json(path: str) -> dict[str, Any]:
     """A resolved scenario file: bounded, strict JSON (its fields are checked by the reader)."""
     from antiflock_agents.errors import ProtocolError
     from antiflock_agents.wire import decode_json
+    from sim_world.recording import read_regular
 
     from .scenario import MAX_FILE_BYTES
 
     try:
-        with open(path, "rb") as f:
-            raw = f.read(MAX_FILE_BYTES + 1)
+        raw = read_regular(path, MAX_FILE_BYTES)  # a FIFO or a device is refused, not read for ever
     except OSError as exc:
         raise ConfigError("--scenario", f"cannot read {path}: {exc.strerror}") from None
     try:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import json
 import math
+import os
 import queue
 import signal
 import sys
@@ -160,9 +161,10 @@ MAX_RUN_FILE = 256 * 1024 * 1024
 
 
 def _run_json(path: Path) -> Any:
+    from sim_world.recording import read_regular
+
     try:
-        with open(path, "rb") as f:
-            data = f.read(MAX_RUN_FILE + 1)  # one byte more than decode_json takes: an oversized file says so
+        data = read_regular(path, MAX_RUN_FILE)  # one byte more than decode_json takes: an oversized file says so
     except OSError as exc:
         raise ConfigError(str(path), f"cannot read: {exc.strerror}") from None
     try:
@@ -175,15 +177,11 @@ def _finite(v: Any) -> bool:
     return type(v) in (int, float) and math.isfinite(v)
 
 
-def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
-    """The last state of a finished (or dead) run, from its directory. A file that is
-    missing, damaged or not what a run writes is one :class:`ConfigError` naming it; an
-    event line or an agent entry that is not one is left out."""
+def run_tables(run_dir: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
+    """A run directory's metrics and trajectory tables, checked: a file that is missing,
+    damaged or not a run's table is one :class:`ConfigError` naming it."""
     from sim_world.recording import read_csv
 
-    s = _run_json(run_dir / "summary.json")
-    if not isinstance(s, dict):
-        raise ConfigError(str(run_dir / "summary.json"), "not a JSON object")
     cols: dict[str, dict[str, Any]] = {}
     for name, need in (("trajectory.csv", ("tick", "uav", "x", "y", "phi", "w", "alive")),
                        ("metrics.csv", ("tick", "t", "coverage", "instantaneous", "alive"))):
@@ -199,7 +197,19 @@ def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
         if not len(c["tick"]) or not all(np.isfinite(c[k]).all() and (np.abs(c[k]) < 2**53).all() for k in whole):
             raise ConfigError(str(path), "not a run's table (no rows, or a tick, UAV or count that is no integer)")
         cols[name] = c
-    tr, m = cols["trajectory.csv"], cols["metrics.csv"]
+    return cols["metrics.csv"], cols["trajectory.csv"]
+
+
+def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
+    """The last state of a finished (or dead) run, from its directory. A file that is
+    missing, damaged or not what a run writes is one :class:`ConfigError` naming it; an
+    event line or an agent entry that is not one is left out."""
+    from sim_world.recording import open_regular
+
+    s = _run_json(run_dir / "summary.json")
+    if not isinstance(s, dict):
+        raise ConfigError(str(run_dir / "summary.json"), "not a JSON object")
+    m, tr = run_tables(run_dir)
     last = tr["tick"] == tr["tick"].max()
     uavs = [{"id": int(i), "x": float(x), "y": float(y), "phi": float(p), "w": float(w),
              "status": "active" if al else "failed"}
@@ -225,7 +235,7 @@ def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
         agents[int(k)] = a
     events: deque[dict[str, Any]] = deque(maxlen=8)
     try:
-        with open(run_dir / "events.jsonl", "rb") as f:  # the last MAX_RUN_FILE bytes at most
+        with os.fdopen(open_regular(run_dir / "events.jsonl"), "rb") as f:  # the last MAX_RUN_FILE bytes at most
             f.seek(max(0, f.seek(0, 2) - MAX_RUN_FILE))
             lines = f.read().splitlines()
     except OSError:

@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -42,7 +43,7 @@ from antiflock_agents.errors import ConfigError
 from antiflock_agents.keys import valid_run_id
 from antiflock_agents.mission import MissionSpec
 
-from .recording import RECORDED, write_json_atomic
+from .recording import METRICS_HEADER, RECORDED, TRAJ_HEADER, open_regular, read_regular, write_json_atomic
 
 if TYPE_CHECKING:
     from antiflock_agents.core import AgentCore
@@ -93,14 +94,16 @@ def read_checkpoint(run_dir: Path | str) -> Checkpoint:
     path = Path(run_dir) / CHECKPOINT
     where = str(path)
     try:
-        size = path.stat().st_size
-    except OSError:
+        raw = read_regular(path, MAX_BYTES, links=False)
+    except FileNotFoundError:
         raise ConfigError(where, "no checkpoint (the run wrote none: it is not a lockstep run of this version, "
                                  "or it never reached a quiet tick; docs/reliability.md)") from None
-    if size > MAX_BYTES:
-        raise ConfigError(where, f"{size} bytes, larger than a checkpoint can be ({MAX_BYTES})")
+    except OSError as exc:
+        raise ConfigError(where, f"cannot be read: {exc.strerror}") from None
+    if len(raw) > MAX_BYTES:
+        raise ConfigError(where, f"larger than a checkpoint can be ({MAX_BYTES} bytes)")
     try:
-        data = json.loads(path.read_bytes())
+        data = json.loads(raw)
     except (ValueError, UnicodeDecodeError, RecursionError) as exc:
         raise ConfigError(where, f"not JSON ({str(exc)[:80]})") from None
     if not isinstance(data, dict):
@@ -127,13 +130,52 @@ def read_checkpoint(run_dir: Path | str) -> Checkpoint:
         n = offsets[name]
         if not isinstance(n, int) or isinstance(n, bool) or n < 0:
             raise ConfigError(f"{where}: offsets.{name}", f"must be a byte offset (integer ≥ 0), got {str(n)[:20]}")
-        try:
-            have = (Path(run_dir) / name).stat().st_size
-        except OSError:
-            raise ConfigError(f"{where}: offsets.{name}", "the file is missing from the run directory") from None
-        if n > have:
-            raise ConfigError(f"{where}: offsets.{name}", f"{n} is past the end of the file ({have} bytes)")
+        _check_end(Path(run_dir) / name, n, tick, f"{where}: offsets.{name}")
     return Checkpoint(run_id, tick, dict(offsets), digest)
+
+
+_HEADERS = {"metrics.csv": METRICS_HEADER.encode(), "trajectory.csv": TRAJ_HEADER.encode()}
+_TAIL = 64 * 1024  # far longer than any line a run writes
+
+
+def _check_end(path: Path, n: int, tick: int, field: str) -> None:
+    """The recorded file ``path`` (which resuming cuts to ``n`` bytes and appends to) is a
+    regular file of the run directory, and ``n`` ends the record of tick ``tick``: the CSVs'
+    last row before it is that tick's, an event before it is of that tick or earlier.
+    Otherwise the resumed run's files would lose their headers, hold a torn line or repeat
+    ticks."""
+    try:
+        fd = open_regular(path, links=False)
+    except FileNotFoundError:
+        raise ConfigError(field, "the file is missing from the run directory") from None
+    except OSError as exc:
+        raise ConfigError(field, f"{path.name}: {exc.strerror}") from None
+    with os.fdopen(fd, "rb") as f:
+        have = os.fstat(f.fileno()).st_size
+        if n > have:
+            raise ConfigError(field, f"{n} is past the end of the file ({have} bytes)")
+        head = _HEADERS.get(path.name)
+        if head is not None and f.read(len(head)) != head:
+            raise ConfigError(field, f"{path.name} does not begin with its header")
+        if n == 0 and head is None:
+            return  # no event yet
+        start = max(0, n - _TAIL)
+        f.seek(start)
+        chunk = f.read(n - start)
+    if not chunk.endswith(b"\n"):
+        raise ConfigError(field, f"{n} does not end a line of {path.name}")
+    last = chunk[:-1].rsplit(b"\n", 1)[-1]
+    if head is not None:
+        if not last.startswith(f"{tick},".encode()):
+            raise ConfigError(field, f"the line of {path.name} before byte {n} is not a row of tick {tick}")
+        return
+    try:
+        event = json.loads(last)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        event = None
+    at = event.get("tick") if isinstance(event, dict) else None
+    if type(at) is not int or not 0 <= at <= tick:
+        raise ConfigError(field, f"the line of {path.name} before byte {n} is not an event of tick {tick} or earlier")
 
 
 def rebuild(spec: MissionSpec, cp: Checkpoint, where: str = CHECKPOINT,

@@ -11,9 +11,11 @@ Every CSV/JSONL line is flushed at the end of its tick.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
 import os
+import stat
 from collections.abc import Mapping
 from pathlib import Path
 from typing import IO, Any
@@ -22,11 +24,41 @@ import numpy as np
 
 from .metrics import GroundTruth, TickMetrics
 
-__all__ = ["RunRecorder", "finite", "read_csv", "write_json_atomic"]
+__all__ = ["RunRecorder", "finite", "open_regular", "read_csv", "read_regular", "write_json_atomic"]
 
 METRICS_HEADER = "tick,t,coverage,instantaneous,alive,min_separation,out_of_area\n"
 TRAJ_HEADER = "tick,t,uav,x,y,phi,w,alive,target_x,target_y\n"
 RECORDED = ("metrics.csv", "trajectory.csv", "events.jsonl")  # the files a run appends to, tick by tick
+
+
+def open_regular(path: Path | str, flags: int = os.O_RDONLY, *, links: bool = True) -> int:
+    """A file descriptor of the regular file at ``path`` (``flags`` as for :func:`os.open`).
+    Anything else is an OSError whose ``strerror`` says what it is: a directory, a FIFO or a
+    device (opened without blocking, so a FIFO with no writer does not stall the caller), and
+    with ``links=False`` a symbolic link — for files a run will cut and append to, which
+    must be the run directory's own."""
+    try:
+        fd = os.open(path, flags | os.O_NONBLOCK | (0 if links else os.O_NOFOLLOW))
+    except OSError as exc:
+        if exc.errno == errno.ELOOP and not links:
+            raise OSError(errno.ELOOP, "a symbolic link, not a file of the run directory itself") from None
+        raise
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode):
+        os.close(fd)
+        kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
+                else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a file")
+        raise OSError(errno.EINVAL, f"{kind}, not a regular file")
+    os.set_blocking(fd, True)
+    return fd
+
+
+def read_regular(path: Path | str, max_bytes: int, *, links: bool = True) -> bytes:
+    """At most ``max_bytes`` + 1 bytes of the regular file at ``path`` (a caller that gets
+    more refuses the file as too large): see :func:`open_regular` for what is refused."""
+    fd = open_regular(path, links=links)
+    with os.fdopen(fd, "rb") as f:
+        return f.read(max_bytes + 1)
 
 
 def _num(v: float) -> str:
@@ -74,12 +106,13 @@ def write_json_atomic(path: Path, data: Any, *, durable: bool = False) -> None:
 
 
 def read_csv(path: Path) -> dict[str, np.ndarray]:
-    """A numeric CSV of a run directory (metrics, trajectory) as columns; empty cells read as NaN."""
-    with open(path) as f:
+    """A numeric CSV of a run directory (metrics, trajectory) as columns; empty cells read as
+    NaN. Only a regular file is read (:func:`open_regular`: a FIFO would block for ever)."""
+    with os.fdopen(open_regular(path), "r") as f:
         header = f.readline().strip().split(",")
-    if path.stat().st_size <= len(",".join(header)) + 1:
-        return {h: np.empty(0) for h in header}
-    data = np.genfromtxt(path, delimiter=",", skip_header=1, ndmin=2)
+        if os.fstat(f.fileno()).st_size <= len(",".join(header)) + 1:
+            return {h: np.empty(0) for h in header}
+        data = np.genfromtxt(f, delimiter=",", ndmin=2)
     return {h: data[:, i] for i, h in enumerate(header)}
 
 
@@ -91,21 +124,34 @@ class RunRecorder:
         checkpoint's tick goes; it will be written again) and appended to."""
         self.out = Path(out)
         self.out.mkdir(parents=True, exist_ok=True)
+        # long-lived on purpose: closed by close() / the context manager
         if resume is None:
             write_json_atomic(self.out / "scenario.json", dict(scenario))
-        else:
-            for name in RECORDED:
-                os.truncate(self.out / name, resume[name])
-        mode = "w" if resume is None else "a"
-        # long-lived on purpose: closed by close() / the context manager
-        self._metrics: IO[str] = open(self.out / "metrics.csv", mode)  # noqa: SIM115
-        self._traj: IO[str] = open(self.out / "trajectory.csv", mode)  # noqa: SIM115
-        self._events: IO[str] = open(self.out / "events.jsonl", mode)  # noqa: SIM115
+            self._metrics: IO[str] = open(self.out / "metrics.csv", "w")  # noqa: SIM115
+            self._traj: IO[str] = open(self.out / "trajectory.csv", "w")  # noqa: SIM115
+            self._events: IO[str] = open(self.out / "events.jsonl", "w")  # noqa: SIM115
+        else:  # cut back and appended to through the file itself: never through a link out of the directory
+            self._metrics, self._traj, self._events = self._reopen(resume)
         if resume is None:
             self._metrics.write(METRICS_HEADER)
             self._traj.write(TRAJ_HEADER)
         self.summary_every = summary_every
         self._closed = False
+
+    def _reopen(self, resume: Mapping[str, int]) -> list[IO[str]]:
+        """The recorded files opened (each must be a regular file of the directory, none a
+        link), then each cut to its offset: a refusal cuts nothing."""
+        fds: list[int] = []
+        try:
+            for name in RECORDED:
+                fds.append(open_regular(self.out / name, os.O_WRONLY | os.O_APPEND, links=False))
+            for name, fd in zip(RECORDED, fds, strict=True):
+                os.ftruncate(fd, resume[name])
+        except BaseException:
+            for fd in fds:
+                os.close(fd)
+            raise
+        return [os.fdopen(fd, "a") for fd in fds]
 
     def sync(self) -> dict[str, int]:
         """Everything written so far on disk (flushed and fsynced): the byte offset of each

@@ -25,7 +25,7 @@ from deploy.procs import free_port, live_processes, python_cmd
 from deploy.scenario import load_scenario
 from sim_world.checkpoint import CHECKPOINT, Checkpoint, read_checkpoint, rebuild, rebuild_core, write_checkpoint
 from sim_world.engine import InprocEngine
-from sim_world.recording import RECORDED
+from sim_world.recording import METRICS_HEADER, RECORDED, TRAJ_HEADER, RunRecorder
 
 from .test_integration import run_metrics
 from .zharness import Observer, cli_child
@@ -33,16 +33,39 @@ from .zharness import Observer, cli_child
 DIGEST = "ab" * 32
 
 
-def _run_dir(tmp_path: Path, sizes: tuple[int, int, int] = (100, 100, 100)) -> Path:
+def _lines(tick: int = 7, last: int | None = None, first: int | None = None,
+           uavs: int = 2) -> tuple[dict[str, str], dict[int, dict[str, int]]]:
+    """A run's record as a world writes it (headers, one metrics row a tick, one trajectory
+    row per UAV a tick, an event every other tick), ticks ``first`` (default: a few before
+    ``tick``) to ``last`` (default: two after it); and the offsets at the end of each of
+    those ticks, as a checkpoint of that tick names them."""
+    files: dict[str, list[str]] = {"metrics.csv": [METRICS_HEADER], "trajectory.csv": [TRAJ_HEADER],
+                                   "events.jsonl": []}
+    size = dict.fromkeys(files, 0)
+    size["metrics.csv"], size["trajectory.csv"] = len(METRICS_HEADER), len(TRAJ_HEADER)
+    ends: dict[int, dict[str, int]] = {}
+    for k in range(max(0, tick - 3) if first is None else first, (tick + 2 if last is None else last) + 1):
+        new = {"metrics.csv": [f"{k},{k * 0.2!r},0.5,0.01,{uavs},42.0,0\n"],
+               "trajectory.csv": [f"{k},{k * 0.2!r},{u},1.0,2.0,0.5,0.0,1,3.0,4.0\n" for u in range(uavs)],
+               "events.jsonl": [json.dumps({"tick": k, "t": k * 0.2, "event": "x"}) + "\n"] if k % 2 == 0 else []}
+        for name, lines in new.items():
+            files[name] += lines
+            size[name] += sum(len(x) for x in lines)
+        ends[k] = dict(size)
+    return {name: "".join(lines) for name, lines in files.items()}, ends
+
+
+def _run_dir(tmp_path: Path, tick: int = 7, last: int | None = None, first: int | None = None) -> Path:
+    """A run directory whose record goes on past ``tick`` (what resuming cuts)."""
     d = tmp_path / "run"
-    d.mkdir()
-    for name, n in zip(RECORDED, sizes, strict=True):
-        (d / name).write_bytes(b"x" * n)
+    d.mkdir(exist_ok=True)
+    for name, text in _lines(tick, last, first)[0].items():
+        (d / name).write_text(text)
     return d
 
 
 def _cp(tick: int = 7, offsets: dict[str, int] | None = None) -> Checkpoint:
-    return Checkpoint("r-1", tick, offsets or dict.fromkeys(RECORDED, 50), DIGEST)
+    return Checkpoint("r-1", tick, offsets or _lines(tick)[1][tick], DIGEST)
 
 
 def test_a_checkpoint_reads_back_as_written(tmp_path):
@@ -86,6 +109,110 @@ def test_a_checkpoint_that_is_not_one_is_refused(tmp_path, content):
         read_checkpoint(d)
 
 
+def _victim(tmp_path: Path) -> Path:
+    v = tmp_path / "victim.txt"
+    v.write_text("not the run's\n" * 100)
+    return v
+
+
+_OTHER_TICK = {6: "metrics.csv", 8: "events.jsonl"}
+
+
+@pytest.mark.parametrize("case, field, says", [
+    ("events-symlink", "offsets.events.jsonl", "symbolic link"),
+    ("events-directory", "offsets.events.jsonl", "a directory"),
+    ("mid-line", "offsets.metrics.csv", "does not end a line"),
+    ("header-cut", "offsets.trajectory.csv", "does not end a line"),
+    ("not-its-header", "offsets.metrics.csv", "does not begin with its header"),
+    ("another-tick-row", "offsets.metrics.csv", "not a row of tick 7"),
+    ("a-later-event", "offsets.events.jsonl", "not an event of tick 7 or earlier"),
+])
+def test_a_run_directory_whose_record_is_not_the_checkpoints_is_refused(tmp_path, case, field, says):
+    """Resuming cuts the recorded files back to the checkpoint's offsets and appends to
+    them: a file that is not the run directory's own (a link out of it, a FIFO, a device, a
+    directory), or an offset that does not end the record of the checkpoint's tick (inside
+    a line, in the header, at another tick's row), is one error naming the field, found
+    before anything is flown or cut; nothing outside the run directory is touched."""
+    d = _run_dir(tmp_path)
+    victim = _victim(tmp_path)
+    offsets = _lines()[1][7]
+    if case == "events-symlink":
+        (d / "events.jsonl").unlink()
+        (d / "events.jsonl").symlink_to(victim)
+        offsets["events.jsonl"] = 0
+    elif case == "events-directory":
+        (d / "events.jsonl").unlink()
+        (d / "events.jsonl").mkdir()
+        offsets["events.jsonl"] = 0
+    elif case == "mid-line":
+        offsets["metrics.csv"] -= 3
+    elif case == "header-cut":
+        offsets["trajectory.csv"] = 0
+    elif case == "not-its-header":
+        text = (d / "metrics.csv").read_text()
+        (d / "metrics.csv").write_text(text.replace("coverage", "covered", 1))
+    elif case in ("another-tick-row", "a-later-event"):
+        tick = 6 if case == "another-tick-row" else 8
+        name = _OTHER_TICK[tick]
+        offsets[name] = _lines()[1][tick][name]
+    write_checkpoint(d, _cp(7, offsets))
+    with pytest.raises(ConfigError) as e:
+        read_checkpoint(d)
+    msg = str(e.value)
+    assert msg.startswith(f"{d / CHECKPOINT}: {field}" if field else f"{d / CHECKPOINT}: ") and says in msg, msg
+    assert "\n" not in msg
+    assert victim.read_text() == "not the run's\n" * 100
+
+
+@pytest.mark.parametrize("case", ["fifo", "link-to-dev-zero", "fifo-recorded"])
+def test_a_checkpoint_or_record_that_would_be_read_for_ever_is_refused_at_once(tmp_path, case):
+    """A FIFO (no writer) or a device has no size to check: read, it blocks for ever or
+    fills the memory. Each is refused at once, one line naming it. Read in a child process
+    with a timeout and a 2 GiB address space, so that a regression fails rather than hangs."""
+    import resource
+
+    d = _run_dir(tmp_path)
+    if case == "fifo":
+        os.mkfifo(d / CHECKPOINT)
+    elif case == "link-to-dev-zero":
+        (d / CHECKPOINT).symlink_to("/dev/zero")
+    else:
+        write_checkpoint(d, _cp())
+        (d / "metrics.csv").unlink()
+        os.mkfifo(d / "metrics.csv")
+
+    def limit() -> None:
+        resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))
+
+    code = ("import sys; from sim_world.checkpoint import read_checkpoint\n"
+            "from antiflock_agents.errors import ConfigError\n"
+            "try:\n    read_checkpoint(sys.argv[1])\nexcept ConfigError as e:\n    print(e)\n")
+    p = subprocess.run([sys.executable, "-c", code, str(d)], capture_output=True, text=True, timeout=60,
+                       preexec_fn=limit, env={**os.environ, "OPENBLAS_NUM_THREADS": "1"})
+    assert p.returncode == 0, p.stderr[-400:]
+    says = {"fifo": "a FIFO", "link-to-dev-zero": "symbolic link", "fifo-recorded": "a FIFO"}[case]
+    assert says in p.stdout and p.stdout.count("\n") == 1, p.stdout
+
+
+def test_resuming_never_cuts_a_file_through_a_link(tmp_path):
+    """The recorder of a resumed run opens each recorded file itself, not through a link
+    (a file swapped for one after the checkpoint was read): it refuses, the target intact."""
+    d = _run_dir(tmp_path)
+    victim = _victim(tmp_path)
+    (d / "events.jsonl").unlink()
+    (d / "events.jsonl").symlink_to(victim)
+    before = {name: (d / name).stat().st_size for name in ("metrics.csv", "trajectory.csv")}
+    with pytest.raises(OSError, match="symbolic link"):
+        RunRecorder(d, {}, resume=dict.fromkeys(RECORDED, 0))
+    assert victim.read_text() == "not the run's\n" * 100
+    assert {name: (d / name).stat().st_size for name in before} == before  # a refusal cuts nothing
+    offsets = _lines()[1][7]
+    (tmp_path / "again").mkdir()
+    d2 = _run_dir(tmp_path / "again")
+    with RunRecorder(d2, {}, resume=offsets) as rec:  # the run's own files: cut to the offsets
+        assert rec.sync() == offsets
+
+
 def test_no_checkpoint_says_why(tmp_path):
     with pytest.raises(ConfigError, match="no checkpoint"):
         read_checkpoint(_run_dir(tmp_path))
@@ -94,22 +221,27 @@ def test_no_checkpoint_says_why(tmp_path):
 def test_a_kill_during_a_checkpoint_leaves_the_previous_one(tmp_path):
     """A real SIGKILL of a process writing checkpoints as fast as it can: whenever it dies,
     the checkpoint on disk is a whole one (the last renamed), never a torn write."""
-    d = _run_dir(tmp_path, (10**6, 10**6, 10**6))
-    code = ("import sys; from pathlib import Path; from sim_world.checkpoint import Checkpoint, write_checkpoint;"
-            "from sim_world.recording import RECORDED\n"
-            "d = Path(sys.argv[1])\n"
+    last = 2000
+    d = _run_dir(tmp_path, 0, last, first=0)
+    ends = _lines(0, last, first=0)[1]
+    (tmp_path / "ends.json").write_text(json.dumps(ends))
+    code = ("import json, sys; from pathlib import Path\n"
+            "from sim_world.checkpoint import Checkpoint, write_checkpoint\n"
+            "d = Path(sys.argv[1]); ends = json.loads(Path(sys.argv[2]).read_text())\n"
             "for k in range(10**9):\n"
-            "    write_checkpoint(d, Checkpoint('r-1', k, dict.fromkeys(RECORDED, k % 10**6), 'ab' * 32))\n"
+            f"    t = 20 + k % {last - 20}\n"
+            "    write_checkpoint(d, Checkpoint('r-1', t, ends[str(t)], 'ab' * 32))\n"
             "    if k == 20: print('GO', flush=True)\n")
     for _ in range(5):
-        with subprocess.Popen([sys.executable, "-c", code, str(d)], stdout=subprocess.PIPE) as p:
+        with subprocess.Popen([sys.executable, "-c", code, str(d), str(tmp_path / "ends.json")],
+                              stdout=subprocess.PIPE) as p:
             try:
                 assert p.stdout is not None and p.stdout.readline() == b"GO\n"
             finally:
                 p.send_signal(signal.SIGKILL)
                 p.wait(timeout=30)
-        cp = read_checkpoint(d)
-        assert cp.tick >= 20 and cp.offsets == dict.fromkeys(RECORDED, cp.tick % 10**6)
+        cp = read_checkpoint(d)  # a whole checkpoint: its tick and its offsets from one write
+        assert cp.tick >= 20 and cp.offsets == ends[cp.tick]
 
 
 def test_a_rebuild_is_checked_against_the_recorded_state():
@@ -185,9 +317,9 @@ async def test_a_signal_ends_a_rebuild_at_once(tmp_path, pg, role):
     """Rebuilding a long run's state is a computation in a thread: SIGTERM still ends it
     within a second (exit 130, one line), and nothing is written."""
     spec = MissionSpec(seed=5, duration_s=20000.0, stop_coverage=None)
-    run = _run_dir(tmp_path, (10**6, 10**6, 10**6))
+    run = _run_dir(tmp_path, 90_000)
     (run / "scenario.json").write_text(json.dumps(spec.to_dict()))
-    write_checkpoint(run, Checkpoint("r-1", 90_000, dict.fromkeys(RECORDED, 10), DIGEST))
+    write_checkpoint(run, _cp(90_000))
     before = {p.name: p.stat().st_size for p in run.iterdir()}
     async with asyncio.timeout(60):
         ep = f"tcp/127.0.0.1:{free_port()}"

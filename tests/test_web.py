@@ -20,6 +20,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 from typing import Any
 
@@ -234,3 +235,138 @@ def _assert_picture(path: Path) -> None:
     assert len(np.unique(flat, axis=0)) > 50
     green = (flat[:, 1] > flat[:, 0] + 30) & (flat[:, 1] > flat[:, 2] + 10)
     assert green.mean() > 0.01
+
+
+class _FakeSample:
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr, self._payload = key, payload
+        self.kind = None
+
+    @property
+    def payload(self) -> Any:
+        data = self._payload
+
+        class P:
+            def to_bytes(self) -> bytes:
+                return data
+        return P()
+
+
+class _FakeSession:
+    """Stands in for a Zenoh session: hands the monitor's subscriber callback to the test."""
+
+    def __init__(self) -> None:
+        self.callbacks: list[Any] = []
+
+    def declare_subscriber(self, key: str, cb: Any, **_: Any) -> Any:
+        self.callbacks.append(cb)
+        return type("Declared", (), {"undeclare": lambda self: None})()
+
+    def liveliness(self) -> Any:
+        return self
+
+    def close(self) -> None:
+        pass
+
+
+def test_hostile_telemetry_is_counted_and_the_live_view_goes_on():
+    """Anyone on the router may publish on a run's telemetry keys. A sample that is not what
+    the world publishes (not an object, a swarm frame without its numbers or poses, a
+    coverage map that is not the grid's) is counted by reason and left out; the source
+    thread keeps going, and the next real frame reaches the page."""
+    import threading
+
+    from antiflock_agents.keys import RunKeys
+    from deploy.web import WebMonitor
+
+    web = WebMonitor(0, run="r1")
+    fake = _FakeSession()
+    web.session = fake  # type: ignore[assignment]
+    src = threading.Thread(target=web._live, daemon=True)
+    src.start()
+    try:
+        keys = RunKeys("r1")
+        good = {"tick": 3, "t": 0.6, "coverage": 0.1, "instantaneous": 0.1, "alive": 1,
+                "uavs": [{"id": 0, "x": 1.0, "y": 2.0, "phi": 0.5, "w": 0.0, "status": "active"}]}
+        for key, payload in ((keys.telemetry_swarm, b"[1, 2]"),
+                             (keys.telemetry_swarm, json.dumps({"tick": 1, "t": "x", "coverage": 0.1}).encode()),
+                             (keys.telemetry_swarm, json.dumps(good | {"uavs": [1, 2]}).encode()),
+                             (keys.telemetry_coverage, json.dumps({"tick": 1, "nx": 10**9, "ny": 1,
+                                                                   "covered": ""}).encode()),
+                             (keys.telemetry_events, json.dumps({"event": 3}).encode()),
+                             (keys.telemetry_swarm, b"{not json"),
+                             (keys.telemetry_swarm, json.dumps(good).encode())):
+            fake.callbacks[0](_FakeSample(key, payload))
+        deadline = time.monotonic() + 10
+        while "swarm" not in web.hub.latest and time.monotonic() < deadline:
+            time.sleep(0.01)
+        assert src.is_alive()
+        assert json.loads(web.hub.latest["swarm"])["data"] == good
+        assert web.rejected.total == 6 and len(web.hub.history) == 1, web.rejected.as_dict()
+    finally:
+        web.stop.set()
+        src.join(5)
+        web.close()
+
+
+def test_the_web_server_refuses_foreign_hosts_too_many_viewers_and_silent_connections(monkeypatch):
+    """Served on localhost, the page answers only requests addressed to localhost (a page
+    elsewhere that points its name at 127.0.0.1 gets 421); at most MAX_CLIENTS browsers
+    follow the stream (the next gets 503); a connection that sends nothing is closed after
+    REQUEST_TIMEOUT_S instead of holding its thread for ever."""
+    import http.client
+    import socket
+    import threading
+
+    from deploy import web as webmod
+
+    monkeypatch.setattr(webmod, "MAX_CLIENTS", 1)
+    monkeypatch.setattr(webmod, "REQUEST_TIMEOUT_S", 0.5)
+    web = webmod.WebMonitor(0, run="r1")
+    server = threading.Thread(target=web.httpd.serve_forever, kwargs={"poll_interval": 0.05}, daemon=True)
+    server.start()
+    try:
+        c = http.client.HTTPConnection("127.0.0.1", web.port, timeout=10)
+        c.request("GET", "/", headers={"Host": "evil.example:80"})
+        assert c.getresponse().status == 421
+        c.close()
+        first = http.client.HTTPConnection("127.0.0.1", web.port, timeout=10)
+        first.request("GET", "/api/stream")
+        r1 = first.getresponse()
+        assert r1.status == 200 and r1.fp.readline().startswith(b"data: ")
+        second = http.client.HTTPConnection("127.0.0.1", web.port, timeout=10)
+        second.request("GET", "/api/stream")
+        assert second.getresponse().status == 503
+        second.close()
+        silent = socket.create_connection(("127.0.0.1", web.port), timeout=10)
+        t0 = time.monotonic()
+        assert silent.recv(1) == b""  # the server closed it
+        assert time.monotonic() - t0 < 5
+        silent.close()
+        first.close()
+    finally:
+        web.stop.set()
+        web.httpd.shutdown()
+        server.join(5)
+        web.close()
+
+
+def test_a_damaged_run_directory_is_one_line_before_the_replay_serves(tmp_path):
+    """``antiflock monitor --web RUN_DIR`` reads and checks the whole run before it serves:
+    a damaged file is one line naming it, exit status 2; a run's own files replay (non-finite
+    numbers go as null, which the page's JSON parser takes)."""
+    from sim_world.engine import InprocEngine
+
+    InprocEngine(MissionSpec(seed=2, duration_s=4.0, stop_coverage=None), out=tmp_path / "done").run()
+    from deploy.web import WebMonitor
+    web = WebMonitor(0, replay=tmp_path / "done")
+    try:
+        assert web.frames is not None and web.frames[0][0] == "scenario" and web.frames[-1][0] == "end"
+        json.loads(json.dumps(web.frames, allow_nan=False))
+    finally:
+        web.close()
+    (tmp_path / "done" / "scenario.json").write_text("{")
+    p = subprocess.run([sys.executable, "-m", "deploy.cli", "monitor", "--web", "--port", "0",
+                        str(tmp_path / "done")], capture_output=True, text=True, timeout=60)
+    assert p.returncode == 2 and "scenario.json" in p.stderr and len(p.stderr.strip().splitlines()) == 1, p.stderr
+    assert "Traceback" not in p.stderr
