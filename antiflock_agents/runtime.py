@@ -36,6 +36,7 @@ waits up to ``world_timeout`` for Zenoh to reconnect instead of leaving.
 from __future__ import annotations
 
 import asyncio
+import bisect
 import contextlib
 import json
 import logging
@@ -206,7 +207,10 @@ class _Agent:
         self.ticks: BoundedQueue[Received] = BoundedQueue(256, "drop_oldest", max_bytes=64 * 1024 * 1024)
         self.radio: BoundedQueue[Received] = BoundedQueue(4096, "drop_oldest", max_bytes=32 * 1024 * 1024)
         self.control: BoundedQueue[Received | LivelinessChange] = BoundedQueue(256, max_bytes=1024 * 1024)
-        self.pending_radio: list[tuple[int, Beacon]] = []  # (tick it is heard at, beacon)
+        # (tick it is heard at, arrival number, beacon), in that order: the next ticks' beacons
+        # come first, and a full room gives up its last entries (_hold)
+        self.pending_radio: list[tuple[int, int, Beacon]] = []
+        self.arrivals = 0
         self.last_tick = -1
         self.steps = 0
         self.step_s = 0.0  # time inside AgentCore.step, for "where does a tick go"
@@ -305,8 +309,9 @@ class _Agent:
                 self._take_radio(self.radio.get_nowait())
             if self.pending_radio:
                 if newest.realtime:  # each beacon at the tick its message names, or the next one seen
-                    inbox += [b for t, b in self.pending_radio if t <= newest.tick]
-                    self.pending_radio = [(t, b) for t, b in self.pending_radio if t > newest.tick]
+                    due = bisect.bisect_right(self.pending_radio, newest.tick, key=_heard_at)
+                    inbox += [b for _, _, b in self.pending_radio[:due]]
+                    del self.pending_radio[:due]
                 else:
                     for _ in self.pending_radio:
                         self.reject("radio: a beacon outside a tick in a lockstep run")
@@ -344,23 +349,26 @@ class _Agent:
 
     def _hold(self, tick: int, beacons: tuple[Beacon, ...]) -> None:
         """Hold realtime beacons until the tick they are heard at, at most MAX_PENDING_RADIO
-        of them. When that room is full, beacons heard sooner displace the ones held for the
-        latest ticks (each counted): a sender that fills the room with beacons for the
-        mission's last tick cannot keep the world's own out for the rest of the run. Beacons
-        heard no sooner than every one held are refused when there is no room for them."""
+        of them, in the order they will be heard (a binary search places them: a flood costs
+        microseconds a message). When the room is full, beacons heard sooner displace the
+        ones held for the latest ticks (each counted): a sender that fills the room with
+        beacons for the mission's last tick cannot keep the world's own out for the rest of
+        the run, and what it holds for the next ticks is heard, and gone, at those ticks.
+        Beacons heard no sooner than every one held are refused when there is no room."""
         pending = self.pending_radio
+        at = bisect.bisect_right(pending, tick, key=_heard_at)  # after every beacon heard by this tick
         over = len(pending) + len(beacons) - MAX_PENDING_RADIO
         if over > 0:
-            pending.sort(key=lambda tb: tb[0])  # stable: the order of arrival within a tick is kept
-            later = sum(1 for t, _ in pending if t > tick)
-            if later < over:
+            if len(pending) - at < over:  # not enough held for later ticks to give way
                 self.reject(ProtocolError(f"radio: {len(beacons)} beacons, room for {MAX_PENDING_RADIO - len(pending)}",
                                           "radio: more beacons than one tick can take"))
                 return
             del pending[len(pending) - over:]
             for _ in range(over):
                 self.reject("radio: a held beacon displaced by one heard sooner")
-        pending += [(tick, b) for b in beacons]
+        first = self.arrivals
+        self.arrivals += len(beacons)
+        pending[at:at] = [(tick, first + i, b) for i, b in enumerate(beacons)]
 
     async def radio_loop(self) -> None:
         while True:
@@ -549,6 +557,10 @@ class _Agent:
             for w in waits:
                 w.cancel()
             await asyncio.gather(*waits, return_exceptions=True)
+
+
+def _heard_at(held: tuple[int, int, Beacon]) -> int:
+    return held[0]
 
 
 async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
