@@ -188,8 +188,8 @@ def run_tables(run_dir: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarr
         path = run_dir / name
         try:
             c = read_csv(path)
-        except (OSError, ValueError, UnicodeDecodeError) as exc:
-            raise ConfigError(str(path), f"cannot read: {str(exc)[:80]}") from None
+        except (OSError, ValueError, UnicodeDecodeError) as exc:  # numpy's message spans lines: one line
+            raise ConfigError(str(path), f"cannot read: {' '.join(str(exc).split())[:100]}") from None
         missing = [k for k in need if k not in c]
         if missing:
             raise ConfigError(str(path), f"not a run's table (no column {missing[0]!r:.40})")

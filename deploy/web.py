@@ -71,16 +71,22 @@ def sample_problem(kind: str, data: Any) -> str | None:
 
 
 def loopback_host(header: str | None) -> bool:
-    """Whether an HTTP ``Host`` header names this machine's loopback (``localhost``,
-    ``127.x.y.z`` or ``[::1]``, any port)."""
-    h = (header or "").strip().lower()
+    """Whether an HTTP ``Host`` header names this machine's loopback (``localhost``, a name
+    under ``.localhost``, ``127.x.y.z``, ``[::1]``, any port). No header at all (an HTTP/1.0
+    client) passes: a browser, which a rebinding page would use, always sends one."""
+    if header is None:
+        return True
+    h = header.strip().lower()
     name = h[1:h.index("]")] if h.startswith("[") and "]" in h else h.rpartition(":")[0] if ":" in h else h
-    if name == "localhost":
+    name = name.removesuffix(".")
+    if name == "localhost" or name.endswith(".localhost"):
         return True
     try:
-        return ipaddress.ip_address(name).is_loopback
+        ip = ipaddress.ip_address(name)
     except ValueError:
         return False
+    mapped = ip.ipv4_mapped if isinstance(ip, ipaddress.IPv6Address) else None
+    return ip.is_loopback or (mapped is not None and mapped.is_loopback)
 
 
 def _offer(inbox: queue.Queue[Any], item: Any) -> None:

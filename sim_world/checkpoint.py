@@ -157,25 +157,38 @@ def _check_end(path: Path, n: int, tick: int, field: str) -> None:
         head = _HEADERS.get(path.name)
         if head is not None and f.read(len(head)) != head:
             raise ConfigError(field, f"{path.name} does not begin with its header")
-        if n == 0 and head is None:
-            return  # no event yet
         start = max(0, n - _TAIL)
         f.seek(start)
         chunk = f.read(n - start)
-    if not chunk.endswith(b"\n"):
+        after = f.read(_TAIL).split(b"\n", 1)[0]  # the first line the resumed run writes again
+    if n and not chunk.endswith(b"\n"):
         raise ConfigError(field, f"{n} does not end a line of {path.name}")
-    last = chunk[:-1].rsplit(b"\n", 1)[-1]
+    before = chunk[:-1].rsplit(b"\n", 1)[-1] if n else b""
     if head is not None:
-        if not last.startswith(f"{tick},".encode()):
+        if n < len(head) or not before.startswith(f"{tick},".encode()):
             raise ConfigError(field, f"the line of {path.name} before byte {n} is not a row of tick {tick}")
+        if after and not _tick_of(after, csv=True) > tick:
+            raise ConfigError(field, f"the line of {path.name} after byte {n} is of tick {tick} or earlier "
+                                     "(the cut would lose it)")
         return
-    try:
-        event = json.loads(last)
-    except (ValueError, UnicodeDecodeError, RecursionError):
-        event = None
-    at = event.get("tick") if isinstance(event, dict) else None
-    if type(at) is not int or not 0 <= at <= tick:
+    if before and not 0 <= _tick_of(before, csv=False) <= tick:
         raise ConfigError(field, f"the line of {path.name} before byte {n} is not an event of tick {tick} or earlier")
+    if after and not _tick_of(after, csv=False) > tick:
+        raise ConfigError(field, f"the line of {path.name} after byte {n} is an event of tick {tick} or earlier "
+                                 "(the cut would lose it)")
+
+
+def _tick_of(line: bytes, *, csv: bool) -> int:
+    """The tick a recorded line is of (−1 if it names none)."""
+    if csv:
+        first = line.split(b",", 1)[0]
+        return int(first) if first.isdigit() and len(first) <= 12 else -1
+    try:
+        event = json.loads(line)
+    except (ValueError, UnicodeDecodeError, RecursionError):
+        return -1
+    at = event.get("tick") if isinstance(event, dict) else None
+    return at if type(at) is int and at >= 0 else -1
 
 
 def rebuild(spec: MissionSpec, cp: Checkpoint, where: str = CHECKPOINT,

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import io
 import json
 import math
 import os
@@ -21,6 +22,8 @@ from pathlib import Path
 from typing import IO, Any
 
 import numpy as np
+
+from antiflock_agents.errors import ConfigError
 
 from .metrics import GroundTruth, TickMetrics
 
@@ -42,14 +45,19 @@ def open_regular(path: Path | str, flags: int = os.O_RDONLY, *, links: bool = Tr
     except OSError as exc:
         if exc.errno == errno.ELOOP and not links:
             raise OSError(errno.ELOOP, "a symbolic link, not a file of the run directory itself") from None
+        if exc.errno == errno.ENXIO:  # a FIFO opened for writing, with no reader
+            raise OSError(errno.ENXIO, "a FIFO, not a regular file") from None
         raise
-    st = os.fstat(fd)
-    if not stat.S_ISREG(st.st_mode):
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
+                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a file")
+            raise OSError(errno.EINVAL, f"{kind}, not a regular file")
+        os.set_blocking(fd, True)
+    except BaseException:
         os.close(fd)
-        kind = ("a directory" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
-                else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a file")
-        raise OSError(errno.EINVAL, f"{kind}, not a regular file")
-    os.set_blocking(fd, True)
+        raise
     return fd
 
 
@@ -107,12 +115,16 @@ def write_json_atomic(path: Path, data: Any, *, durable: bool = False) -> None:
 
 def read_csv(path: Path) -> dict[str, np.ndarray]:
     """A numeric CSV of a run directory (metrics, trajectory) as columns; empty cells read as
-    NaN. Only a regular file is read (:func:`open_regular`: a FIFO would block for ever)."""
+    NaN. Only a regular file is read (:func:`open_regular`: a FIFO would block for ever). A
+    last line without its newline (a run killed while writing it) is left out: what a dead
+    run recorded is read up to its last whole line."""
     with os.fdopen(open_regular(path), "r") as f:
-        header = f.readline().strip().split(",")
-        if os.fstat(f.fileno()).st_size <= len(",".join(header)) + 1:
-            return {h: np.empty(0) for h in header}
-        data = np.genfromtxt(f, delimiter=",", ndmin=2)
+        text = f.read()
+    text = text[:text.rfind("\n") + 1]
+    header = text.partition("\n")[0].strip().split(",")
+    if text.count("\n") <= 1:
+        return {h: np.empty(0) for h in header}
+    data = np.genfromtxt(io.StringIO(text), delimiter=",", skip_header=1, ndmin=2)
     return {h: data[:, i] for i, h in enumerate(header)}
 
 
@@ -144,7 +156,13 @@ class RunRecorder:
         fds: list[int] = []
         try:
             for name in RECORDED:
-                fds.append(open_regular(self.out / name, os.O_WRONLY | os.O_APPEND, links=False))
+                try:
+                    fds.append(open_regular(self.out / name, os.O_WRONLY | os.O_APPEND, links=False))
+                except OSError as exc:  # swapped since the checkpoint was read (the rebuild takes a while)
+                    raise ConfigError(f"offsets.{name}", f"{self.out / name}: {exc.strerror}") from None
+                if os.fstat(fds[-1]).st_size < resume[name]:
+                    raise ConfigError(f"offsets.{name}", f"{self.out / name} is shorter than when the checkpoint "
+                                                         "was read")
             for name, fd in zip(RECORDED, fds, strict=True):
                 os.ftruncate(fd, resume[name])
         except BaseException:

@@ -141,3 +141,19 @@ def test_monitor_of_a_damaged_run_directory_is_one_line_naming_the_file(tmp_path
     assert show_finished(d, buf) == 0
     text = buf.getvalue()
     assert "(ended)" in text and "forged_but_well_formed" in text and "late" not in text
+
+
+def test_a_run_killed_while_writing_a_row_is_shown_up_to_its_last_whole_line(tmp_path):
+    """A run killed in the middle of a row leaves a last line without its newline: the
+    monitor (and the web replay) read the run up to its last whole line, not refuse it."""
+    import io
+
+    from sim_world.engine import InprocEngine
+
+    InprocEngine(MissionSpec(uavs=2, duration_s=2.0, stop_coverage=None), out=tmp_path / "r").run()
+    for name in ("trajectory.csv", "metrics.csv"):
+        raw = (tmp_path / "r" / name).read_bytes()
+        (tmp_path / "r" / name).write_bytes(raw[:-7])  # the last row torn
+    buf = io.StringIO()
+    assert show_finished(tmp_path / "r", buf) == 0
+    assert "tick 9 " in buf.getvalue(), buf.getvalue()  # tick 10's rows were the torn ones

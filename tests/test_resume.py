@@ -122,7 +122,10 @@ _OTHER_TICK = {6: "metrics.csv", 8: "events.jsonl"}
     ("events-symlink", "offsets.events.jsonl", "symbolic link"),
     ("events-directory", "offsets.events.jsonl", "a directory"),
     ("mid-line", "offsets.metrics.csv", "does not end a line"),
-    ("header-cut", "offsets.trajectory.csv", "does not end a line"),
+    ("header-cut", "offsets.trajectory.csv", "not a row of tick 7"),
+    ("inside-tick-7", "offsets.trajectory.csv", "the cut would lose it"),
+    ("events-cut-early", "offsets.events.jsonl", "the cut would lose it"),
+    ("no-events", "offsets.events.jsonl", "the cut would lose it"),
     ("not-its-header", "offsets.metrics.csv", "does not begin with its header"),
     ("another-tick-row", "offsets.metrics.csv", "not a row of tick 7"),
     ("a-later-event", "offsets.events.jsonl", "not an event of tick 7 or earlier"),
@@ -148,6 +151,13 @@ def test_a_run_directory_whose_record_is_not_the_checkpoints_is_refused(tmp_path
         offsets["metrics.csv"] -= 3
     elif case == "header-cut":
         offsets["trajectory.csv"] = 0
+    elif case == "inside-tick-7":  # after UAV 0's row of tick 7, before UAV 1's
+        row = f"7,{7 * 0.2!r},0,1.0,2.0,0.5,0.0,1,3.0,4.0\n"
+        offsets["trajectory.csv"] = _lines()[1][6]["trajectory.csv"] + len(row)
+    elif case == "events-cut-early":  # after tick 4's event: tick 6's would go
+        offsets["events.jsonl"] = _lines()[1][4]["events.jsonl"]
+    elif case == "no-events":
+        offsets["events.jsonl"] = 0
     elif case == "not-its-header":
         text = (d / "metrics.csv").read_text()
         (d / "metrics.csv").write_text(text.replace("coverage", "covered", 1))
@@ -202,10 +212,20 @@ def test_resuming_never_cuts_a_file_through_a_link(tmp_path):
     (d / "events.jsonl").unlink()
     (d / "events.jsonl").symlink_to(victim)
     before = {name: (d / name).stat().st_size for name in ("metrics.csv", "trajectory.csv")}
-    with pytest.raises(OSError, match="symbolic link"):
+    with pytest.raises(ConfigError, match=r"offsets\.events\.jsonl: .*symbolic link"):
         RunRecorder(d, {}, resume=dict.fromkeys(RECORDED, 0))
     assert victim.read_text() == "not the run's\n" * 100
     assert {name: (d / name).stat().st_size for name in before} == before  # a refusal cuts nothing
+    (d / "events.jsonl").unlink()
+    _run_dir(tmp_path)
+    (d / "metrics.csv").unlink()
+    os.mkfifo(d / "metrics.csv")  # swapped for a FIFO during the rebuild: one error, not a hang or a traceback
+    with pytest.raises(ConfigError, match=r"offsets\.metrics\.csv: .*a FIFO"):
+        RunRecorder(d, {}, resume=_lines()[1][7])
+    (d / "metrics.csv").unlink()
+    (d / "metrics.csv").write_text(METRICS_HEADER)  # cut short meanwhile: not padded with zeros
+    with pytest.raises(ConfigError, match=r"offsets\.metrics\.csv: .*shorter"):
+        RunRecorder(d, {}, resume=_lines()[1][7])
     offsets = _lines()[1][7]
     (tmp_path / "again").mkdir()
     d2 = _run_dir(tmp_path / "again")
