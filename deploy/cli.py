@@ -318,7 +318,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     a bug and shows its traceback."""
     args = build_parser().parse_args(argv)
     env = args.env = Environment.read(os.environ)
-    args.owner_pid = die_with_parent()  # reads and clears ANTIFLOCK_PARENT_PID
+    # reads and clears ANTIFLOCK_PARENT_PID; an agent may be frozen (SIGSTOP) when its owner dies
+    args.owner_pid = die_with_parent(signal.SIGKILL if args.command == "agent" else signal.SIGTERM)
     # process-wide state this command sets, put back on the way out (main() may be called
     # in-process, by tests or by programs embedding antiflock)
     saved_runtime = os.environ.get(RUNTIME_ENV)

@@ -29,6 +29,7 @@ import csv
 import datetime as _dt
 import itertools
 import json
+import math
 import multiprocessing
 import traceback
 from collections.abc import Callable, Sequence
@@ -39,6 +40,7 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.errors import ConfigError, RunError
+from antiflock_agents.keys import valid_run_id
 from antiflock_agents.mission import LIMITS, MissionSpec
 from sim_world.recording import read_csv, write_json_atomic
 
@@ -106,21 +108,90 @@ ROW_KEYS = ("uavs", "ticks", "sim_time_s", "wall_s", "coverage_final", "t90_s", 
             "map_staleness_mean", "map_staleness_p99", "duplicated_coverage")
 
 
+MAX_SUMMARY = 64 * 1024 * 1024  # a run's summary.json, read back
+
+
+def run_result(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]] | str:
+    """A finished run's summary and metrics table, read back and checked — or why they are
+    not a complete run's (one line): missing, damaged or foreign files, a run not finished,
+    or one that did not end by its own end condition (``complete`` false: it is not a
+    result; the experiment lists it as failed, and running it again retries it)."""
+    from antiflock_agents.errors import ProtocolError
+    from antiflock_agents.wire import decode_json
+    from sim_world.recording import read_regular
+
+    try:
+        s = decode_json(read_regular(run_dir / "summary.json", MAX_SUMMARY), "summary.json", MAX_SUMMARY,
+                        nonfinite=True)
+    except OSError as exc:
+        return f"summary.json: {exc.strerror}"
+    except ProtocolError as exc:
+        return f"summary.json damaged: {exc.reason}"
+    if not isinstance(s, dict) or s.get("finished") is not True:
+        return "no finished summary.json"
+    if s.get("complete") is not True:
+        why = s.get("incomplete_because")
+        why = "; ".join(str(w)[:120] for w in why[:3]) if isinstance(why, list) and why else "complete is not true"
+        return f"the run is not complete ({str(s.get('end_reason'))[:40]}): {why}"
+    try:
+        m = read_csv(run_dir / "metrics.csv")
+    except (OSError, ValueError, UnicodeDecodeError) as exc:
+        return f"metrics.csv: {' '.join(str(exc).split())[:100]}"
+    if not all(k in m and m[k].size and np.isfinite(m[k]).all() for k in ("t", "coverage")) \
+            or "instantaneous" not in m or m["instantaneous"].size != m["t"].size:
+        return "metrics.csv damaged: not a run's table"
+    return s, m
+
+
+_DIGESTS: dict[tuple[str, int, int], str] = {}
+
+
+def _spec_digest(job: Job) -> str:
+    """SHA-256 of the mission a job's scenario resolves to (a job shipped to a cluster's
+    worker carries it resolved: the same digest), "" when it cannot be read."""
+    import hashlib
+
+    def digest(spec: MissionSpec) -> str:
+        return hashlib.sha256(json.dumps(spec.to_dict(), sort_keys=True, default=str).encode()).hexdigest()
+
+    if job.spec is not None:
+        return digest(job.spec)
+    try:
+        st = Path(job.scenario).stat()
+        key = (job.scenario, st.st_mtime_ns, st.st_size)
+        if key not in _DIGESTS:
+            if len(_DIGESTS) > 4096:
+                _DIGESTS.clear()
+            _DIGESTS[key] = digest(load_scenario(job.scenario).spec)
+        return _DIGESTS[key]
+    except (OSError, ScenarioError):
+        return ""
+
+
+def _job_record(job: Job) -> dict[str, Any]:
+    """What ``job.json`` says of the job that made a run directory: a finished run is kept
+    for a job only if this is the same (the scenario's bytes included: an edited file, or
+    another file of the same name, is another job)."""
+    return {"group": job.group, "scenario": job.scenario, "scenario_sha256": _spec_digest(job),
+            "overrides": [[k, v] for k, v in job.overrides if not isinstance(v, (list, tuple))],
+            "seed": job.seed, "engine": job.engine}
+
+
 def job_row(job: Job, run_dir: Path) -> dict[str, Any]:
     """The results row of one run: what it was, ``status`` (``ok`` or ``failed``), and its
     metrics — or, for a failed run, ``failure`` (the reason), ``failure_log`` and no metrics."""
     row: dict[str, Any] = {"group": job.group, "seed": job.seed, "engine": job.engine, "run": job.run_id}
     row.update({k: v for k, v in job.overrides if not isinstance(v, (list, tuple))})
     bad = failure(run_dir)
-    if bad is None and not _done(run_dir):  # not carried out: e.g. the sweep was interrupted before it
-        bad = {"reason": "no finished summary.json", "log": ""}
+    result = run_result(run_dir) if bad is None else None
+    if isinstance(result, str):  # not carried out (the sweep was interrupted before it), or not a result
+        bad = {"reason": result, "log": ""}
     row.update(status="ok" if bad is None else "failed", failure=bad["reason"] if bad else "",
                failure_log=bad["log"] if bad else "")
     metrics = [*ROW_KEYS, "instantaneous_mean", *(f"ac_{t:g}s" for t in job.coverage_at)]
-    if bad is not None:
+    if bad is not None or result is None or isinstance(result, str):
         return row | dict.fromkeys(metrics)
-    s = json.loads((run_dir / "summary.json").read_text())
-    m = read_csv(run_dir / "metrics.csv")
+    s, m = result
     for k in ROW_KEYS:
         row[k] = s.get(k)
     row["instantaneous_mean"] = float(np.mean(m["instantaneous"])) if m["instantaneous"].size else None
@@ -130,37 +201,44 @@ def job_row(job: Job, run_dir: Path) -> dict[str, Any]:
 
 FAILED = "failed.json"
 MAX_SEEDS = LIMITS["seeds"]  # seeds of one experiment, as --seeds allows
+MAX_JOBS = 100_000  # runs of one experiment file (scenarios × grid points × seeds)
 FAILURE_LOG = "failure.log"
 
 
-def _done(run_dir: Path) -> bool:
-    """The run finished (its ``summary.json`` says so) and did not fail after that."""
-    if (run_dir / FAILED).exists():
+def _done(run_dir: Path, job: Job | None = None) -> bool:
+    """The run finished, complete, and did not fail after that; with ``job``, it was also made
+    by that job (its ``job.json``)."""
+    if (run_dir / FAILED).exists() or isinstance(run_result(run_dir), str):
         return False
+    if job is None:
+        return True
     try:
-        return bool(json.loads((run_dir / "summary.json").read_text()).get("finished"))
-    except (OSError, ValueError):
+        return bool(json.loads((run_dir / "job.json").read_text()) == _job_record(job))
+    except (OSError, ValueError, RecursionError):
         return False
 
 
 def run_job(job: Job, root: str) -> str:
-    """Run one job into ``root/runs/<id>``; returns that directory. Raises what the run raises."""
+    """Run one job into ``root/runs/<id>``; returns that directory. Raises what the run
+    raises, and :class:`RunError` when the run did not complete (see :func:`run_result`)."""
     from sim_world.engine import InprocEngine
 
     from .launcher import run_distributed
 
     run_dir = Path(root) / "runs" / job.run_id
-    if _done(run_dir):
+    if _done(run_dir, job):
         return str(run_dir)
+    with contextlib.suppress(OSError):
+        (run_dir / "job.json").unlink()  # not this job's any more, whatever the run does
     spec = job_spec(job)
     if job.engine == "inproc":
         InprocEngine(spec, out=run_dir).run()
     else:
         run_distributed(spec, run_dir)
-    (run_dir / "job.json").write_text(json.dumps({"group": job.group, "scenario": job.scenario,
-                                                  "overrides": [[k, v] for k, v in job.overrides
-                                                                if not isinstance(v, (list, tuple))],
-                                                  "seed": job.seed, "engine": job.engine}))
+    result = run_result(run_dir)
+    if isinstance(result, str):
+        raise RunError(result)
+    (run_dir / "job.json").write_text(json.dumps(_job_record(job)))
     return str(run_dir)
 
 
@@ -282,7 +360,7 @@ def run_jobs(jobs: Sequence[Job], root: Path, workers: int | None, label: str = 
     scheduler's address (``tcp://HOST:PORT``): every run goes there, at most ``workers`` at a
     time (None: as many as the cluster takes), and comes back as files (deploy/cluster.py)."""
     root.mkdir(parents=True, exist_ok=True)
-    todo = [j for j in jobs if not _done(root / "runs" / j.run_id)]
+    todo = [j for j in jobs if not _done(root / "runs" / j.run_id, j)]
     for j in todo:
         _clear(root / "runs" / j.run_id)
     progress = bar(len(jobs), label, initial=len(jobs) - len(todo))
@@ -333,9 +411,10 @@ def mean_curves(root: Path, jobs: Sequence[Job], t_max: float,
     grid = np.arange(0.0, t_max + 1e-9, step)
     curves: dict[str, list[np.ndarray]] = {}
     for j in jobs:
-        if not _done(root / "runs" / j.run_id):
+        result = run_result(root / "runs" / j.run_id)
+        if isinstance(result, str) or (root / "runs" / j.run_id / FAILED).exists():
             continue
-        m = read_csv(root / "runs" / j.run_id / "metrics.csv")
+        m = result[1]
         curves.setdefault(j.group, []).append(np.interp(grid, m["t"], m["coverage"]))
     return grid, {g: np.mean(c, axis=0) for g, c in curves.items()}
 
@@ -416,19 +495,40 @@ def load_experiment(path: str | Path) -> ExperimentSpec:
     workers = raw.get("workers", 2 if engine == "inproc" else 1)
     if type(workers) is not int or workers < 1:
         problems.append(("workers", f"must be an integer >= 1, got {workers!r}"))
+    name = raw.get("name", path.stem)
+    if not (isinstance(name, str) and valid_run_id(name) and name.strip(".")):
+        problems.append(("name", f"must be 1–64 letters, digits, '_', '.' or '-' (it names the output "
+                                 f"directory), got {str(name)[:40]!r}"))
+    points = math.prod(len(v) for v in grid.values()) if grid else 1
+    if len(paths) * points * max(len(seeds), 1) > MAX_JOBS:
+        problems.append(("grid", f"{len(paths)} scenario(s) × {points} grid points × {len(seeds)} seeds is more "
+                                 f"than {MAX_JOBS} runs"))
+    for k, v in grid.items():
+        seen: list[Any] = []
+        for x in v:
+            if x in seen:
+                problems.append((f"grid.{k}", f"lists {str(x)[:40]} twice (the two would be one run)"))
+                break
+            seen.append(x)
     if problems:
         raise ScenarioError(str(path), problems)
     jobs = []
     keys = list(grid)
     for scen_path in paths:
+        base = load_scenario(scen_path).spec  # once per file
         for values in itertools.product(*(grid[k] for k in keys)) if keys else [()]:
             overrides = tuple(zip(keys, values, strict=True))
             label = Path(scen_path).stem + "".join(f"__{k}={v}" for k, v in overrides)
             try:  # validate the combination once, before anything runs
-                apply_overrides(load_scenario(scen_path).spec, overrides)
+                apply_overrides(base, overrides)
             except ConfigError as exc:
                 raise ScenarioError(str(path), [(f"grid ({label})", str(exc))]) from None
             for seed in seeds:
                 jobs.append(Job(label, scen_path, overrides, seed, engine, coverage_at=tuple(cov_at)))
-    return ExperimentSpec(str(raw.get("name", path.stem)), tuple(jobs), int(workers), str(path), dict(grid),
-                          "workers" in raw)
+    first: dict[str, Job] = {}
+    for j in jobs:  # two jobs in one run directory would be one run, reported twice
+        other = first.setdefault(j.run_id, j)
+        if other is not j:
+            raise ScenarioError(str(path), [("scenarios", f"{other.scenario} and {j.scenario} would share the run "
+                                                          f"directory {j.run_id} (files of one name: rename one)")])
+    return ExperimentSpec(name, tuple(jobs), int(workers), str(path), dict(grid), "workers" in raw)

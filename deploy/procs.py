@@ -82,12 +82,14 @@ def cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def die_with_parent() -> int | None:
-    """In a child of a :class:`ProcessGroup`: get SIGTERM when the owner dies, however it
+def die_with_parent(sig: int = signal.SIGTERM) -> int | None:
+    """In a child of a :class:`ProcessGroup`: get ``sig`` when the owner dies, however it
     dies, so that nothing is left behind after a SIGKILL'ed launcher. Linux only (prctl
     PR_SET_PDEATHSIG); a no-op elsewhere or when not started by a ProcessGroup. Called by
     the child itself at start-up, never between fork and exec. Returns the owner's pid
-    (``os.getppid() != owner`` later means the owner is gone)."""
+    (``os.getppid() != owner`` later means the owner is gone). A process that may be
+    stopped (an agent a scenario freezes: SIGSTOP) needs SIGKILL: a stopped process never
+    acts on SIGTERM, and its owner, which would have sent SIGCONT first, is gone."""
     owner = os.environ.pop(PARENT_ENV, None)
     if owner is None or not owner.isdigit() or not sys.platform.startswith("linux"):
         return None
@@ -96,11 +98,11 @@ def die_with_parent() -> int | None:
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         pr_set_pdeathsig = 1
-        libc.prctl(pr_set_pdeathsig, signal.SIGTERM, 0, 0, 0)
+        libc.prctl(pr_set_pdeathsig, int(sig), 0, 0, 0)
     except (OSError, AttributeError):
         return None
     if os.getppid() != int(owner):  # the owner died before we asked: follow it now
-        os.kill(os.getpid(), signal.SIGTERM)
+        os.kill(os.getpid(), sig)
     return int(owner)
 
 

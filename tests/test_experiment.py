@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+from antiflock_agents.api import Decision, Observation, Policy
 from deploy.cli import main
 from deploy.experiment import load_experiment, run_jobs
 from deploy.scenario import ScenarioError
@@ -45,6 +46,11 @@ def test_grid_expands_scenarios_values_and_seeds(tmp_path):
     ('scenarios = ["SCEN"]\n[grid]\ncolour = [1]\n', "grid.colour"),
     ('scenarios = ["SCEN"]\nfoo = 1\n', "foo"),
     ('scenarios = ["SCEN"]\n[grid]\n"params.k_s" = [-1.0]\n', "grid (paper-baseline__params.k_s=-1.0)"),
+    ('scenarios = ["SCEN"]\nname = "../../escaped"\n', "name"),  # it names the output directory
+    ('scenarios = ["SCEN"]\nname = ".."\n', "name"),
+    ('scenarios = ["SCEN"]\n[grid]\nuavs = [3, 3]\n', "grid.uavs"),  # one run directory for two runs
+    ('scenarios = ["SCEN"]\nseeds = 1000\n[grid]\nuavs = ' + str(list(range(1, 301))) + '\n'
+     '"params.k_s" = ' + str([0.01 * i for i in range(1, 101)]) + '\n', "grid"),  # 3·10⁷ runs
 ])
 def test_bad_experiment_files_name_the_key(tmp_path, body, key):
     with pytest.raises(ScenarioError) as ei:
@@ -338,3 +344,70 @@ def test_the_cli_lists_a_failed_run_finishes_the_others_and_exits_1(tmp_path, ca
     monkeypatch.setattr(ex, "run_job", real)
     assert main(["experiment", str(p), "--out", str(out), "--workers", "1"]) == 0  # retried
     assert (out / "results.csv").read_text().count(",ok,") == 3
+
+
+def test_two_scenario_files_of_one_name_are_refused_not_merged(tmp_path):
+    """Run directories are named after the scenario file's name: two files of one name in
+    different directories would be one run reported twice, so the file is refused."""
+    for d in ("a", "b"):
+        (tmp_path / d).mkdir()
+        (tmp_path / d / "s.toml").write_text(SCEN.read_text())
+    with pytest.raises(ScenarioError) as ei:
+        load_experiment(exp_file(tmp_path, f"""
+            seeds = 1
+            scenarios = ["{tmp_path / 'a' / 's.toml'}", "{tmp_path / 'b' / 's.toml'}"]
+        """))
+    assert ei.value.problems[0][0] == "scenarios" and "share the run directory" in ei.value.problems[0][1]
+
+
+class LateBug(Policy):
+    """Flies straight, then its own bug at tick 5 (after the scenario's first-decision check)."""
+
+    def decide(self, obs: Observation) -> Decision:
+        if obs.tick >= 5:
+            raise ZeroDivisionError("a bug that shows late")
+        return Decision(w=0.0)
+
+
+def test_a_run_that_does_not_complete_is_a_failed_run_not_a_result(tmp_path):
+    """A run that did not end by its own end condition (here: a UAV lost to its policy's
+    bug) is no result: its row is failed with the reason, it is left out of the means, and
+    the experiment says so (exit status 1); a finished run whose files were damaged or
+    edited since, or whose scenario file changed, is run again rather than read back."""
+    from deploy.experiment import SweepFailed, raise_failures, run_experiment
+
+    bad = tmp_path / "bad.toml"
+    text = SCEN.read_text()
+    assert 'policy = "antiflock"' in text and "count = 5" in text
+    bad.write_text(text.replace('policy = "antiflock"', 'policy = "antiflock"\npolicies = { "1" = '
+                                                        '"tests.test_experiment:LateBug" }'))
+    good = tmp_path / "good.toml"
+    good.write_text(SCEN.read_text())
+    e = load_experiment(exp_file(tmp_path, f"""
+        seeds = 1
+        workers = 1
+        scenarios = ["{good}", "{bad}"]
+        [grid]
+        duration = [4.0]
+    """))
+    out = tmp_path / "out"
+    rows, lines = run_experiment(e, out, workers=1)
+    by = {r["group"].split("__")[0]: r for r in rows}
+    assert by["good"]["status"] == "ok" and by["bad"]["status"] == "failed", rows
+    assert "not complete" in by["bad"]["failure"] and "\n" not in by["bad"]["failure"]
+    assert by["bad"]["t99_s"] is None and any("(1 failed)" in line for line in lines)
+    with pytest.raises(SweepFailed):
+        raise_failures(rows)
+    good_dir = out / "runs" / by["good"]["run"]
+    for damage in ('[1]', '{"finished": true}'):  # read back, each is not a result: run again
+        before = (good_dir / "metrics.csv").stat().st_mtime_ns
+        (good_dir / "summary.json").write_text(damage)
+        rows, _ = run_experiment(e, out, workers=1)
+        assert {r["group"].split("__")[0]: r["status"] for r in rows}["good"] == "ok"
+        assert (good_dir / "metrics.csv").stat().st_mtime_ns != before
+    (good_dir / "metrics.csv").write_bytes((good_dir / "metrics.csv").read_bytes()[:50])
+    rows, _ = run_experiment(e, out, workers=1)
+    assert {r["group"].split("__")[0]: r["status"] for r in rows}["good"] == "ok"
+    good.write_text(SCEN.read_text().replace("count = 5", "count = 4"))  # the scenario edited: another job
+    rows, _ = run_experiment(e, out, workers=1)
+    assert {r["group"].split("__")[0]: r["uavs"] for r in rows}["good"] == 4

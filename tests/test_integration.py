@@ -533,6 +533,33 @@ async def test_sigkilled_launcher_leaves_no_process_behind(tmp_path):
         assert len((out / "metrics.csv").read_text().splitlines()) - 1 == s["ticks"]
 
 
+async def test_sigkilled_launcher_leaves_no_frozen_agent_behind(tmp_path):
+    """A frozen agent is a stopped process: it would never act on a SIGTERM from the kernel
+    when its launcher dies (the launcher, which sends SIGCONT first, is gone). Agents ask
+    for SIGKILL instead: after the launcher's SIGKILL, the frozen agent is gone too."""
+    out = tmp_path / "run"
+    scen = tmp_path / "frozen.toml"
+    scen.write_text('seed = 1\n[mission]\nduration = 600.0\nstop_coverage = 0.99\n[uavs]\ncount = 3\n'
+                    '[[events]]\nat = 1.0\nkind = "freeze"\nuav = 1\n')
+    argv = [sys.executable, "-m", "deploy.cli", "run", str(scen), "--out", str(out), "--quiet", "--no-plots"]
+    with cli_child(argv, leftovers_of=str(out)) as proc:
+        async with asyncio.timeout(120):
+            run_id, ep = launcher_ready(proc, 60)
+            async with Observer(ep, run_id) as obs:
+                await obs.until_event(lambda e: e.get("event") == "uav_frozen")
+                await obs.until_tick(15)
+            children = sorted(set(leftover_pids(str(out)) + leftover_pids(ep)) - {proc.pid})
+            states = {pid: Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] for pid in children}
+            assert len(children) == 5 and "T" in states.values(), states  # router, world, 3 agents, one stopped
+            proc.kill()
+            await asyncio.to_thread(proc.wait)
+            try:
+                await wait_gone(children)
+            finally:
+                kill_leftovers(ep)
+        assert leftovers(str(out)) == [] and leftovers(ep) == []
+
+
 async def test_world_killed_agents_exit_and_recording_is_complete_to_last_tick(tmp_path, pg):
     spec = MissionSpec(seed=2, duration_s=600.0, stop_coverage=None)
     async with asyncio.timeout(120):
