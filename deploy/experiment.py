@@ -40,7 +40,6 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.errors import ConfigError, RunError
-from antiflock_agents.keys import valid_run_id
 from antiflock_agents.mission import LIMITS, MissionSpec
 from sim_world.recording import read_csv, write_json_atomic
 
@@ -447,6 +446,17 @@ def run_experiment(exp: ExperimentSpec, out: Path, workers: int | None = None,
     return rows, lines
 
 
+def _repeated(values: Sequence[Any]) -> Any:
+    """A value listed twice (numbers compared as numbers: 3 and 3.0 are one), or None."""
+    seen: set[str] = set()
+    for v in values:
+        key = repr(float(v)) if type(v) in (int, float) else json.dumps(v, sort_keys=True, default=str)
+        if key in seen:
+            return v
+        seen.add(key)
+    return None
+
+
 def load_experiment(path: str | Path) -> ExperimentSpec:
     path = Path(path)
     raw = read_toml(path)
@@ -496,20 +506,18 @@ def load_experiment(path: str | Path) -> ExperimentSpec:
     if type(workers) is not int or workers < 1:
         problems.append(("workers", f"must be an integer >= 1, got {workers!r}"))
     name = raw.get("name", path.stem)
-    if not (isinstance(name, str) and valid_run_id(name) and name.strip(".")):
-        problems.append(("name", f"must be 1–64 letters, digits, '_', '.' or '-' (it names the output "
-                                 f"directory), got {str(name)[:40]!r}"))
+    if not (isinstance(name, str) and 0 < len(name) <= 128 and name not in (".", "..")
+            and not set(name) & {"/", "\\", "\0"}):  # it names the output directory: one path component
+        problems.append(("name", f"must be a directory name (no '/', not '.' or '..'), got {str(name)[:40]!r}"))
     points = math.prod(len(v) for v in grid.values()) if grid else 1
     if len(paths) * points * max(len(seeds), 1) > MAX_JOBS:
         problems.append(("grid", f"{len(paths)} scenario(s) × {points} grid points × {len(seeds)} seeds is more "
                                  f"than {MAX_JOBS} runs"))
-    for k, v in grid.items():
-        seen: list[Any] = []
-        for x in v:
-            if x in seen:
-                problems.append((f"grid.{k}", f"lists {str(x)[:40]} twice (the two would be one run)"))
-                break
-            seen.append(x)
+    else:  # what would be one run twice, each found in one pass
+        for key, values in [("seeds", seeds), ("scenarios", paths), *((f"grid.{k}", v) for k, v in grid.items())]:
+            twice = _repeated(values)
+            if twice is not None:
+                problems.append((key, f"lists {str(twice)[:40]} twice (the two would be one run)"))
     if problems:
         raise ScenarioError(str(path), problems)
     jobs = []
@@ -529,6 +537,9 @@ def load_experiment(path: str | Path) -> ExperimentSpec:
     for j in jobs:  # two jobs in one run directory would be one run, reported twice
         other = first.setdefault(j.run_id, j)
         if other is not j:
-            raise ScenarioError(str(path), [("scenarios", f"{other.scenario} and {j.scenario} would share the run "
-                                                          f"directory {j.run_id} (files of one name: rename one)")])
+            what = (("scenarios", f"{other.scenario} and {j.scenario} have one name: rename one")
+                    if other.scenario != j.scenario else
+                    ("grid", f"the grid points {other.group!r:.60} and {j.group!r:.60} give one name"))
+            raise ScenarioError(str(path), [(what[0], f"{what[1]} (they would share the run directory "
+                                                      f"{j.run_id:.80})")])
     return ExperimentSpec(name, tuple(jobs), int(workers), str(path), dict(grid), "workers" in raw)

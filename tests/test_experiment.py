@@ -49,6 +49,10 @@ def test_grid_expands_scenarios_values_and_seeds(tmp_path):
     ('scenarios = ["SCEN"]\nname = "../../escaped"\n', "name"),  # it names the output directory
     ('scenarios = ["SCEN"]\nname = ".."\n', "name"),
     ('scenarios = ["SCEN"]\n[grid]\nuavs = [3, 3]\n', "grid.uavs"),  # one run directory for two runs
+    ('scenarios = ["SCEN"]\n[grid]\nuavs = [3, 3.0]\n', "grid.uavs"),  # one mission, two groups
+    ('scenarios = ["SCEN"]\nseeds = [1, 2, 1]\n', "seeds"),
+    ('scenarios = ["SCEN", "SCEN"]\n', "scenarios"),
+    ('scenarios = ["SCEN"]\n[grid]\nname = ["a b", "a_b"]\n', "grid"),  # one directory name after clean-up
     ('scenarios = ["SCEN"]\nseeds = 1000\n[grid]\nuavs = ' + str(list(range(1, 301))) + '\n'
      '"params.k_s" = ' + str([0.01 * i for i in range(1, 101)]) + '\n', "grid"),  # 3·10⁷ runs
 ])
@@ -344,6 +348,14 @@ def test_the_cli_lists_a_failed_run_finishes_the_others_and_exits_1(tmp_path, ca
     monkeypatch.setattr(ex, "run_job", real)
     assert main(["experiment", str(p), "--out", str(out), "--workers", "1"]) == 0  # retried
     assert (out / "results.csv").read_text().count(",ok,") == 3
+
+
+def test_an_experiment_file_named_freely_loads(tmp_path):
+    """The default name is the file's: spaces, accents and long names are directory names."""
+    for stem in ("my exp", "étude", "x" * 100):
+        p = tmp_path / f"{stem}.toml"
+        p.write_text(f'seeds = 1\nscenarios = ["{SCEN}"]\n')
+        assert load_experiment(p).name == stem
 
 
 def test_two_scenario_files_of_one_name_are_refused_not_merged(tmp_path):
