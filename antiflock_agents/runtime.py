@@ -207,10 +207,9 @@ class _Agent:
         self.ticks: BoundedQueue[Received] = BoundedQueue(256, "drop_oldest", max_bytes=64 * 1024 * 1024)
         self.radio: BoundedQueue[Received] = BoundedQueue(4096, "drop_oldest", max_bytes=32 * 1024 * 1024)
         self.control: BoundedQueue[Received | LivelinessChange] = BoundedQueue(256, max_bytes=1024 * 1024)
-        # (tick it is heard at, arrival number, beacon), in that order: the next ticks' beacons
-        # come first, and a full room gives up its last entries (_hold)
-        self.pending_radio: list[tuple[int, int, Beacon]] = []
-        self.arrivals = 0
+        # (tick it is heard at, beacon), by tick and, within a tick, in order of arrival: the
+        # next ticks' beacons come first, and a full room gives up its last entries (_hold)
+        self.pending_radio: list[tuple[int, Beacon]] = []
         self.last_tick = -1
         self.steps = 0
         self.step_s = 0.0  # time inside AgentCore.step, for "where does a tick go"
@@ -310,7 +309,7 @@ class _Agent:
             if self.pending_radio:
                 if newest.realtime:  # each beacon at the tick its message names, or the next one seen
                     due = bisect.bisect_right(self.pending_radio, newest.tick, key=_heard_at)
-                    inbox += [b for _, _, b in self.pending_radio[:due]]
+                    inbox += [b for _, b in self.pending_radio[:due]]
                     del self.pending_radio[:due]
                 else:
                     for _ in self.pending_radio:
@@ -366,9 +365,7 @@ class _Agent:
             del pending[len(pending) - over:]
             for _ in range(over):
                 self.reject("radio: a held beacon displaced by one heard sooner")
-        first = self.arrivals
-        self.arrivals += len(beacons)
-        pending[at:at] = [(tick, first + i, b) for i, b in enumerate(beacons)]
+        pending[at:at] = [(tick, b) for b in beacons]  # after those heard by this tick: arrival order kept
 
     async def radio_loop(self) -> None:
         while True:
@@ -559,7 +556,7 @@ class _Agent:
             await asyncio.gather(*waits, return_exceptions=True)
 
 
-def _heard_at(held: tuple[int, int, Beacon]) -> int:
+def _heard_at(held: tuple[int, Beacon]) -> int:
     return held[0]
 
 

@@ -142,11 +142,10 @@ class RunRecorder:
             self._metrics: IO[str] = open(self.out / "metrics.csv", "w")  # noqa: SIM115
             self._traj: IO[str] = open(self.out / "trajectory.csv", "w")  # noqa: SIM115
             self._events: IO[str] = open(self.out / "events.jsonl", "w")  # noqa: SIM115
-        else:  # cut back and appended to through the file itself: never through a link out of the directory
-            self._metrics, self._traj, self._events = self._reopen(resume)
-        if resume is None:
             self._metrics.write(METRICS_HEADER)
             self._traj.write(TRAJ_HEADER)
+        else:  # cut back and appended to through the file itself: never through a link out of the directory
+            self._metrics, self._traj, self._events = self._reopen(resume)
         self.summary_every = summary_every
         self._closed = False
 

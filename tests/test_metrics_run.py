@@ -726,6 +726,6 @@ def test_a_full_radio_room_gives_way_to_beacons_heard_sooner(monkeypatch):
         return agent
 
     agent = asyncio.run(go())
-    assert [t for t, _, _ in agent.pending_radio] == [5, 5, last, last, last, last]  # the next ones first
+    assert [t for t, _ in agent.pending_radio] == [5, 5, last, last, last, last]  # the next ones first
     assert agent.rejected.as_dict() == {"radio: a held beacon displaced by one heard sooner": 2,
                                         "radio: more beacons than one tick can take": 1}
