@@ -33,7 +33,6 @@ single-process ones and their measured values equal.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -45,7 +44,7 @@ import numpy as np
 
 from antiflock_agents.mission import Event, MissionSpec
 
-from .experiment import Job, raise_failures, run_jobs, write_rows
+from .experiment import Job, raise_failures, run_jobs, run_result, write_rows
 from .paper import BASE, same_trajectory, shared_starts
 from .plots import figure
 from .stats import ALPHA, METHOD, fmt_ci, holm, mean_ci, welch
@@ -306,11 +305,9 @@ def _per_decision(row: dict[str, Any]) -> float | None:
 
 
 def _summary(out: Path, run_id: str) -> dict[str, Any] | None:
-    """A run's ``summary.json``, or None if it cannot be read."""
-    try:
-        return dict(json.loads((out / "runs" / run_id / "summary.json").read_text()))
-    except (OSError, ValueError):
-        return None
+    """A complete run's summary, read back through the experiments' checked reader, or None."""
+    result = run_result(out / "runs" / run_id)
+    return None if isinstance(result, str) else result[0]
 
 
 MEASURED = ("t99_s", "min_separation_m", "separation_violations", "neighbour_age_s_mean", "neighbour_age_s_p99",

@@ -108,6 +108,11 @@ ROW_KEYS = ("uavs", "ticks", "sim_time_s", "wall_s", "coverage_final", "t90_s", 
 
 
 MAX_SUMMARY = 64 * 1024 * 1024  # a run's summary.json, read back
+TICK_LISTS = ("map_recovery_ticks", "rejoin_convergence_ticks")  # per-event tick counts the studies read
+
+
+def _number(v: Any) -> bool:
+    return type(v) in (int, float) and math.isfinite(v)
 
 
 def run_result(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]] | str:
@@ -132,6 +137,11 @@ def run_result(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]] | 
         why = s.get("incomplete_because")
         why = "; ".join(str(w)[:120] for w in why[:3]) if isinstance(why, list) and why else "complete is not true"
         return f"the run is not complete ({str(s.get('end_reason'))[:40]}): {why}"
+    bad = next((k for k in ROW_KEYS if s.get(k) is not None and not _number(s[k])), None) \
+        or next((k for k in TICK_LISTS if not (isinstance(s.get(k, []), list) and all(map(_number, s.get(k, []))))),
+                None)
+    if bad is not None:  # the world writes numbers (or null) there: anything else was written by somebody else
+        return f"summary.json damaged: {bad} is not {'a list of numbers' if bad in TICK_LISTS else 'a number'}"
     try:
         m = read_csv(run_dir / "metrics.csv")
     except (OSError, ValueError, UnicodeDecodeError) as exc:

@@ -423,3 +423,25 @@ def test_a_run_that_does_not_complete_is_a_failed_run_not_a_result(tmp_path):
     good.write_text(SCEN.read_text().replace("count = 5", "count = 4"))  # the scenario edited: another job
     rows, _ = run_experiment(e, out, workers=1)
     assert {r["group"].split("__")[0]: r["uavs"] for r in rows}["good"] == 4
+
+
+@pytest.mark.parametrize("key, value", [("t99_s", "12.5"), ("t99_s", True), ("bytes_per_uav_s", [1]),
+                                        ("uavs", {"n": 2}), ("min_separation_m", float("nan")),
+                                        ("rejoin_convergence_ticks", ["x"]), ("map_recovery_ticks", 7),
+                                        ("rejoin_convergence_ticks", [1, float("inf")])])
+def test_a_summary_whose_measures_are_not_numbers_is_no_result(tmp_path, key, value):
+    """The measures a results row and the studies read from a finished run's summary are
+    numbers (or null) as the world writes them: a summary edited to hold anything else
+    there is damaged, not a row of strings (or a traceback in a study's statistics)."""
+    from antiflock_agents.mission import MissionSpec
+    from deploy.experiment import run_result
+    from sim_world.engine import InprocEngine
+
+    run = tmp_path / "r"
+    InprocEngine(MissionSpec(uavs=2, duration_s=2.0, stop_coverage=None), out=run).run()
+    assert not isinstance(run_result(run), str)
+    s = json.loads((run / "summary.json").read_text())
+    s[key] = value
+    (run / "summary.json").write_text(json.dumps(s))
+    why = run_result(run)
+    assert isinstance(why, str) and why.startswith(f"summary.json damaged: {key} is not"), why
