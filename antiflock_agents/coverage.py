@@ -17,9 +17,10 @@ disk, so cells are grouped by stamp and each group is written as row runs
 ``(row step, first column, length)``. All integers go through msgpack, which stores
 small numbers in one byte. A delta of many cells (the relays of a dense swarm, keyframes
 of a long mission) is sent dense instead: each cell's age against the delta's newest
-stamp, in one, two or four bytes, zlib-compressed (a fragmented delta whose runs come
-out large is tried that way too, and the smaller form is sent). The first byte names the
-form. ``decode_delta`` validates everything and raises
+stamp, in one, two or four bytes, as runs of equal ages (the fresh disks of a swarm are
+long runs along the rows) or, for a fragmented delta whose runs would take more bytes,
+age by age; zlib-compressed (a delta whose row runs come out large is tried that way too,
+and the smaller form is sent). The first byte names the form. ``decode_delta`` validates everything and raises
 :class:`DeltaDecodeError`.
 """
 
@@ -27,6 +28,7 @@ from __future__ import annotations
 
 import hashlib
 import zlib
+from typing import Any
 
 import msgpack
 import numpy as np
@@ -34,10 +36,13 @@ import numpy.typing as npt
 
 from .errors import DeltaDecodeError
 
-__all__ = ["FORMAT_AGES", "FORMAT_RUNS", "CoverageMap", "Delta", "DeltaDecoder", "decode_delta", "encode_delta"]
+__all__ = ["FORMAT_AGES", "FORMAT_AGE_RUNS", "FORMAT_RUNS", "CoverageMap", "Delta", "DeltaDecoder", "decode_delta",
+           "encode_delta"]
 
 FORMAT_RUNS = 0x01
 FORMAT_AGES = 0x03
+FORMAT_AGE_RUNS = 0x04
+RUN_MAX = 255  # the longest run of one age in FORMAT_AGE_RUNS, its length in one byte (longer ones are split)
 STAMP_MAX = 2**32 - 1
 _DENSE_TRY_BYTES = 1024  # only try the dense form when the runs form exceeds this
 
@@ -290,21 +295,55 @@ def _against_top(top: int, a: npt.NDArray[np.unsignedinteger], present: npt.NDAr
     return out
 
 
-def _encode_ages(delta: Delta, nx: int, ny: int) -> bytes:
-    """The dense form: every cell's age against the delta's newest stamp (1 for the newest,
-    0 for "not in the delta"), in the fewest bytes that hold the oldest, byte planes
-    shuffled, zlib-compressed."""
-    g = delta.as_grid(nx * ny)
-    top = int(g.max())
-    ages = _against_top(top, g, g != 0)  # top + 1 − stamp, in [1, top]
-    oldest = int(ages.max())
-    width = 1 if oldest < 1 << 8 else 2 if oldest < 1 << 16 else 4
+def _planes(a: npt.NDArray[np.unsignedinteger], width: int) -> bytes:
+    """``a`` as ``width``-byte little-endian integers, byte planes shuffled (all first bytes,
+    then all second bytes, …)."""
     if width == 1:
-        raw = ages.astype(np.uint8).tobytes()
-    else:  # byte planes: all first bytes, then all second bytes, …
-        raw = ages.astype(f"<u{width}").view(np.uint8).reshape(-1, width).T.tobytes()
-    body = msgpack.packb([ny, nx, top, width, zlib.compress(raw, 6)])
-    return bytes([FORMAT_AGES]) + body
+        return a.astype(np.uint8).tobytes()
+    return a.astype(f"<u{width}").view(np.uint8).reshape(-1, width).T.tobytes()
+
+
+def _unplanes(raw: bytes, n: int, width: int) -> npt.NDArray[np.unsignedinteger]:
+    """Inverse of :func:`_planes` for ``n`` integers (``raw`` holds exactly n·width bytes)."""
+    b = np.frombuffer(raw, dtype=np.uint8)
+    return b if width == 1 else b.reshape(width, n).T.copy().view(f"<u{width}").ravel()
+
+
+def _encode_ages(delta: Delta, nx: int, ny: int) -> bytes:
+    """The dense forms: every cell's age against the delta's newest stamp (1 for the newest,
+    0 for "not in the delta"), in the fewest bytes that hold the oldest, zlib-compressed —
+    as runs of equal ages (a run's age, then its length), or, when the runs come to 15–25 %
+    of the cells or more (a fragmented map: past that, measured on the deltas of runs at N =
+    30 to 200 with and without loss, zlib makes the ages the smaller), as the ages one by one.
+    Runs and the oldest age are found on the stamps (the same runs), the ages of the cells
+    worked out only for the second form."""
+    size = nx * ny
+    g = delta.as_grid(size)
+    top = int(g.max())
+    change = np.empty(size, dtype=bool)
+    change[:1] = True
+    np.not_equal(g[1:], g[:-1], out=change[1:])
+    starts = np.flatnonzero(change)
+    run_stamps = g[starts]
+    values = _against_top(top, run_stamps, run_stamps != 0)  # each run's age, in [0, top]
+    oldest = int(values.max())
+    width = 1 if oldest < 1 << 8 else 2 if oldest < 1 << 16 else 4
+    if 20 * starts.size * (width + 1) >= 6 * size * width:
+        ages = _against_top(top, g, g != 0)
+        body = msgpack.packb([ny, nx, top, width, zlib.compress(_planes(ages, width), 6)])
+        return bytes([FORMAT_AGES]) + body
+    lengths = np.empty_like(starts)
+    np.subtract(starts[1:], starts[:-1], out=lengths[:-1])
+    lengths[-1] = size - starts[-1]
+    if int(lengths.max()) > RUN_MAX:  # a longer run is sent as several of one age
+        pieces = (lengths + (RUN_MAX - 1)) // RUN_MAX
+        values = np.repeat(values, pieces)
+        tail = lengths - (pieces - 1) * RUN_MAX
+        lengths = np.full(values.size, RUN_MAX, np.int64)
+        lengths[np.cumsum(pieces) - 1] = tail
+    raw = _planes(values, width) + lengths.astype(np.uint8).tobytes()
+    body = msgpack.packb([ny, nx, top, width, int(values.size), zlib.compress(raw, 6)])
+    return bytes([FORMAT_AGE_RUNS]) + body
 
 
 def encode_delta(delta: Delta, nx: int, ny: int) -> bytes:
@@ -345,6 +384,60 @@ def _int_list(value: object, what: str, lo: int, hi: int) -> IntArray:
     return arr.astype(np.int64)
 
 
+def _dense_header(body: list[Any], n: int) -> tuple[int, int]:
+    """``top`` and ``width`` of a dense form's ``body`` of ``n`` fields, checked."""
+    if len(body) != n or not isinstance(body[-1], bytes):
+        raise DeltaDecodeError(f"dense delta: expected [ny, nx, top, width, {'nruns, ' if n == 6 else ''}bytes]")
+    top, width = body[2], body[3]
+    if type(top) is not int or not 1 <= top <= STAMP_MAX:
+        raise DeltaDecodeError(f"dense delta: top stamp not an integer in [1, {STAMP_MAX}]",
+                               "dense delta: bad top stamp")
+    if type(width) is not int or width not in (1, 2, 4):
+        raise DeltaDecodeError("dense delta: width not 1, 2 or 4")
+    return top, width
+
+
+def _inflate(blob: bytes, size: int) -> bytes:
+    """``blob`` decompressed, or a :class:`DeltaDecodeError` if it is not exactly ``size``
+    bytes (it is never inflated beyond one byte more)."""
+    try:
+        raw = zlib.decompressobj().decompress(blob, size + 1)
+    except zlib.error as exc:
+        raise DeltaDecodeError(f"dense delta: {exc}", "dense delta: zlib error") from None
+    if len(raw) != size:
+        raise DeltaDecodeError("dense delta: wrong size")
+    return raw
+
+
+def _from_ages(ages: npt.NDArray[np.unsignedinteger], top: int) -> Delta:
+    present = ages != 0
+    count = int(np.count_nonzero(present))
+    if not count:
+        return Delta.empty()
+    if int(ages.max()) > top:
+        raise DeltaDecodeError("dense delta: an age older than the first tick", "dense delta: bad age")
+    return Delta.from_grid(_against_top(top, ages, present), count)  # a stamp is top + 1 − age
+
+
+def _decode_age_runs(body: list[Any], size: int) -> Delta:
+    top, width = _dense_header(body, 6)
+    nruns = body[4]
+    if type(nruns) is not int or not (1 if size else 0) <= nruns <= size:
+        raise DeltaDecodeError("dense delta: run count not an integer in [1, cells]", "dense delta: bad run count")
+    raw = _inflate(body[5], nruns * (width + 1))
+    values = _unplanes(raw[:nruns * width], nruns, width)
+    lengths = np.frombuffer(raw, dtype=np.uint8, offset=nruns * width)
+    if not nruns:
+        return Delta.empty()
+    if not lengths.all() or int(lengths.sum(dtype=np.int64)) != size:
+        raise DeltaDecodeError("dense delta: runs that do not cover the grid once", "dense delta: bad runs")
+    if int(values.max()) > top:
+        raise DeltaDecodeError("dense delta: an age older than the first tick", "dense delta: bad age")
+    grid = np.repeat(_against_top(top, values, values != 0), lengths)
+    count = int(np.count_nonzero(grid))
+    return Delta.from_grid(grid, count) if count else Delta.empty()
+
+
 def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1024) -> Delta:
     """Inverse of :func:`encode_delta`; raises :class:`DeltaDecodeError` on anything malformed."""
     if not isinstance(data, (bytes, bytearray, memoryview)):
@@ -363,31 +456,10 @@ def decode_delta(data: bytes, nx: int, ny: int, *, max_bytes: int = 4 * 1024 * 1
         raise DeltaDecodeError(f"grid mismatch: expected header [{ny}, {nx}, ...]", "grid mismatch")
     size = nx * ny
     if form == FORMAT_AGES:
-        if len(body) != 5 or not isinstance(body[4], bytes):
-            raise DeltaDecodeError("dense delta: expected [ny, nx, top, width, bytes]")
-        top, width = body[2], body[3]
-        if type(top) is not int or not 1 <= top <= STAMP_MAX:
-            raise DeltaDecodeError(f"dense delta: top stamp not an integer in [1, {STAMP_MAX}]",
-                                   "dense delta: bad top stamp")
-        if type(width) is not int or width not in (1, 2, 4):
-            raise DeltaDecodeError("dense delta: width not 1, 2 or 4")
-        try:
-            raw = zlib.decompressobj().decompress(body[4], width * size + 1)
-        except zlib.error as exc:
-            raise DeltaDecodeError(f"dense delta: {exc}", "dense delta: zlib error") from None
-        if len(raw) != width * size:
-            raise DeltaDecodeError("dense delta: wrong size")
-        if width == 1:
-            ages = np.frombuffer(raw, dtype=np.uint8)
-        else:
-            ages = np.frombuffer(raw, dtype=np.uint8).reshape(width, size).T.copy().view(f"<u{width}").ravel()
-        present = ages != 0
-        count = int(np.count_nonzero(present))
-        if not count:
-            return Delta.empty()
-        if int(ages.max()) > top:
-            raise DeltaDecodeError("dense delta: an age older than the first tick", "dense delta: bad age")
-        return Delta.from_grid(_against_top(top, ages, present), count)  # a stamp is top + 1 − age
+        top, width = _dense_header(body, 5)
+        return _from_ages(_unplanes(_inflate(body[4], width * size), size, width), top)
+    if form == FORMAT_AGE_RUNS:
+        return _decode_age_runs(body, size)
     if form != FORMAT_RUNS:
         raise DeltaDecodeError(f"unknown delta format 0x{form:02x}", "unknown delta format")
     if len(body) != 5:

@@ -61,12 +61,13 @@ __all__ = [
     "pack_beacon",
 ]
 
-# 7: a radio message carries every beacon one timer delivers to its UAV (a list) and the tick
+# 8: a dense delta may be sent as runs of equal ages (form 0x04); 7: a radio message carries
+# every beacon one timer delivers to its UAV (a list) and the tick
 # they are heard at, and realtime ticks carry the beacons arriving as they start; 6: the final
 # report carries the agent's neighbour-age histogram; 5: a dense delta is sent as
 # ages (form 0x03); 4: beacons carry a custom payload; 3: messages name the sending (or bound)
 # process by its Zenoh id
-SCHEMA_VERSION = 7
+SCHEMA_VERSION = 8
 MSGPACK = "application/msgpack"
 JSON = "application/json"
 MAX_PAYLOAD = 8 * 1024 * 1024  # any msgpack message

@@ -18,7 +18,7 @@ from typing import Any, ClassVar
 import msgpack
 import zenoh
 
-V = 7  # the schema version the forgeries imitate
+V = 8  # the schema version the forgeries imitate
 FAKE = "0123456789abcdef0123456789abcdef"  # a Zenoh id no process has
 
 

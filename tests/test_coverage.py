@@ -4,6 +4,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from antiflock_agents.coverage import (
+    FORMAT_AGE_RUNS,
     FORMAT_AGES,
     FORMAT_RUNS,
     CoverageMap,
@@ -135,17 +136,68 @@ def test_fragmented_map_uses_dense_form_and_roundtrips():
 
 
 @pytest.mark.parametrize("oldest", [1, 255, 256, 65535, 65536, 2**32 - 2])
-def test_dense_form_roundtrips_at_every_width(oldest):
-    """Ages in one, two or four bytes: the form takes the fewest that hold the oldest."""
+@pytest.mark.parametrize("fragmented", [True, False])
+def test_dense_forms_roundtrip_at_every_width(oldest, fragmented):
+    """Ages in one, two or four bytes: the form takes the fewest that hold the oldest. Ages
+    of a few stamps over whole rows go as runs of equal ages; a fragmented delta (every
+    other cell, a stamp each), whose runs would take more bytes than its ages, one by one."""
+    import msgpack
     rng = np.random.default_rng(oldest)
     top = 2**32 - 1 if oldest > 65536 else oldest + 7
-    cells = rng.choice(NX * NY, NX * NY // 4, replace=False)
-    stamps = rng.integers(top + 1 - oldest, top + 1, cells.size, endpoint=False).astype(np.uint32)
-    stamps[0], stamps[1] = top, top + 1 - oldest
+    if fragmented:
+        cells = np.arange(0, NX * NY, 2)
+        stamps = rng.integers(top + 1 - oldest, top + 1, cells.size, endpoint=False).astype(np.uint32)
+    else:
+        cells = np.arange(NX * NY // 3, NX * NY)
+        stamps = np.where(cells < NX * NY // 2, top, top + 1 - oldest).astype(np.uint32)
+    stamps[0], stamps[-1] = top, top + 1 - oldest
     d = Delta.from_cells(cells, stamps)
     blob = encode_delta(d, NX, NY)
-    assert blob[0] == FORMAT_AGES
+    assert blob[0] == (FORMAT_AGES if fragmented else FORMAT_AGE_RUNS)
+    assert msgpack.unpackb(blob[1:])[3] == (1 if oldest < 256 else 2 if oldest < 65536 else 4)
     assert decode_delta(blob, NX, NY) == d
+
+
+def test_a_run_longer_than_a_run_length_holds_is_sent_as_several():
+    nx = ny = 300  # 90 000 cells of one age: more than a one-byte run length holds
+    d = Delta.from_cells(np.arange(nx * ny), np.full(nx * ny, 4, np.uint32))
+    blob = encode_delta(d, nx, ny)
+    assert blob[0] == FORMAT_AGE_RUNS and len(blob) < 64
+    assert decode_delta(blob, nx, ny) == d
+
+
+def test_age_runs_that_do_not_cover_the_grid_once_or_lie_about_their_count_are_refused():
+    import zlib
+
+    import msgpack
+
+    def blob(values, lengths, nruns=None, top=9, width=1, raw=None):
+        v = np.array(values, np.uint8).tobytes()
+        n = np.array(lengths, np.uint8).tobytes()
+        z = zlib.compress(v + n) if raw is None else raw
+        count = len(values) if nruns is None else nruns
+        return bytes([FORMAT_AGE_RUNS]) + msgpack.packb([NY, NX, top, width, count, z])
+
+    size = NX * NY
+    assert size == 108
+    assert decode_delta(blob([0, 3, 0], [5, 1, size - 6]), NX, NY) == Delta(np.array([5]), np.array([7], np.uint32))
+    assert len(decode_delta(blob([0], [size]), NX, NY)) == 0
+    for b, match in ((blob([0, 3], [5, size - 6]), "cover the grid once"),
+                     (blob([0, 3], [5, size - 4]), "cover the grid once"),
+                     (blob([0, 3, 0], [5, 0, size - 5]), "cover the grid once"),
+                     (blob([0, 10], [5, size - 5]), "older than the first tick"),
+                     (blob([0, 3], [5, size - 5], nruns=3), "wrong size"),
+                     (blob([0, 3], [5, size - 5], nruns=0), "run count"),
+                     (blob([0, 3], [5, size - 5], nruns=size + 1), "run count"),
+                     (blob([0, 3], [5, size - 5], nruns=2.0), "run count"),
+                     (blob([0, 3], [5, size - 5], nruns=True), "run count"),
+                     (blob([0, 3], [5, size - 5], top=0), "top stamp"),
+                     (blob([0, 3], [5, size - 5], width=3), "width"),
+                     (blob([0, 3], [5, size - 5], raw=b"junk"), "decompressing"),
+                     (blob([0, 3], [5, size - 5], raw=zlib.compress(bytes(10**6))), "wrong size"),
+                     (bytes([FORMAT_AGE_RUNS]) + msgpack.packb([NY, NX, 9, 1, b""]), "expected")):
+        with pytest.raises(DeltaDecodeError, match=match):
+            decode_delta(b, NX, NY)
 
 
 def test_dense_form_rejects_ages_beyond_its_top_and_bad_headers():
@@ -241,7 +293,7 @@ def test_deltas_off_the_wire_merge_as_the_deltas_sent(ds, start):
     assert a.delta_since(va) == b.delta_since(vb)
     for sent, got in zip(ds, wire, strict=True):
         assert len(got) == len(sent) and got == sent
-        if len(sent) and encode_delta(sent, NX, NY)[0] == FORMAT_AGES:
+        if len(sent) and encode_delta(sent, NX, NY)[0] in (FORMAT_AGES, FORMAT_AGE_RUNS):
             assert not got.indices.flags.writeable and not got.stamps.flags.writeable
 
 
