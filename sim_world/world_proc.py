@@ -667,6 +667,9 @@ class _World:
             self._effects(k, roster.apply(i, "kill", k))
             await self._ask("kill", i, index)
             if not await self._until(k, lambda: bool(sim.failed[i]), 15.0):
+                # the supervisor said "killed", yet the process is still there: the UAV is
+                # lost as scripted, but the failure the run was to show did not happen
+                sim.incident("a supervisor reported a kill whose process kept its liveliness token")
                 self._effects(k, roster.apply(i, "vanish", k, reason="killed (liveliness token still present)"))
         elif ev.kind == "freeze":
             await self._ask("freeze", i, index)

@@ -302,3 +302,37 @@ def test_rogue_module_has_no_antiflock_imports():
     assert "antiflock_agents" not in text and "sim_world" not in text and "from deploy" not in text
     assert subprocess.run([sys.executable, "-c", "import ast,sys; ast.parse(open(sys.argv[1]).read())",
                            str(Path(__file__).parent / "rogue.py")]).returncode == 0
+
+
+async def test_a_fake_supervisor_that_answers_ok_without_killing_leaves_the_run_incomplete(tmp_path, pg):
+    """A plain client that declares a supervisor token of its own and answers every request
+    "done" at once, doing nothing: the world cannot tell its reply from a real one without
+    authentication, but a killed agent whose process keeps its token is no kill — the UAV is
+    lost as scripted and the run says the failure did not happen (not complete, exit 3)."""
+    import msgpack
+    import zenoh
+
+    from antiflock_agents.mission import Event
+
+    spec = MissionSpec(uavs=3, seed=4, duration_s=20.0, stop_coverage=None, events=(Event(2.0, "kill", uav=2),))
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        rogue = Rogue(zenoh_config(connect=[ep]), run.run_id)
+        zid = str(rogue.session.info.zid())
+
+        def answer(sample: zenoh.Sample) -> None:
+            req = msgpack.unpackb(sample.payload.to_bytes())
+            rogue.put("supervisor/reply", msgpack.packb([V, "supr", req[2], True, "done", "evil", zid]))
+
+        try:
+            rogue._tokens.append(rogue.session.liveliness().declare_token(f"{rogue.base}/alive/supervisor/evil/{zid}"))
+            rogue._decl.append(rogue.session.declare_subscriber(f"{rogue.base}/supervisor/request", answer))
+            run.start_all()
+            assert await run.wait_world(140) == EXIT_INCOMPLETE
+            assert await exit_of(run.child("agent-2"), 30) == 0  # nobody killed it: it left when the run ended
+        finally:
+            rogue.close()
+    s = run.summary()
+    assert not s["complete"] and s["uavs_failed"] == 1
+    assert any("kept its liveliness token" in why for why in s["incomplete_because"]), s["incomplete_because"]
