@@ -34,6 +34,7 @@ from .commands import (
 from .environment import RUNTIME_ENV, Environment, run_async, zenoh_runtime
 from .procs import die_with_parent
 from .scenario import MAX_SPEED
+from .settings import number_text
 
 __all__ = ["build_parser", "main", "run_async"]
 
@@ -64,7 +65,7 @@ def _number(lo: float, hi: float, *, integer: bool = False, lo_open: bool = Fals
 
     def parse(text: str) -> float:
         try:
-            v: float = int(text) if integer else float(text)
+            v: float = number_text(text, integer)
         except ValueError:
             raise argparse.ArgumentTypeError(f"{'an integer' if integer else 'a number'} expected, "
                                              f"got {text!r:.40}") from None

@@ -448,6 +448,25 @@ def cmd_scenario_resolve(a: argparse.Namespace) -> int:
         sys.stdout.write(text)
     return 0
 
+def _host_uavs(text: str, count: int) -> list[int]:
+    """``--uavs`` of a host: comma-separated ids, each in ASCII digits, of a UAV the scenario
+    flies (or spawns), each once."""
+    from .settings import number_text
+
+    uavs: list[int] = []
+    for part in text.split(",") if text else []:
+        try:
+            u = int(number_text(part, integer=True))
+        except ValueError:
+            raise ConfigError("--uavs", f"must be comma-separated UAV ids, got {part!r:.30} in {text!r:.40}") from None
+        if not 0 <= u < count:
+            raise ConfigError("--uavs", f"UAV {u} does not exist in the scenario (ids 0…{count - 1})")
+        if u in uavs:
+            raise ConfigError("--uavs", f"UAV {u} is listed twice")
+        uavs.append(u)
+    return uavs
+
+
 def cmd_host(a: argparse.Namespace) -> int:
     """A per-machine supervisor: starts this machine's agents and acts on them for the world."""
 
@@ -475,13 +494,7 @@ def cmd_host(a: argparse.Namespace) -> int:
         scenario_path = str(log_dir / "scenario.json")
         write_json_atomic(Path(scenario_path), scenario)
     spec = read_scenario(scenario, a.run_id, scenario_path)
-    try:
-        uavs = [int(u) for u in a.uavs.split(",")] if a.uavs else []
-    except ValueError:
-        raise ConfigError("--uavs", f"must be comma-separated UAV ids, got {a.uavs!r:.60}") from None
-    for u in uavs:
-        if not 0 <= u < spec.uavs:
-            raise ConfigError("--uavs", f"UAV {u} does not exist in the scenario (ids 0…{spec.uavs - 1})")
+    uavs = _host_uavs(a.uavs, spec.uavs)
     conn = [x for ep in a.connect or [] for x in ("--connect", ep)] + _zenoh_passthrough(a)
     sd = _secure(a)
     if sd is not None:  # each agent connects as itself: agent-<i>, checked before it is started

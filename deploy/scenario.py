@@ -337,7 +337,7 @@ def load_scenario(path: str | Path, *, load_policies: bool = True) -> Scenario:
         c.bad("uavs.policies", 'must be a table of "id" = "policy"')
         per = {}
     for k, v in per.items():
-        if not (k.isdigit() and int(k) < count):
+        if not (k.isascii() and k.isdecimal() and k == str(int(k)) and int(k) < count):  # "01" is not an id
             c.bad(f"uavs.policies.{k}", f"UAV {k} does not exist (ids 0…{count - 1})")
         elif why := policy_name_problem(v):
             c.bad(f"uavs.policies.{k}", why)

@@ -39,7 +39,8 @@ from antiflock_agents.mission import LIMITS, MIN_BANDWIDTH_BPS, RADIO_LIMITS, Mi
 from antiflock_agents.params import Params
 from antiflock_agents.policy import MAX_INT, policy_name_problem
 
-__all__ = ["ALIASES", "SETTINGS", "Setting", "apply_settings", "canonical", "parse_latency", "parse_text"]
+__all__ = ["ALIASES", "SETTINGS", "Setting", "apply_settings", "canonical", "number_text", "parse_latency",
+           "parse_text"]
 
 
 @dataclass(frozen=True, slots=True)
@@ -118,16 +119,28 @@ def canonical(name: str) -> Setting:
     return s
 
 
+def number_text(text: str, integer: bool = False) -> float:
+    """A number written as text — the command line, ``--set``, a list of ids — in ASCII
+    digits alone (``int`` and ``float`` also take other scripts' digits, ``1_000`` and
+    surrounding blanks); raises ``ValueError`` for anything else."""
+    if not text.isascii() or "_" in text or text != text.strip() or len(text) > 400:
+        raise ValueError(text)
+    return int(text) if integer else float(text)
+
+
+_MS = r"([0-9]{1,4000}(?:\.[0-9]{0,4000})?)"  # ms: ASCII digits, fewer than Python refuses to convert
+
+
 def parse_latency(text: Any) -> dict[str, Any]:
     """``3`` or ``3t`` (ticks), ``200ms`` (constant), ``uniform:100-300ms``, ``exp:150ms``."""
     t = str(text).strip().lower()
-    if m := re.fullmatch(r"(\d+)t?", t):
+    if m := re.fullmatch(r"([0-9]{1,4000})t?", t):
         return {"latency": "ticks", "latency_ticks": int(m[1])}
-    if m := re.fullmatch(r"(?:constant:)?(\d+(?:\.\d*)?)ms", t):
+    if m := re.fullmatch(rf"(?:constant:)?{_MS}ms", t):
         return {"latency": "constant", "latency_ms": float(m[1])}
-    if m := re.fullmatch(r"uniform:(\d+(?:\.\d*)?)-(\d+(?:\.\d*)?)ms", t):
+    if m := re.fullmatch(rf"uniform:{_MS}-{_MS}ms", t):
         return {"latency": "uniform", "latency_ms": float(m[1]), "latency_ms_max": float(m[2])}
-    if m := re.fullmatch(r"exp(?:onential)?:(\d+(?:\.\d*)?)ms", t):
+    if m := re.fullmatch(rf"exp(?:onential)?:{_MS}ms", t):
         return {"latency": "exponential", "latency_ms": float(m[1])}
     raise ConfigError("radio.latency", f"cannot read {text!r:.40}: use 3t, 200ms, uniform:100-300ms or exp:150ms")
 
@@ -192,7 +205,7 @@ def parse_text(s: Setting, text: str) -> Any:
     t = text.strip()
     if s.kind in ("number", "integer"):
         try:
-            value: Any = int(t) if s.kind == "integer" else float(t)
+            value: Any = number_text(t, s.kind == "integer")
         except ValueError:
             raise ConfigError(s.name, f"must be {'an integer' if s.kind == 'integer' else 'a number'}, "
                                       f"got {text!r:.40}") from None
@@ -206,13 +219,13 @@ def parse_text(s: Setting, text: str) -> Any:
         if s.kind == "bool":
             raise ConfigError(s.name, f"must be true or false, got {text!r:.40}")
         try:
-            return check(s, float(t))
+            return check(s, number_text(t))
         except ValueError:
             raise ConfigError(s.name, f"must be a number in (0, 1] or off, got {text!r:.40}") from None
     if s.kind == "pair":
         parts = [p for p in re.split(r"[x×, ]+", t) if p]
         try:
-            return check(s, [float(p) for p in parts])
+            return check(s, [number_text(p) for p in parts])
         except ValueError:
             raise ConfigError(s.name, f"must be two numbers (2000x1500), got {text!r:.40}") from None
     if s.kind in ("list",):
@@ -245,14 +258,14 @@ def _option_text(text: Any, default: Any = None) -> Any:
         return t  # the policy's check says "must be bool"
     if isinstance(default, float) and not isinstance(default, bool):
         try:
-            return float(t)
+            return number_text(t)
         except ValueError:
             return t
     if t.lower() in ("true", "false"):
         return t.lower() == "true"
-    for kind in (int, float):
+    for integer in (True, False):
         try:
-            return kind(t)
+            return number_text(t, integer)
         except ValueError:
             pass
     return t

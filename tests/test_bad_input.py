@@ -192,6 +192,13 @@ BIG = "1" + "0" * 400  # an integer no float holds: a float conversion of it rai
     pytest.param(["--seed", BIG], ["--seed", "[0, 9.22337e+18]"], id="seed-huge"),
     # a latency of that many ticks was accepted and overflowed in the middle of the run
     pytest.param(["--radio-latency", f"{BIG}t"], ["radio.latency", "[1, 1e+09]"], id="latency-ticks-huge"),
+    # int() and float() take other scripts' digits, underscores and blanks: a number here is ASCII
+    pytest.param(["--uavs", "\u0661"], ["--uavs", "an integer expected"], id="uavs-arabic-indic-digit"),
+    pytest.param(["--uavs", "1_0"], ["--uavs", "an integer expected", "1_0"], id="uavs-underscore"),
+    pytest.param(["--duration", " 5"], ["--duration", "a number expected"], id="duration-blank"),
+    pytest.param(["--duration", "\u0665"], ["--duration", "a number expected"], id="duration-digit"),
+    # more digits than Python converts: a traceback before
+    pytest.param(["--radio-latency", "1" * 5000 + "t"], ["radio.latency", "cannot read"], id="latency-digits"),
 ])
 def test_run_flag_out_of_range(tmp_path, args, needles):
     assert_refused(tmp_path, run_args(tmp_path, *args), *needles)
@@ -220,6 +227,9 @@ def test_run_area_over_the_cells_limit(tmp_path):
     pytest.param(f"seed={BIG}", ["seed", "must be <="], id="seed-huge"),
     pytest.param("radio.range_m=1e300", ["radio.range_m", "must be <= 1e+09"], id="range-huge"),
     pytest.param("radio.queue_s=1e300", ["radio.queue_s", "must be <= 1e+06"], id="queue-huge"),
+    pytest.param("k_s=\u0660.\u0665", ["k_s", "must be a number"], id="k_s-arabic-indic-digits"),
+    pytest.param("uavs=1_0", ["uavs", "must be an integer"], id="uavs-underscore"),
+    pytest.param("radio.latency=" + "1" * 5000 + "ms", ["radio.latency", "cannot read"], id="latency-digits"),
 ])
 def test_run_bad_set(tmp_path, setting, needles):
     assert_refused(tmp_path, run_args(tmp_path, "--set", setting), *needles)
@@ -232,6 +242,14 @@ ODD_TOML = {  # valid TOML (or nearly) that Python's reader or a float conversio
                       ["policy.sweep.col_min", "an integer beyond"]),
     "digits": (f"[mission]\nduration = 1{'0' * 5000}\n", ["(syntax)", "more than 4300 digits"]),
     "deep": ("x = " + "[" * 20_000 + "]" * 20_000 + "\n", ["(syntax)", "nested too deeply"]),
+    # str.isdigit() holds for "²", which int() refuses; "01" and "1" would both be UAV 1
+    "policy-id-superscript": ('[uavs]\ncount = 3\n[uavs.policies]\n"\u00b2" = "random"\n',
+                              ["uavs.policies.", "does not exist"]),
+    "policy-id-digit": ('[uavs]\ncount = 3\n[uavs.policies]\n"\u0661" = "random"\n',
+                        ["uavs.policies.", "does not exist"]),
+    "policy-id-zero": ('[uavs]\ncount = 3\n[uavs.policies]\n"01" = "random"\n',
+                       ["uavs.policies.01", "does not exist"]),
+    "latency-digits": ('[radio]\nlatency = "' + "1" * 5000 + 't"\n', ["radio.latency", "cannot read"]),
 }
 
 
@@ -377,3 +395,18 @@ def test_a_scenario_seed_may_be_as_large_as_the_resolved_reader_takes(tmp_path):
     f.write_text(f"seed = {2**63 + 1}\n")
     with pytest.raises(ConfigError, match=r"^seed: must be an integer in \[0, 2\*\*63\], got 9223372036854775809$"):
         load_scenario(f)
+
+
+@pytest.mark.parametrize(("text", "needle"), [("0,0,1", "UAV 0 is listed twice"), ("\u0662", "comma-separated UAV ids"),
+                                              ("1_0", "comma-separated UAV ids"), ("0, 1", "comma-separated UAV ids"),
+                                              ("0,,1", "comma-separated UAV ids"), ("5", "does not exist")])
+def test_a_hosts_uav_list_is_ascii_ids_each_once(text, needle):
+    """``host --uavs``: a UAV listed twice started two agents for it (the second refused, and a
+    kill then found the dead one, leaving the real agent flying); ids are ASCII digits."""
+    from antiflock_agents.errors import ConfigError
+    from deploy.commands import _host_uavs
+
+    assert _host_uavs("0,2,1", 5) == [0, 2, 1] and _host_uavs("", 5) == []
+    with pytest.raises(ConfigError, match=needle) as err:
+        _host_uavs(text, 5)
+    assert err.value.field == "--uavs"
