@@ -201,12 +201,12 @@ class Polygon:
 
 
 MAX_VERTICES = 1000  # of one polygon obstacle
-_COORD = 1e8  # |coordinate| bound, m
+COORD_MAX = 1e8  # |coordinate| bound, m
 
 
 def _coord(v: object, where: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > _COORD:
-        raise ConfigError(where, f"must be a finite number (|x| <= {_COORD:g}), got {v!r:.40}")
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or abs(v) > COORD_MAX:
+        raise ConfigError(where, f"must be a finite number (|x| <= {COORD_MAX:g}), got {v!r:.40}")
     return float(v)
 
 

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from .errors import ConfigError
-from .geometry import Circle, Obstacle, Rect, obstacle_from_dict
+from .geometry import COORD_MAX, Circle, Obstacle, Rect, obstacle_from_dict
 from .params import Params
 from .policy import policy_name_problem
 
@@ -61,6 +61,24 @@ RADIO_LIMITS: dict[str, float] = {"latency_ticks": 10**9, "latency_ms": 1e9, "ba
 MIN_BANDWIDTH_BPS = 1.0
 
 
+NAME_MAX = 200  # characters of a scenario's name
+
+
+def _finite(v: Any) -> bool:
+    """A real number: an int or a float (not a bool), finite."""
+    return type(v) in (int, float) and math.isfinite(v)
+
+
+def name_problem(name: Any) -> str | None:
+    """Why ``name`` cannot name a scenario (None if it can): it is also the default run
+    directory's name, so it must be a directory name — no '/', no NUL, not '.' or '..'."""
+    if not isinstance(name, str) or not 0 < len(name) <= NAME_MAX:
+        return f"must be a string of 1 to {NAME_MAX} characters"
+    if "/" in name or "\0" in name or name in (".", "..") or not name.isprintable():
+        return f"must be a directory name (no '/', no control characters, not '.' or '..'), got {name!r:.40}"
+    return None
+
+
 @dataclass(frozen=True, slots=True)
 class RadioConfig:
     latency: str = "ticks"
@@ -77,7 +95,7 @@ class RadioConfig:
         if self.latency not in LATENCY_KINDS:
             raise ConfigError("radio.latency", f"must be one of {', '.join(LATENCY_KINDS)}, got {self.latency!r:.40}")
         top = RADIO_LIMITS
-        if not isinstance(self.latency_ticks, int) or not 1 <= self.latency_ticks <= top["latency_ticks"]:
+        if type(self.latency_ticks) is not int or not 1 <= self.latency_ticks <= top["latency_ticks"]:
             raise ConfigError("radio.latency_ticks", f"must be an integer in [1, {top['latency_ticks']:g}], "
                                                      f"got {self.latency_ticks!r:.40}")
         for name in ("latency_ms", "latency_ms_max", "queue_s"):
@@ -89,12 +107,13 @@ class RadioConfig:
             raise ConfigError("radio.latency_ms_max", "must be >= radio.latency_ms for a uniform latency")
         for name in ("loss", "loss_edge"):
             v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and 0 <= v <= 1):
-                raise ConfigError(f"radio.{name}", f"must be in [0, 1], got {v!r}")
-        if self.bandwidth_bps is not None and not MIN_BANDWIDTH_BPS <= self.bandwidth_bps <= top["bandwidth_bps"]:
+            if not (_finite(v) and 0 <= v <= 1):
+                raise ConfigError(f"radio.{name}", f"must be in [0, 1], got {v!r:.40}")
+        if self.bandwidth_bps is not None and not (_finite(self.bandwidth_bps)
+                                                   and MIN_BANDWIDTH_BPS <= self.bandwidth_bps <= top["bandwidth_bps"]):
             raise ConfigError("radio.bandwidth_bps", f"must be in [{MIN_BANDWIDTH_BPS:g}, {top['bandwidth_bps']:g}] "
                                                      f"bits/s, got {self.bandwidth_bps!r:.40}")
-        if self.range_m is not None and not 0 < self.range_m <= top["range_m"]:
+        if self.range_m is not None and not (_finite(self.range_m) and 0 < self.range_m <= top["range_m"]):
             raise ConfigError("radio.range_m", f"must be in (0, {top['range_m']:g}], got {self.range_m!r:.40}")
 
     @property
@@ -337,6 +356,15 @@ class MissionSpec:
             raise ConfigError(*problems[0])
         if self.initial is not None and len(self.initial) != self.uavs:
             raise ConfigError("initial", f"needs one pose per UAV ({self.uavs}), got {len(self.initial)}")
+        if why := name_problem(self.name):
+            raise ConfigError("name", why)
+        poses = [(f"initial[{i}]", q) for i, q in enumerate(self.initial or ())]
+        poses += [(f"events[{i}].pose", ev.pose) for i, ev in enumerate(self.events) if ev.pose is not None]
+        for where, q in poses:  # as the resolved scenario's reader takes them
+            if not all(_finite(c) and abs(c) <= COORD_MAX for c in q):
+                raise ConfigError(where, f"must be finite numbers within ±{COORD_MAX:g}, got {list(q)!r:.60}")
+        for i, ob in enumerate(self.obstacles):  # a rect given by centre and size can overflow its corners
+            obstacle_from_dict(ob.to_dict(), f"obstacles[{i}]")
 
     def policy_of(self, uav: int) -> str:
         for ev in self.events:
@@ -422,8 +450,6 @@ class MissionSpec:
             raise ConfigError(f"{where}.radio.{sorted(unknown)[0]}"[:120], "unknown radio setting")
         stop = d.get("stop_coverage")
         name = d.get("name", "paper")
-        if not isinstance(name, str) or len(name) > 200:
-            raise ConfigError(f"{where}.name", "must be a string of at most 200 characters")
         try:
             return cls(
                 params=p, uavs=_integer(d["uavs"], f"{where}.uavs", 1, LIMITS["uavs"]),

@@ -92,6 +92,8 @@ class Params:
             raise ConfigError("payload_cap", f"must be a whole number of bytes, got {self.payload_cap:g}")
         if self.cell > min(self.area_w, self.area_h):
             raise ConfigError("cell", f"must not exceed the area's sides, got {self.cell:g}")
+        if not max(self.area_w, self.area_h) / self.cell < 1e15:  # also an infinite quotient: no grid of cells
+            raise ConfigError("cell", f"is too small for the area, got {self.cell:g}")
         if 2 * self.layer >= min(self.area_w, self.area_h):
             raise ConfigError("layer", f"leaves no inner region Ω in a {self.area_w:g}×{self.area_h:g} area")
 

@@ -578,6 +578,9 @@ async def run_agent(cfg: AgentConfig, zconf: zenoh.Config) -> int:
             await asyncio.wait({fetch, stopped}, return_when=asyncio.FIRST_COMPLETED)
             if not fetch.done():
                 stopped.cancel()
+                # the thread is still in a Zenoh call, which fails once the session is closed
+                # below: that error is the interruption's, not one to report
+                fetch.add_done_callback(lambda f: f.cancelled() or f.exception())
                 print(f"antiflock agent {cfg.uav}: interrupted (while asking the world for the scenario)",
                       file=sys.stderr)
                 return EXIT_SIGNAL

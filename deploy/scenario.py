@@ -376,10 +376,10 @@ def load_scenario(path: str | Path, *, load_policies: bool = True) -> Scenario:
         options = {}
     if c.problems:
         raise ScenarioError(name, c.problems)
-    base = MissionSpec(seed=int(seed), obstacles=tuple(obstacles), name=str(raw.get("name", path.stem)),
-                       uavs=count, policies=tuple(policies) if len(set(policies)) > 1 else (default_policy,),
-                       initial=initial)
     try:
+        base = MissionSpec(seed=int(seed), obstacles=tuple(obstacles), name=str(raw.get("name", path.stem)),
+                           uavs=count, policies=tuple(policies) if len(set(policies)) > 1 else (default_policy,),
+                           initial=initial)
         base = replace(base, policy_options={k: dict(v) for k, v in options.items()})
     except ConfigError as exc:
         raise ScenarioError(name, [(exc.field, exc.reason)]) from None

@@ -123,7 +123,7 @@ def number_text(text: str, integer: bool = False) -> float:
     """A number written as text — the command line, ``--set``, a list of ids — in ASCII
     digits alone (``int`` and ``float`` also take other scripts' digits, ``1_000`` and
     surrounding blanks); raises ``ValueError`` for anything else."""
-    if not text.isascii() or "_" in text or text != text.strip() or len(text) > 400:
+    if not text.isascii() or "_" in text or text != text.strip() or len(text) > 4000:
         raise ValueError(text)
     return int(text) if integer else float(text)
 

@@ -159,6 +159,12 @@ def resolved_json(tmp_path: Path, change: str) -> Path:
     d = MissionSpec(duration_s=10.0).to_dict() | {"engine": "zenoh"}
     if change == "k_s":
         d["params"]["k_s"] = "x"
+    elif change.startswith("radio-"):  # a comparison of a string or list raised TypeError; a boolean passed
+        key, value = {"radio-bandwidth": ("bandwidth_bps", "x"), "radio-range": ("range_m", [1]),
+                      "radio-loss": ("loss", True), "radio-ticks": ("latency_ticks", True)}[change]
+        d["radio"][key] = value
+    elif change == "name-path":
+        d["name"] = "../../x"
     elif change == "unknown":
         d["no_such_field"] = 1
     text = json.dumps(d, indent=2)
@@ -228,6 +234,8 @@ def test_run_area_over_the_cells_limit(tmp_path):
     pytest.param("radio.range_m=1e300", ["radio.range_m", "must be <= 1e+09"], id="range-huge"),
     pytest.param("radio.queue_s=1e300", ["radio.queue_s", "must be <= 1e+06"], id="queue-huge"),
     pytest.param("k_s=\u0660.\u0665", ["k_s", "must be a number"], id="k_s-arabic-indic-digits"),
+    pytest.param("name=a/../../../esc2", ["name", "directory name"], id="name-path"),
+    pytest.param("cell=5e-324", ["cell", "too small"], id="cell-tiny"),
     pytest.param("uavs=1_0", ["uavs", "must be an integer"], id="uavs-underscore"),
     pytest.param("radio.latency=" + "1" * 5000 + "ms", ["radio.latency", "cannot read"], id="latency-digits"),
 ])
@@ -250,6 +258,16 @@ ODD_TOML = {  # valid TOML (or nearly) that Python's reader or a float conversio
     "policy-id-zero": ('[uavs]\ncount = 3\n[uavs.policies]\n"01" = "random"\n',
                        ["uavs.policies.01", "does not exist"]),
     "latency-digits": ('[radio]\nlatency = "' + "1" * 5000 + 't"\n', ["radio.latency", "cannot read"]),
+    # what the file took and the resolved scenario's reader refused, after the router had started
+    "initial-far": ("[uavs]\ncount = 2\ninitial = [[1e308, 0, 0], [10, 10, 0]]\n", ["initial[0]", "1e+08"]),
+    "spawn-far": ('[[events]]\nat = 5.0\nkind = "spawn"\npose = [1e300, 0, 0]\n', ["events[0].pose", "1e+08"]),
+    "rect-overflow": ('[[obstacles]]\ntype = "rect"\ncenter = [-1.7e308, 1000]\nsize = [1.7e308, 10]\n',
+                      ["obstacles[0].min", "finite"]),
+    "name-long": (f'name = "{"n" * 300}"\n', ["name", "1 to 200 characters"]),
+    # the name is the default run directory's: it left the working directory
+    "name-path": ('name = "x/../../../esc"\n', ["name", "directory name"]),
+    "name-nul": ('name = "a\\u0000b"\n', ["name", "directory name"]),
+    "cell-tiny": ("[mission]\ncell = 5e-324\n", ["cell", "too small"]),
 }
 
 
@@ -333,6 +351,11 @@ def test_monitor_port_out_of_range(tmp_path):
     pytest.param("unknown", ["no_such_field", "unknown field"], id="unknown-field"),
     pytest.param("nan", ["duration_s", "nan"], id="nan"),
     pytest.param("bigint", ["not JSON", "an integer beyond 64 bits"], id="bigint"),
+    pytest.param("radio-bandwidth", ["radio.bandwidth_bps", "must be in"], id="radio-bandwidth-string"),
+    pytest.param("radio-range", ["radio.range_m", "must be in"], id="radio-range-list"),
+    pytest.param("radio-loss", ["radio.loss", "must be in [0, 1]"], id="radio-loss-bool"),
+    pytest.param("radio-ticks", ["radio.latency_ticks", "must be an integer"], id="radio-ticks-bool"),
+    pytest.param("name-path", ["name", "directory name"], id="name-path"),
 ])
 def test_world_bad_resolved_scenario(tmp_path, change, needles):
     scenario = resolved_json(tmp_path, change)
@@ -385,7 +408,7 @@ def test_every_parameter_at_its_bounds_flies_or_is_refused_before_the_start(tmp_
 
 def test_a_scenario_seed_may_be_as_large_as_the_resolved_reader_takes(tmp_path):
     """2**63, the largest seed the resolved scenario (and --seed) takes, loads from a file too;
-    one more is refused naming the seed."""
+    one more is refused naming the file and the seed."""
     from antiflock_agents.errors import ConfigError
     from deploy.scenario import load_scenario
 
@@ -393,7 +416,8 @@ def test_a_scenario_seed_may_be_as_large_as_the_resolved_reader_takes(tmp_path):
     f.write_text(f"seed = {2**63}\n")
     assert load_scenario(f).spec.seed == 2**63
     f.write_text(f"seed = {2**63 + 1}\n")
-    with pytest.raises(ConfigError, match=r"^seed: must be an integer in \[0, 2\*\*63\], got 9223372036854775809$"):
+    with pytest.raises(ConfigError, match=r"s\.toml: seed: must be an integer in \[0, 2\*\*63\], "
+                                          r"got 9223372036854775809$"):
         load_scenario(f)
 
 
