@@ -240,13 +240,14 @@ def _events(c: _Checker, raw: Any, n0: int, duration: float) -> tuple[Event, ...
 def read_toml(path: Path) -> dict[str, Any]:
     """A TOML file as a table: at most :data:`MAX_FILE_BYTES`, UTF-8, valid TOML; anything
     else is a :class:`ScenarioError` naming the file and the problem."""
+    from sim_world.recording import read_regular
+
     name = str(path)
     try:
         size = path.stat().st_size
         if size > MAX_FILE_BYTES:
             raise ScenarioError(name, [("(file)", f"{size} bytes, more than the limit of {MAX_FILE_BYTES}")])
-        with open(path, "rb") as f:
-            data = f.read(MAX_FILE_BYTES + 1)
+        data = read_regular(path, MAX_FILE_BYTES)  # a FIFO or a device is refused, not waited on
     except OSError as exc:
         raise ScenarioError(name, [("(file)", f"cannot read: {exc.strerror}")]) from None
     if len(data) > MAX_FILE_BYTES:

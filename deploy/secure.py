@@ -452,9 +452,14 @@ def init(path: str | Path, *, uavs: int, hosts: Sequence[str] = (), monitors: in
     root = Path(path).absolute()
     if root.exists() and not root.is_dir():
         raise _fail(f"{root} exists and is not a directory")
-    if (root / f"{CA}.pem").exists() and not force:
-        raise _fail(f"{root} already holds a CA ({root / 'ca.pem'}): choose another directory, or replace every "
-                    f"certificate in it with --force")
+    if not str(path).strip():
+        raise _fail("no directory given", "DIR")
+    if (root / f"{CA}.pem").exists():
+        if not force:
+            raise _fail(f"{root} already holds a CA ({root / 'ca.pem'}): choose another directory, or replace every "
+                        f"certificate in it with --force")
+    elif root.is_dir() and any(root.iterdir()):  # it is made private (0700) and filled: not somebody else's
+        raise _fail(f"{root} is not empty and holds no CA: secure init writes into a new or empty directory")
     try:
         root.mkdir(mode=0o700, parents=True, exist_ok=True)
         os.chmod(root, 0o700)
@@ -488,13 +493,21 @@ def init(path: str | Path, *, uavs: int, hosts: Sequence[str] = (), monitors: in
 # -- reading and checking ------------------------------------------------------------------------------------------
 
 
+MAX_FILE = 1024 * 1024  # a manifest, a certificate or a key: a few KiB each
+
+
 def _read(path: Path, what: str) -> bytes:
+    from sim_world.recording import read_regular
+
     try:
-        return path.read_bytes()
+        data = read_regular(path, MAX_FILE)  # a FIFO or a device is refused, not waited on
     except FileNotFoundError:
         raise _fail(f"{path}: {what} is missing") from None
     except OSError as exc:
         raise _fail(f"{path}: {what} is unreadable: {exc.strerror or exc}") from None
+    if len(data) > MAX_FILE:
+        raise _fail(f"{path}: {what} is larger than {MAX_FILE} bytes")
+    return data
 
 
 def _load_cert(path: Path, what: str = "certificate") -> x509.Certificate:
@@ -561,8 +574,8 @@ class SecureDir:
         raw = _read(manifest, "manifest")
         try:
             data = json.loads(raw)
-        except (ValueError, UnicodeDecodeError) as exc:
-            raise _fail(f"{manifest}: manifest is not valid JSON: {exc}") from None
+        except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+            raise _fail(f"{manifest}: manifest is not valid JSON: {str(exc)[:120]}") from None
         if not isinstance(data, dict):
             raise _fail(f"{manifest}: manifest is malformed: not a JSON object")
         if data.get("version") != MANIFEST_VERSION:

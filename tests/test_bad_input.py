@@ -434,3 +434,12 @@ def test_a_hosts_uav_list_is_ascii_ids_each_once(text, needle):
     with pytest.raises(ConfigError, match=needle) as err:
         _host_uavs(text, 5)
     assert err.value.field == "--uavs"
+
+
+@pytest.mark.parametrize("command", ["check", "run"])
+def test_a_scenario_file_that_is_a_fifo_is_refused_not_waited_on(tmp_path, command):
+    """Opened for reading, a FIFO waits for a writer for good (the command hung)."""
+    fifo = tmp_path / "s.toml"
+    os.mkfifo(fifo)
+    args = ["scenario", "check", str(fifo)] if command == "check" else run_args(tmp_path, str(fifo))
+    assert_refused(tmp_path, args, "s.toml", "a FIFO", problems=0 if command == "check" else 1)

@@ -282,12 +282,18 @@ def test_load_refuses_a_missing_or_malformed_directory(tmp_path: Path, made: Sec
         ({**good, "uavs": 0}, "uavs"), ({**good, "uavs": "5"}, "uavs"), ({**good, "hosts": "alpha"}, "hosts"),
         ({**good, "hosts": ["no/slash"]}, "host name"), ({**good, "router_addresses": []}, "router_addresses"),
     ]
+    bad_manifests += [("[" * 200_000, "not valid JSON"), (" " * (2 * 1024 * 1024), "larger than")]
     for i, (data, why) in enumerate(bad_manifests):
         d = tmp_path / f"bad{i}"
         d.mkdir()
         (d / "identities.json").write_text(data if isinstance(data, str) else json.dumps(data))
         msg = security_error(partial(SecureDir.load, d))
         assert "identities.json" in msg and why in msg, (data, msg)
+    fifo = tmp_path / "fifo"  # read, it would wait for a writer for good
+    fifo.mkdir()
+    os.mkfifo(fifo / "identities.json")
+    msg = security_error(partial(SecureDir.load, fifo))
+    assert "identities.json" in msg and "FIFO" in msg, msg
 
 
 # -- 3. the ACL ----------------------------------------------------------------------------------------------------
@@ -447,8 +453,16 @@ def test_init_refuses_an_existing_ca_unless_forced(tmp_path: Path) -> None:
         init(tmp_path / "file", uavs=1)
     loose = tmp_path / "loose"
     loose.mkdir(mode=0o755)
-    init(loose, uavs=1)  # an existing directory without a CA is used, and closed to others
+    init(loose, uavs=1)  # an existing empty directory is used, and closed to others
     assert stat.S_IMODE(loose.stat().st_mode) == 0o700
+    theirs = tmp_path / "theirs"  # somebody's directory: not made private and filled with keys
+    theirs.mkdir(mode=0o755)
+    (theirs / "notes.txt").write_text("mine")
+    with pytest.raises(SecurityError, match="not empty and holds no CA"):
+        init(theirs, uavs=1)
+    assert stat.S_IMODE(theirs.stat().st_mode) == 0o755 and sorted(os.listdir(theirs)) == ["notes.txt"]
+    with pytest.raises(SecurityError, match="no directory given"):
+        init("", uavs=1)
 
 
 @pytest.mark.parametrize(("kwargs", "field", "words"), [
