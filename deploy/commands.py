@@ -523,7 +523,29 @@ def cmd_host(a: argparse.Namespace) -> int:
                     break
         finally:
             sup.close()
+        failed = _failed_agents(pg, sup)
+    rejected = sup.rejected.as_dict()
+    if rejected or sup.dropped:
+        print(f"antiflock host {a.name}: requests rejected {rejected}" + (f", {sup.dropped} dropped (inbox full)"
+                                                                            if sup.dropped else ""), file=sys.stderr)
+    if failed:
+        print(f"antiflock host {a.name}: {'; '.join(failed[:10])} (see {log_dir}/)", file=sys.stderr)
+        return 1
     return 0
+
+
+def _failed_agents(pg: Any, sup: Any) -> list[str]:
+    """The agents of a host whose last process ended other than by the end of the run (exit
+    0) or by a scripted kill (SIGKILL from its supervisor): refused, crashed, signalled."""
+    out = []
+    for c in pg.children:
+        if not c.name.startswith("agent-") or c is not pg.get(c.name):
+            continue  # a process a scripted restart replaced
+        rc = c.popen.poll()
+        uav = int(c.name.split("-", 1)[1])
+        if rc not in (None, 0) and not (rc == -signal.SIGKILL and ("kill", uav) in sup.actions):
+            out.append(f"agent {uav} exited with status {rc}")
+    return out
 
 def cmd_params(a: argparse.Namespace) -> int:
     if a.json:

@@ -443,3 +443,23 @@ def test_a_scenario_file_that_is_a_fifo_is_refused_not_waited_on(tmp_path, comma
     os.mkfifo(fifo)
     args = ["scenario", "check", str(fifo)] if command == "check" else run_args(tmp_path, str(fifo))
     assert_refused(tmp_path, args, "s.toml", "a FIFO", problems=0 if command == "check" else 1)
+
+
+def test_a_host_names_the_agents_that_did_not_end_with_the_run():
+    """``antiflock host`` exited 0 whatever its agents did: an agent that refused to start or
+    crashed is now named, and the host's status says so; the end of the run (0) and a kill
+    the scenario asked for (SIGKILL from this supervisor) are not failures."""
+    import signal
+    from types import SimpleNamespace
+
+    from deploy.commands import _failed_agents
+
+    def child(name, rc):
+        return SimpleNamespace(name=name, popen=SimpleNamespace(poll=lambda: rc))
+
+    old_1 = child("agent-1", -signal.SIGKILL)  # replaced by a scripted restart
+    kids = [child("agent-0", 0), old_1, child("agent-1", 5), child("agent-2", -signal.SIGKILL),
+            child("agent-3", -signal.SIGKILL), child("agent-4", None), child("router", 1)]
+    pg = SimpleNamespace(children=kids, get=lambda n: [c for c in kids if c.name == n][-1])
+    sup = SimpleNamespace(actions=[("restart", 1), ("kill", 2)])
+    assert _failed_agents(pg, sup) == ["agent 1 exited with status 5", "agent 3 exited with status -9"]

@@ -671,11 +671,13 @@ async def test_pieces_started_by_hand_with_two_host_supervisors(tmp_path, pg):
         out = tmp_path / "run"
         world = pg.start("world", [sys.executable, "-m", "deploy.cli", "world", "--scenario", str(resolved),
                                    "--run-id", run_id, "--out", str(out), "--connect", ep])
-        for name, uavs in (("a", "0,1,2"), ("b", "3,4")):
-            pg.start(f"host-{name}", [sys.executable, "-m", "deploy.cli", "host", "--scenario", str(resolved),
-                                      "--run-id", run_id, "--uavs", uavs, "--name", name, "--connect", ep,
-                                      "--log-dir", str(tmp_path / f"logs-{name}")])
+        hosts = [pg.start(f"host-{name}", [sys.executable, "-m", "deploy.cli", "host", "--scenario", str(resolved),
+                                           "--run-id", run_id, "--uavs", uavs, "--name", name, "--connect", ep,
+                                           "--log-dir", str(tmp_path / f"logs-{name}"), "--exit-with-agents"])
+                 for name, uavs in (("a", "0,1,2"), ("b", "3,4"))]
         assert await exit_of(world) == 0
+        # every agent left at the end or was killed as scripted: each host says so by its status
+        assert [await exit_of(h, 30) for h in hosts] == [0, 0]
     s = __import__("json").loads((out / "summary.json").read_text())
     assert s["uavs_failed"] == 1 and s["event_counts"]["uav_failed"] == 1
     assert "kill agent 4: done" in (tmp_path / "logs" / "host-b.log").read_text()
