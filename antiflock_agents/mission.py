@@ -336,6 +336,9 @@ class MissionSpec:
         if not self.duration_s <= LIMITS["duration_s"]:
             raise ConfigError("duration", f"must be at most {LIMITS['duration_s']:g} s (the limit), "
                                           f"got {self.duration_s!r}")
+        if self.duration_s < self.params.T:  # a mission of no step flies nothing, and would pass for complete
+            raise ConfigError("duration", f"must be at least one tick (T = {self.params.T:g} s), "
+                                          f"got {self.duration_s!r:.40}")
         if self.duration_s / self.params.T > LIMITS["ticks"]:
             raise ConfigError("duration", f"{self.duration_s:g} s of {self.params.T:g} s ticks are more than "
                                           f"{LIMITS['ticks']:g} ticks (the limit)")

@@ -190,6 +190,7 @@ BIG = "1" + "0" * 400  # an integer no float holds: a float conversion of it rai
     pytest.param(["--clock", "realtime", "--speed", "-1"], ["--speed", SPEED_RANGE], id="speed-negative"),
     pytest.param(["--uavs", "0"], ["--uavs", f"[1, {LIMITS['uavs']}]"], id="uavs-0"),
     pytest.param(["--duration", "-5"], ["--duration", "(0, "], id="duration-negative"),
+    pytest.param(["--duration", "1e-320"], ["duration", "at least one tick"], id="duration-below-a-tick"),
     pytest.param(["--target", "2"], ["--target", "[0, 1]"], id="target-2"),
     pytest.param(["--radio-loss", "1.5"], ["--radio-loss", "[0, 1]"], id="radio-loss-1.5"),
     pytest.param(["--deadline", "0"], ["--deadline", "(0, "], id="deadline-0"),
