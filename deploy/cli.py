@@ -291,8 +291,8 @@ def build_parser() -> argparse.ArgumentParser:
     si.add_argument("--router-address", action="append", metavar="ADDRESS",
                     help="a name or IP address clients reach the router at (repeatable; default localhost, "
                          "127.0.0.1)")
-    si.add_argument("--days", type=_number(1, 36600, integer=True), default=365,
-                    help="validity of the certificates (default 365)")
+    si.add_argument("--days", type=_number(1, 3650, integer=True), default=365,
+                    help="validity of the certificates, at most the CA's 3650 (default 365)")
     si.add_argument("--force", action="store_true", help="replace an existing CA and all its certificates")
     si.set_defaults(func=cmd_secure_init)
 

@@ -338,6 +338,13 @@ def test_bad_zenoh_option(tmp_path, command, option, needles):
     assert_refused(tmp_path, args, *needles)
 
 
+def test_secure_init_days_beyond_the_cas_lifetime(tmp_path):
+    """Accepted up to 36 600 days, then refused beyond 3 650 as outliving the CA: the range says so."""
+    assert_refused(tmp_path, ["secure", "init", str(tmp_path / "pki"), "--uavs", "1", "--days", "4000"],
+                   "--days", "[1, 3650]")
+    assert not (tmp_path / "pki").exists()
+
+
 def test_agent_negative_lease(tmp_path):
     assert_refused(tmp_path, ["agent", "--id", "0", "--run-id", "t1", "--lease-ms", "-5", "--world-timeout", "5"],
                    "--lease-ms", "must be an integer in [100,")
