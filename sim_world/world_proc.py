@@ -628,19 +628,29 @@ class _World:
                 return done()
             await self._recover()  # and wait again: the time the link was gone does not count
 
-    async def _ask(self, action: str, uav: int, event: int) -> None:
+    async def _ask(self, k: int, action: str, uav: int, event: int) -> None:
         """Ask the supervisors to act, as scenario event ``event`` says; the answer must come
-        from a live supervisor. No answer (or a refusal) ends the run honestly."""
+        from a live supervisor. No answer (or a refusal) ends the run honestly — at once
+        when no supervisor is left to answer (liveliness is followed while it waits)."""
         self._req += 1
         req = self._req
         while not self.replies.empty():  # nothing was asked since the last answer
             self.replies.get_nowait()
             self.rejected.add("supervisor reply: not asked for")
         self.sup_pub.put(encode(SupervisorRequest(req, action, uav, event, self.zid)))
+        scratch: dict[int, Answer] = {}
         try:
             async with asyncio.timeout(self.cfg.supervisor_timeout_s):
                 while True:
-                    r = await self.replies.get()
+                    try:
+                        async with asyncio.timeout(0.5):
+                            r = await self.replies.get()
+                    except TimeoutError:
+                        self._drain(k, scratch)  # who left, meanwhile
+                        if not self.supervisors and not self.link_lost:
+                            raise _Stop("injection_failed", f"no supervisor is left to carry out '{action} "
+                                                            f"{uav}'") from None
+                        continue
                     try:
                         rep = decode_supervisor_reply(r.payload)
                     except ProtocolError as exc:
@@ -665,18 +675,18 @@ class _World:
         view = roster[i]
         if ev.kind == "kill":
             self._effects(k, roster.apply(i, "kill", k))
-            await self._ask("kill", i, index)
+            await self._ask(k, "kill", i, index)
             if not await self._until(k, lambda: bool(sim.failed[i]), 15.0):
                 # the supervisor said "killed", yet the process is still there: the UAV is
                 # lost as scripted, but the failure the run was to show did not happen
                 sim.incident("a supervisor reported a kill whose process kept its liveliness token")
                 self._effects(k, roster.apply(i, "vanish", k, reason="killed (liveliness token still present)"))
         elif ev.kind == "freeze":
-            await self._ask("freeze", i, index)
+            await self._ask(k, "freeze", i, index)
             self._effects(k, roster.apply(i, "freeze", k))
             sim.freeze(k, i)
         elif ev.kind == "thaw":
-            await self._ask("thaw", i, index)
+            await self._ask(k, "thaw", i, index)
             self._effects(k, roster.apply(i, "thaw", k))
             sim.thaw(k, i)
             if not view.token:  # the lease expired while it was frozen: wait for it to reconnect
@@ -684,7 +694,7 @@ class _World:
         elif ev.kind in ("restart", "spawn"):
             gen = view.generation
             self._effects(k, roster.apply(i, "replace", k))
-            await self._ask(ev.kind, i, index)
+            await self._ask(k, ev.kind, i, index)
             if not await self._until(k, lambda: view.generation > gen and view.token, 60.0):
                 raise _Stop("injection_failed", f"agent {i} did not come up within 60 s after {ev.kind}")
             if ev.kind == "spawn":

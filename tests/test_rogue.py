@@ -336,3 +336,32 @@ async def test_a_fake_supervisor_that_answers_ok_without_killing_leaves_the_run_
     s = run.summary()
     assert not s["complete"] and s["uavs_failed"] == 1
     assert any("kept its liveliness token" in why for why in s["incomplete_because"]), s["incomplete_because"]
+
+
+async def test_a_supervisor_that_leaves_while_asked_ends_the_run_at_once(tmp_path, pg):
+    """The only supervisor's token vanishes while the world waits for its answer (a host
+    SIGKILLed): nobody is left to answer, and the run ends honestly (injection_failed, not
+    complete) without waiting out the answer's timeout."""
+
+    from antiflock_agents.mission import Event
+
+    spec = MissionSpec(uavs=3, seed=4, duration_s=20.0, stop_coverage=None, events=(Event(2.0, "kill", uav=2),))
+    asked = threading.Event()
+    async with asyncio.timeout(150):
+        ep = start_router(pg)
+        run = Run(tmp_path, spec, pg, ep)
+        rogue = Rogue(zenoh_config(connect=[ep]), run.run_id)
+        try:
+            token = rogue.session.liveliness().declare_token(
+                f"{rogue.base}/alive/supervisor/gone/{rogue.session.info.zid()}")
+            rogue._decl.append(rogue.session.declare_subscriber(f"{rogue.base}/supervisor/request",
+                                                                lambda _s: asked.set()))
+            run.start_all()
+            assert await asyncio.to_thread(asked.wait, 100)
+            token.undeclare()  # as a SIGKILLed host's token goes
+            assert await run.wait_world(100) == EXIT_INCOMPLETE
+        finally:
+            rogue.close()
+    s = run.summary()
+    assert s["end_reason"] == "injection_failed" and not s["complete"]
+    assert any("no supervisor is left" in why for why in s["incomplete_because"] + [str(s.get("end_detail"))]), s
