@@ -464,6 +464,10 @@ def _host_uavs(text: str, count: int) -> list[int]:
         if u in uavs:
             raise ConfigError("--uavs", f"UAV {u} is listed twice")
         uavs.append(u)
+    from .launcher import MAX_PROCESSES
+
+    if len(uavs) > MAX_PROCESSES:
+        raise ConfigError("--uavs", f"{len(uavs)} agent processes exceed the limit of {MAX_PROCESSES} on one machine")
     return uavs
 
 

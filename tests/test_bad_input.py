@@ -442,6 +442,8 @@ def test_a_hosts_uav_list_is_ascii_ids_each_once(text, needle):
     with pytest.raises(ConfigError, match=needle) as err:
         _host_uavs(text, 5)
     assert err.value.field == "--uavs"
+    with pytest.raises(ConfigError, match="exceed the limit"):
+        _host_uavs(",".join(map(str, range(MAX_PROCESSES + 1))), MAX_PROCESSES + 1)
 
 
 @pytest.mark.parametrize("command", ["check", "run"])
