@@ -435,6 +435,11 @@ def _check_addresses(addresses: Sequence[str]) -> None:
                 raise _fail(f"not a DNS name or an IP address: {a!r:.60}", "--router-address") from None
 
 
+def _ours(name: str) -> bool:
+    """``name`` is one that :func:`init` writes (a key, a certificate, the ACL, the manifest)."""
+    return name in (ACL_FILE, MANIFEST) or bool(re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.(key|pem)", name))
+
+
 def init(path: str | Path, *, uavs: int, hosts: Sequence[str] = (), monitors: int = 1,
          router_addresses: Sequence[str] = ("localhost", "127.0.0.1"), days: int = 365, ca_days: int = 3650,
          force: bool = False) -> SecureDir:
@@ -458,8 +463,11 @@ def init(path: str | Path, *, uavs: int, hosts: Sequence[str] = (), monitors: in
         if not force:
             raise _fail(f"{root} already holds a CA ({root / 'ca.pem'}): choose another directory, or replace every "
                         f"certificate in it with --force")
-    elif root.is_dir() and any(root.iterdir()):  # it is made private (0700) and filled: not somebody else's
-        raise _fail(f"{root} is not empty and holds no CA: secure init writes into a new or empty directory")
+    elif root.is_dir() and (theirs := [p.name for p in root.iterdir() if not _ours(p.name)]):
+        # it is made private (0700) and filled with keys: not somebody else's directory (what an
+        # interrupted init left, its keys without the CA, is taken again)
+        raise _fail(f"{root} holds files secure init does not write ({theirs[0]!r:.40}…) and no CA: choose a new "
+                    f"or empty directory")
     try:
         root.mkdir(mode=0o700, parents=True, exist_ok=True)
         os.chmod(root, 0o700)

@@ -458,7 +458,7 @@ def test_init_refuses_an_existing_ca_unless_forced(tmp_path: Path) -> None:
     theirs = tmp_path / "theirs"  # somebody's directory: not made private and filled with keys
     theirs.mkdir(mode=0o755)
     (theirs / "notes.txt").write_text("mine")
-    with pytest.raises(SecurityError, match="not empty and holds no CA"):
+    with pytest.raises(SecurityError, match="holds files secure init does not write"):
         init(theirs, uavs=1)
     assert stat.S_IMODE(theirs.stat().st_mode) == 0o755 and sorted(os.listdir(theirs)) == ["notes.txt"]
     with pytest.raises(SecurityError, match="no directory given"):
