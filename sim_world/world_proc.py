@@ -106,6 +106,7 @@ RT_WORK_DECAY = 0.98  # a margin no tick needed shrinks by 2 % a tick
 REANNOUNCE_S = 0.5  # while final reports are missing, "ended" is sent again this often
 REPORT_CAP_S_PER_AGENT = 0.5  # the longest wait for final reports: report_grace_s + this per agent
 AFTER_STALL_S = 5.0  # token losses reported this soon after a stall may be this world's own lost link
+SUPERVISOR_GONE_S = 5.0  # no supervisor token for this long while one is asked: nobody is left to answer
 
 
 class RealtimeMargin:
@@ -639,6 +640,7 @@ class _World:
             self.rejected.add("supervisor reply: not asked for")
         self.sup_pub.put(encode(SupervisorRequest(req, action, uav, event, self.zid)))
         scratch: dict[int, Answer] = {}
+        none_since: float | None = None  # since when no supervisor's token has been seen
         try:
             async with asyncio.timeout(self.cfg.supervisor_timeout_s):
                 while True:
@@ -647,7 +649,11 @@ class _World:
                             r = await self.replies.get()
                     except TimeoutError:
                         self._drain(k, scratch)  # who left, meanwhile
-                        if not self.supervisors and not self.link_lost:
+                        if self.supervisors or self.link_lost:
+                            none_since = None
+                        elif none_since is None:
+                            none_since = time.monotonic()
+                        elif time.monotonic() - none_since >= SUPERVISOR_GONE_S:  # not a blip of its link
                             raise _Stop("injection_failed", f"no supervisor is left to carry out '{action} "
                                                             f"{uav}'") from None
                         continue
@@ -676,7 +682,9 @@ class _World:
         if ev.kind == "kill":
             self._effects(k, roster.apply(i, "kill", k))
             await self._ask(k, "kill", i, index)
-            if not await self._until(k, lambda: bool(sim.failed[i]), 15.0):
+            if not view.token:  # gone already (frozen past its lease): no loss of it to wait for
+                self._effects(k, roster.apply(i, "vanish", k, reason="killed (its token was gone already)"))
+            elif not await self._until(k, lambda: bool(sim.failed[i]), 15.0):
                 # the supervisor said "killed", yet the process is still there: the UAV is
                 # lost as scripted, but the failure the run was to show did not happen
                 sim.incident("a supervisor reported a kill whose process kept its liveliness token")

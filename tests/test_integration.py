@@ -682,3 +682,22 @@ async def test_pieces_started_by_hand_with_two_host_supervisors(tmp_path, pg):
     assert s["uavs_failed"] == 1 and s["event_counts"]["uav_failed"] == 1
     assert "kill agent 4: done" in (tmp_path / "logs" / "host-b.log").read_text()
     assert trajectory(out) == inproc_trajectory(spec, tmp_path)
+
+
+async def test_a_scripted_kill_of_a_uav_frozen_past_its_lease_completes(tmp_path):
+    """Frozen at 1 s, killed at 7 s of a real-time run: its token went with its lease while
+    it was frozen, so the kill has no token loss to wait for. The UAV is killed as scripted
+    and the run is complete (it waited 15 s and reported a kill that had not happened)."""
+    scen = tmp_path / "fk.toml"
+    scen.write_text('seed = 1\n[mission]\nduration = 10.0\nstop_coverage = false\n[uavs]\ncount = 3\n'
+                    '[[events]]\nat = 1.0\nkind = "freeze"\nuav = 2\n[[events]]\nat = 7.0\nkind = "kill"\nuav = 2\n')
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "deploy.cli", "run", str(scen), "--clock", "realtime", "--out", str(out),
+            "--quiet", "--no-plots"]
+    with cli_child(argv, leftovers_of=str(out)) as proc:
+        async with asyncio.timeout(90):
+            assert await asyncio.to_thread(proc.wait) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert s["complete"] and s["uavs_failed"] == 1, s["incomplete_because"]
+    events = [json.loads(line) for line in (out / "events.jsonl").read_text().splitlines()]
+    assert any(e["event"] == "lost_contact_while_frozen" and e["uav"] == 2 for e in events)
