@@ -20,6 +20,8 @@ import collections
 import contextlib
 import json
 import logging
+import os
+import stat
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -113,6 +115,9 @@ class BoundedQueue(Generic[T]):
             self.get_nowait()
 
 
+MAX_CONFIG_FILE = 1024 * 1024  # a Zenoh configuration file given with --zenoh-config
+
+
 def zenoh_config(*, mode: str = "client", connect: Iterable[str] = (), listen: Iterable[str] = (),
                  lease_ms: int | None = None, config_file: str | None = None,
                  overrides: Iterable[tuple[str, str]] = ()) -> zenoh.Config:
@@ -120,6 +125,13 @@ def zenoh_config(*, mode: str = "client", connect: Iterable[str] = (), listen: I
     that cannot be read or parsed, or an override Zenoh refuses, is a :class:`ConfigError`
     naming it."""
     if config_file:
+        try:  # Zenoh reads it itself: a FIFO would hang it past any signal, /dev/zero grow without end
+            st = os.stat(config_file)
+        except OSError as exc:
+            raise ConfigError("--zenoh-config", f"cannot use {config_file}: {exc.strerror}") from None
+        if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_CONFIG_FILE:
+            raise ConfigError("--zenoh-config", f"cannot use {config_file}: not a regular file of at most "
+                                                f"{MAX_CONFIG_FILE} bytes")
         try:
             conf = zenoh.Config.from_file(config_file)
         except zenoh.ZError as exc:

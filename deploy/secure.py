@@ -437,7 +437,9 @@ def _check_addresses(addresses: Sequence[str]) -> None:
 
 def _ours(name: str) -> bool:
     """``name`` is one that :func:`init` writes (a key, a certificate, the ACL, the manifest)."""
-    return name in (ACL_FILE, MANIFEST) or bool(re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.(key|pem)", name))
+    own = r"[A-Za-z0-9][A-Za-z0-9_-]{0,63}\.(key|pem)"
+    return (name in (ACL_FILE, MANIFEST) or bool(re.fullmatch(own, name))
+            or bool(re.fullmatch(rf"\.({own}|{re.escape(ACL_FILE)}|{re.escape(MANIFEST)})\.[A-Za-z0-9_]+\.tmp", name)))
 
 
 def init(path: str | Path, *, uavs: int, hosts: Sequence[str] = (), monitors: int = 1,
@@ -467,7 +469,7 @@ def init(path: str | Path, *, uavs: int, hosts: Sequence[str] = (), monitors: in
         # it is made private (0700) and filled with keys: not somebody else's directory (what an
         # interrupted init left, its keys without the CA, is taken again)
         raise _fail(f"{root} holds files secure init does not write ({theirs[0]!r:.40}…) and no CA: choose a new "
-                    f"or empty directory")
+                    f"or empty directory", "DIR")
     try:
         root.mkdir(mode=0o700, parents=True, exist_ok=True)
         os.chmod(root, 0o700)

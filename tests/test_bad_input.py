@@ -265,6 +265,7 @@ ODD_TOML = {  # valid TOML (or nearly) that Python's reader or a float conversio
     "rect-overflow": ('[[obstacles]]\ntype = "rect"\ncenter = [-1.7e308, 1000]\nsize = [1.7e308, 10]\n',
                       ["obstacles[0].min", "finite"]),
     "name-long": (f'name = "{"n" * 300}"\n', ["name", "1 to 200 characters"]),
+    "name-bytes": ('name = "' + "\U0001f681" * 200 + '"\n', ["name", "200 bytes"]),  # too long a directory name
     # the name is the default run directory's: it left the working directory
     "name-path": ('name = "x/../../../esc"\n', ["name", "directory name"]),
     "name-nul": ('name = "a\\u0000b"\n', ["name", "directory name"]),
@@ -473,3 +474,13 @@ def test_a_host_names_the_agents_that_did_not_end_with_the_run():
     pg = SimpleNamespace(children=kids, get=lambda n: [c for c in kids if c.name == n][-1])
     sup = SimpleNamespace(actions=[("restart", 1), ("kill", 2)])
     assert _failed_agents(pg, sup) == ["agent 1 exited with status 5", "agent 3 exited with status -9"]
+
+
+@pytest.mark.parametrize("command", ["router", "run"])
+def test_a_zenoh_config_that_is_a_fifo_is_refused_not_waited_on(tmp_path, command):
+    """Zenoh reads --zenoh-config itself: a FIFO hung the command past SIGTERM."""
+    fifo = tmp_path / "z.json5"
+    os.mkfifo(fifo)
+    args = (["router", "--listen", "tcp/127.0.0.1:0", "--zenoh-config", str(fifo)] if command == "router"
+            else run_args(tmp_path, "--zenoh-config", str(fifo)))
+    assert_refused(tmp_path, args, "--zenoh-config", "not a regular file")

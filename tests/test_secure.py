@@ -461,6 +461,11 @@ def test_init_refuses_an_existing_ca_unless_forced(tmp_path: Path) -> None:
     with pytest.raises(SecurityError, match="holds files secure init does not write"):
         init(theirs, uavs=1)
     assert stat.S_IMODE(theirs.stat().st_mode) == 0o755 and sorted(os.listdir(theirs)) == ["notes.txt"]
+    left = tmp_path / "left"  # what a SIGKILLed init leaves: keys, and the temporary file of the next
+    left.mkdir()
+    (left / "agent-0.key").write_bytes(b"x")
+    (left / ".agent-1.key.ab12cd_x.tmp").write_bytes(b"")
+    init(left, uavs=2, monitors=0).check_identity("agent-1")
     with pytest.raises(SecurityError, match="no directory given"):
         init("", uavs=1)
 
