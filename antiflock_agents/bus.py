@@ -124,7 +124,7 @@ def zenoh_config(*, mode: str = "client", connect: Iterable[str] = (), listen: I
     """Layered as zenoh's own tools do: file → these flags → ``KEY:VALUE`` overrides. A file
     that cannot be read or parsed, or an override Zenoh refuses, is a :class:`ConfigError`
     naming it."""
-    if config_file:
+    if config_file is not None:
         try:  # Zenoh reads it itself: a FIFO would hang it past any signal, /dev/zero grow without end
             st = os.stat(config_file)
         except OSError as exc:

@@ -74,7 +74,7 @@ def name_problem(name: Any) -> str | None:
     directory's name, so it must be a directory name — no '/', no NUL, not '.' or '..'."""
     if not isinstance(name, str) or not 0 < len(name) <= NAME_MAX or len(name.encode(errors="replace")) > NAME_MAX:
         return f"must be a string of 1 to {NAME_MAX} characters (and at most {NAME_MAX} bytes in UTF-8)"
-    if "/" in name or "\0" in name or name in (".", "..") or not name.isprintable():
+    if set(name) & {"/", "\\"} or name in (".", "..") or not name.isprintable():
         return f"must be a directory name (no '/', no control characters, not '.' or '..'), got {name!r:.40}"
     return None
 

@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.errors import ConfigError, RunError
-from antiflock_agents.mission import LIMITS, MissionSpec
+from antiflock_agents.mission import LIMITS, MissionSpec, name_problem
 from sim_world.recording import read_csv, write_json_atomic
 
 from .progress import bar, note
@@ -209,6 +209,7 @@ def job_row(job: Job, run_dir: Path) -> dict[str, Any]:
 
 
 FAILED = "failed.json"
+RUN_DIR_MAX = 255  # bytes of one run directory's name (a file name's limit)
 MAX_SEEDS = LIMITS["seeds"]  # seeds of one experiment, as --seeds allows
 MAX_JOBS = 100_000  # runs of one experiment file (scenarios × grid points × seeds)
 FAILURE_LOG = "failure.log"
@@ -516,9 +517,8 @@ def load_experiment(path: str | Path) -> ExperimentSpec:
     if type(workers) is not int or workers < 1:
         problems.append(("workers", f"must be an integer >= 1, got {workers!r}"))
     name = raw.get("name", path.stem)
-    if not (isinstance(name, str) and 0 < len(name) <= 128 and name not in (".", "..")
-            and not set(name) & {"/", "\\", "\0"}):  # it names the output directory: one path component
-        problems.append(("name", f"must be a directory name (no '/', not '.' or '..'), got {str(name)[:40]!r}"))
+    if why := name_problem(name):  # it names the output directory: one path component, as a scenario's
+        problems.append(("name", why))
     points = math.prod(len(v) for v in grid.values()) if grid else 1
     if len(paths) * points * max(len(seeds), 1) > MAX_JOBS:
         problems.append(("grid", f"{len(paths)} scenario(s) × {points} grid points × {len(seeds)} seeds is more "
@@ -545,6 +545,11 @@ def load_experiment(path: str | Path) -> ExperimentSpec:
                 jobs.append(Job(label, scen_path, overrides, seed, engine, coverage_at=tuple(cov_at)))
     first: dict[str, Job] = {}
     for j in jobs:  # two jobs in one run directory would be one run, reported twice
+        if len(j.run_id.encode()) > RUN_DIR_MAX:
+            raise ScenarioError(str(path), [("grid" if j.overrides else "scenarios",
+                                             f"the run directory {j.run_id[:60]!r}… is {len(j.run_id.encode())} bytes, "
+                                             f"more than a file name holds ({RUN_DIR_MAX}): shorten the scenario "
+                                             f"file's name or the grid's values")])
         other = first.setdefault(j.run_id, j)
         if other is not j:
             what = (("scenarios", f"{other.scenario} and {j.scenario} have one name: rename one")

@@ -473,6 +473,9 @@ def init(path: str | Path, *, uavs: int, hosts: Sequence[str] = (), monitors: in
     try:
         root.mkdir(mode=0o700, parents=True, exist_ok=True)
         os.chmod(root, 0o700)
+        for p in root.glob(".*.tmp"):  # what a killed init was writing: part of a key, perhaps
+            if _ours(p.name):
+                p.unlink()
     except OSError as exc:
         raise _fail(f"cannot create {root}: {exc.strerror or exc}") from None
 

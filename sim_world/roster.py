@@ -64,6 +64,9 @@ TRANSITIONS: dict[tuple[str, str], str] = {
     (FROZEN, "thaw"): THAWED,
     (FROZEN, "vanish"): FROZEN,  # lost contact while frozen: still frozen, token gone
     (FROZEN, "appear"): FROZEN,
+    # the token of a process frozen past its lease comes back once it is thawed and reconnects
+    # (before or after its first answer): the same state, its token present again
+    **{(s, "appear"): s for s in (ACTIVE, UNRESPONSIVE, THAWED)},
     (FAILED, "appear"): RETURNING,
     **{(s, "kill"): KILLING for s in (*_FLYING, FROZEN, FAILED)},
     (KILLING, "vanish"): FAILED,

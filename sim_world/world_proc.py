@@ -663,6 +663,8 @@ class _World:
                         self.rejected.add(exc.reason, str(exc))
                         continue
                     if rep.supervisor not in self.supervisors.get(rep.host, set()):
+                        self._drain(k, scratch)  # its token may be back, with the news still queued
+                    if rep.supervisor not in self.supervisors.get(rep.host, set()):
                         self.rejected.add("supervisor reply: not from a live supervisor of this run")
                         continue
                     if rep.req == req:
@@ -683,7 +685,7 @@ class _World:
             self._effects(k, roster.apply(i, "kill", k))
             await self._ask(k, "kill", i, index)
             if not view.token:  # gone already (frozen past its lease): no loss of it to wait for
-                self._effects(k, roster.apply(i, "vanish", k, reason="killed (its token was gone already)"))
+                self._effects(k, roster.apply(i, "vanish", k))  # "killed", as the single-process engine says
             elif not await self._until(k, lambda: bool(sim.failed[i]), 15.0):
                 # the supervisor said "killed", yet the process is still there: the UAV is
                 # lost as scripted, but the failure the run was to show did not happen

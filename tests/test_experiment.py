@@ -445,3 +445,19 @@ def test_a_summary_whose_measures_are_not_numbers_is_no_result(tmp_path, key, va
     (run / "summary.json").write_text(json.dumps(s))
     why = run_result(run)
     assert isinstance(why, str) and why.startswith(f"summary.json damaged: {key} is not"), why
+
+
+def test_names_that_no_directory_can_have_are_one_line(tmp_path):
+    """The experiment's name is its output directory and a run's directory is named after its
+    scenario file and grid point: 100 emoji were a name of 400 bytes ('File name too long'
+    as a traceback), a newline went through; a run directory name beyond 255 bytes too."""
+    for name in ("\U0001f681" * 100, "a\nb", "a\\b"):
+        p = exp_file(tmp_path, f'name = {json.dumps(name, ensure_ascii=False)}\nseeds = 1\nscenarios = ["SCEN"]\n')
+        with pytest.raises(ScenarioError) as ei:
+            load_experiment(p)
+        assert ei.value.problems[0][0] == "name", ei.value.problems
+    long_scen = tmp_path / ("s" * 240 + ".toml")
+    long_scen.write_text(SCEN.read_text())
+    with pytest.raises(ScenarioError) as ei:
+        load_experiment(exp_file(tmp_path, f'seeds = 1\nscenarios = ["{long_scen}"]\n[grid]\nduration = [8.0]\n'))
+    assert ei.value.problems[0][0] == "grid" and "more than a file name holds" in ei.value.problems[0][1]

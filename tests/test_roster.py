@@ -134,3 +134,25 @@ def test_no_sequence_of_observations_breaks_the_roster(seq):
             assert v.state == "absent" or v.zid is not None or v.state == "replacing"
             for z in (A, B, "cccc"):
                 assert not r.accepts(i, z) or (z == v.zid and v.state in RECIPIENTS)
+
+
+def test_a_process_frozen_past_its_lease_has_its_token_again_once_it_reconnects():
+    """Frozen past its lease, its token goes; thawed, the process reconnects and its token
+    comes back, before or after its first answer. The roster took no 'appear' in those
+    states: the world waited 15 s for a token it had been sent, and a later scripted kill
+    took a live process for one whose token was gone."""
+    for answer_first in (False, True):
+        r = Roster(1)
+        r.token(0, A, True, 0)
+        r.apply(0, "freeze", 1)
+        assert _kinds(r.token(0, A, False, 2)) == [("event", "lost_contact_while_frozen")]
+        assert r[0].state == "frozen" and not r[0].token
+        r.apply(0, "thaw", 3)
+        if answer_first:
+            r.account(4, [0], [0], [])
+            assert r[0].state == "active"
+        state = r[0].state
+        assert r.token(0, A, True, 5) == [] and r[0].token and r[0].state == state
+        r.apply(0, "kill", 6)
+        fx = r.token(0, A, False, 7)  # the kill's token loss, as for any live process
+        assert _kinds(fx) == [("fail", "killed")] and r[0].state == "failed"

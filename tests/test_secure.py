@@ -466,6 +466,7 @@ def test_init_refuses_an_existing_ca_unless_forced(tmp_path: Path) -> None:
     (left / "agent-0.key").write_bytes(b"x")
     (left / ".agent-1.key.ab12cd_x.tmp").write_bytes(b"")
     init(left, uavs=2, monitors=0).check_identity("agent-1")
+    assert not list(left.glob(".*.tmp"))  # the half-written file is gone
     with pytest.raises(SecurityError, match="no directory given"):
         init("", uavs=1)
 
