@@ -109,6 +109,9 @@ class Circle:
     def __post_init__(self) -> None:
         if not (self.r > 0 and math.isfinite(self.r)):
             raise ConfigError("obstacle.r", f"must be a finite number > 0, got {self.r!r}")
+        _coord(self.cx, "obstacle.center")
+        _coord(self.cy, "obstacle.center")
+        _coord(self.r, "obstacle.radius")
 
     def contains(self, x: float, y: float) -> bool:
         return math.hypot(x - self.cx, y - self.cy) < self.r
@@ -135,6 +138,8 @@ class Rect:
     ymax: float
 
     def __post_init__(self) -> None:
+        for v, corner in ((self.xmin, "min"), (self.ymin, "min"), (self.xmax, "max"), (self.ymax, "max")):
+            _coord(v, f"obstacle.{corner}")  # built from a centre and a size, a corner can overflow
         if not (self.xmax > self.xmin and self.ymax > self.ymin):
             raise ConfigError("obstacle", f"rectangle needs xmax > xmin and ymax > ymin, got {self}")
 
@@ -167,6 +172,9 @@ class Polygon:
     def __post_init__(self) -> None:
         if len(self.vertices) < 3:
             raise ConfigError("obstacle.vertices", "a polygon needs at least 3 vertices")
+        for i, (x, y) in enumerate(self.vertices):
+            _coord(x, f"obstacle.vertices[{i}]")
+            _coord(y, f"obstacle.vertices[{i}]")
 
     def _edges(self) -> list[tuple[float, float, float, float]]:
         v = self.vertices

@@ -64,8 +64,9 @@ MIN_BANDWIDTH_BPS = 1.0
 NAME_MAX = 200  # characters of a scenario's name
 
 
-def _finite(v: Any) -> bool:
-    """A real number: an int or a float (not a bool), finite."""
+def finite_number(v: Any) -> bool:
+    """A real number: an int or a float (not a bool), finite — what a decoded JSON or TOML
+    value must be wherever a number is read back."""
     return type(v) in (int, float) and math.isfinite(v)
 
 
@@ -107,13 +108,13 @@ class RadioConfig:
             raise ConfigError("radio.latency_ms_max", "must be >= radio.latency_ms for a uniform latency")
         for name in ("loss", "loss_edge"):
             v = getattr(self, name)
-            if not (_finite(v) and 0 <= v <= 1):
+            if not (finite_number(v) and 0 <= v <= 1):
                 raise ConfigError(f"radio.{name}", f"must be in [0, 1], got {v!r:.40}")
-        if self.bandwidth_bps is not None and not (_finite(self.bandwidth_bps)
+        if self.bandwidth_bps is not None and not (finite_number(self.bandwidth_bps)
                                                    and MIN_BANDWIDTH_BPS <= self.bandwidth_bps <= top["bandwidth_bps"]):
             raise ConfigError("radio.bandwidth_bps", f"must be in [{MIN_BANDWIDTH_BPS:g}, {top['bandwidth_bps']:g}] "
                                                      f"bits/s, got {self.bandwidth_bps!r:.40}")
-        if self.range_m is not None and not (_finite(self.range_m) and 0 < self.range_m <= top["range_m"]):
+        if self.range_m is not None and not (finite_number(self.range_m) and 0 < self.range_m <= top["range_m"]):
             raise ConfigError("radio.range_m", f"must be in (0, {top['range_m']:g}], got {self.range_m!r:.40}")
 
     @property
@@ -175,7 +176,7 @@ class Event:
         if pose is not None:
             if not isinstance(pose, list) or len(pose) != 3:
                 raise ConfigError(f"{where}.pose", "must be [x, y, heading]")
-            pose = tuple(_number(v, f"{where}.pose", -1e8, 1e8) for v in pose)
+            pose = tuple(_number(v, f"{where}.pose", -COORD_MAX, COORD_MAX) for v in pose)
         policy = d.get("policy")
         if policy is not None and (why := policy_name_problem(policy)):
             raise ConfigError(f"{where}.policy", why)
@@ -364,10 +365,8 @@ class MissionSpec:
         poses = [(f"initial[{i}]", q) for i, q in enumerate(self.initial or ())]
         poses += [(f"events[{i}].pose", ev.pose) for i, ev in enumerate(self.events) if ev.pose is not None]
         for where, q in poses:  # as the resolved scenario's reader takes them
-            if not all(_finite(c) and abs(c) <= COORD_MAX for c in q):
+            if not all(finite_number(c) and abs(c) <= COORD_MAX for c in q):
                 raise ConfigError(where, f"must be finite numbers within ±{COORD_MAX:g}, got {list(q)!r:.60}")
-        for i, ob in enumerate(self.obstacles):  # a rect given by centre and size can overflow its corners
-            obstacle_from_dict(ob.to_dict(), f"obstacles[{i}]")
 
     def policy_of(self, uav: int) -> str:
         for ev in self.events:
@@ -461,7 +460,7 @@ class MissionSpec:
                 stop_coverage=None if stop is None else _number(stop, f"{where}.stop_coverage", 0.0, 1.0),
                 obstacles=tuple(obstacle_from_dict(o, f"{where}.obstacles[{i}]") for i, o in enumerate(obstacles)),
                 policies=tuple(policies), policy_options=_policy_options(d.get("policy_options", {}), where),
-                initial=tuple(tuple(_number(c, f"{where}.initial", -1e8, 1e8) for c in q)  # type: ignore[misc]
+                initial=tuple(tuple(_number(c, f"{where}.initial", -COORD_MAX, COORD_MAX) for c in q)  # type: ignore[misc]
                               for q in initial) if initial else None,
                 name=name, radio=RadioConfig(**radio),
                 on_failure=d.get("on_failure", "remove"),

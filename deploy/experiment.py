@@ -40,7 +40,7 @@ from typing import Any
 import numpy as np
 
 from antiflock_agents.errors import ConfigError, RunError
-from antiflock_agents.mission import LIMITS, MissionSpec, name_problem
+from antiflock_agents.mission import LIMITS, MissionSpec, finite_number, name_problem
 from sim_world.recording import read_csv, write_json_atomic
 
 from .progress import bar, note
@@ -111,10 +111,6 @@ MAX_SUMMARY = 64 * 1024 * 1024  # a run's summary.json, read back
 TICK_LISTS = ("map_recovery_ticks", "rejoin_convergence_ticks")  # per-event tick counts the studies read
 
 
-def _number(v: Any) -> bool:
-    return type(v) in (int, float) and math.isfinite(v)
-
-
 def run_result(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]] | str:
     """A finished run's summary and metrics table, read back and checked — or why they are
     not a complete run's (one line): missing, damaged or foreign files, a run not finished,
@@ -137,9 +133,9 @@ def run_result(run_dir: Path) -> tuple[dict[str, Any], dict[str, np.ndarray]] | 
         why = s.get("incomplete_because")
         why = "; ".join(str(w)[:120] for w in why[:3]) if isinstance(why, list) and why else "complete is not true"
         return f"the run is not complete ({str(s.get('end_reason'))[:40]}): {why}"
-    bad = next((k for k in ROW_KEYS if s.get(k) is not None and not _number(s[k])), None) \
-        or next((k for k in TICK_LISTS if not (isinstance(s.get(k, []), list) and all(map(_number, s.get(k, []))))),
-                None)
+    bad = next((k for k in ROW_KEYS if s.get(k) is not None and not finite_number(s[k])), None) \
+        or next((k for k in TICK_LISTS
+                 if not (isinstance(s.get(k, []), list) and all(map(finite_number, s.get(k, []))))), None)
     if bad is not None:  # the world writes numbers (or null) there: anything else was written by somebody else
         return f"summary.json damaged: {bad} is not {'a list of numbers' if bad in TICK_LISTS else 'a number'}"
     try:

@@ -27,6 +27,7 @@ import zenoh
 from antiflock_agents.bus import open_session
 from antiflock_agents.errors import ConfigError, ProtocolError
 from antiflock_agents.keys import RunKeys, any_run, run_of
+from antiflock_agents.mission import finite_number
 from antiflock_agents.wire import decode_json
 
 __all__ = ["monitor_live", "render", "show_finished"]
@@ -173,10 +174,6 @@ def _run_json(path: Path) -> Any:
         raise ConfigError(str(path), exc.reason) from None
 
 
-def _finite(v: Any) -> bool:
-    return type(v) in (int, float) and math.isfinite(v)
-
-
 def run_tables(run_dir: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray]]:
     """A run directory's metrics and trajectory tables, checked: a file that is missing,
     damaged or not a run's table is one :class:`ConfigError` naming it."""
@@ -215,7 +212,7 @@ def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
              "status": "active" if al else "failed"}
             for i, x, y, p, w, al in zip(tr["uav"][last], tr["x"][last], tr["y"][last], tr["phi"][last],
                                          tr["w"][last], tr["alive"][last], strict=True)]
-    radio = {k: v if _finite(v) else 0 for k, v in (("sent", s.get("messages_sent", 0)),
+    radio = {k: v if finite_number(v) else 0 for k, v in (("sent", s.get("messages_sent", 0)),
                                                      ("delivered", s.get("messages_delivered", 0)),
                                                      ("dropped", s.get("messages_dropped", 0)))}
     swarm = {"tick": int(m["tick"][-1]), "t": float(m["t"][-1]), "coverage": float(m["coverage"][-1]),
@@ -227,7 +224,7 @@ def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
         if not (isinstance(k, str) and k.isdigit() and len(k) <= 6 and isinstance(v, dict)):
             continue
         a: dict[str, Any] = {}
-        if _finite(v.get("known")):
+        if finite_number(v.get("known")):
             a["known"] = v["known"]
         nb = v.get("neighbours")
         if isinstance(nb, list) and all(type(j) is int for j in nb):
@@ -245,7 +242,7 @@ def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
             e = decode_json(line, "event", MAX_RUN_FILE)
         except ProtocolError:
             continue
-        if isinstance(e, dict) and isinstance(e.get("event"), str) and _finite(e.get("t")):
+        if isinstance(e, dict) and isinstance(e.get("event"), str) and finite_number(e.get("t")):
             events.append(e)
     out.write(render(str(run_dir), swarm, agents, events, set(), ended=True) + "\n")
     return 0

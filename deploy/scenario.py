@@ -160,8 +160,8 @@ def _obstacle(c: _Checker, ob: Any, where: str) -> Obstacle | None:
             return None
         pts = [c.point(v, f"{where}.vertices[{i}]") for i, v in enumerate(verts)]
         return Polygon(tuple(p for p in pts if p)) if all(pts) else None  # type: ignore[misc]
-    except ConfigError as exc:
-        c.bad(where, exc.reason)
+    except ConfigError as exc:  # the obstacle's own check: "obstacle.min" is this one's "min"
+        c.bad(where + exc.field.removeprefix("obstacle"), exc.reason)
         return None
 
 

@@ -14,7 +14,6 @@ import contextlib
 import ipaddress
 import json
 import logging
-import math
 import queue
 import threading
 import time
@@ -28,6 +27,7 @@ import zenoh
 from antiflock_agents.bus import open_session
 from antiflock_agents.errors import ConfigError, ProtocolError
 from antiflock_agents.keys import RunKeys, any_run, run_of
+from antiflock_agents.mission import finite_number
 from antiflock_agents.rejections import Rejections
 from antiflock_agents.wire import decode_json
 
@@ -41,9 +41,6 @@ REQUEST_TIMEOUT_S = 10.0  # a connection that sends nothing (or reads nothing) f
 MAX_UAVS_SHOWN = 100_000
 
 
-def _number(v: Any) -> bool:
-    return type(v) in (int, float) and math.isfinite(v)
-
 
 def sample_problem(kind: str, data: Any) -> str | None:
     """Why a telemetry sample of ``kind`` is not one the world publishes (None: it is). Anyone
@@ -51,12 +48,12 @@ def sample_problem(kind: str, data: Any) -> str | None:
     if not isinstance(data, dict):
         return f"{kind}: not a JSON object"
     if kind == "swarm":
-        if type(data.get("tick")) is not int or not (_number(data.get("t")) and _number(data.get("coverage"))):
+        if type(data.get("tick")) is not int or not all(map(finite_number, (data.get("t"), data.get("coverage")))):
             return "swarm: tick, t or coverage missing or not a number"
         uavs = data.get("uavs")
         if not isinstance(uavs, list) or len(uavs) > MAX_UAVS_SHOWN or not all(
-                isinstance(u, dict) and type(u.get("id")) is int and _number(u.get("x")) and _number(u.get("y"))
-                and _number(u.get("phi")) for u in uavs):
+                isinstance(u, dict) and type(u.get("id")) is int
+                and all(map(finite_number, (u.get("x"), u.get("y"), u.get("phi")))) for u in uavs):
             return "swarm: uavs not a list of poses"
     elif kind == "coverage":
         nx, ny, cells = data.get("nx"), data.get("ny"), data.get("covered")
@@ -261,7 +258,7 @@ class WebMonitor:
         left out; non-finite numbers go as null (JSON has no NaN)."""
         from sim_world.recording import finite, read_regular
 
-        from .monitor import MAX_RUN_FILE, _finite, _run_json, run_tables
+        from .monitor import MAX_RUN_FILE, _run_json, run_tables
 
         scen = _run_json(d / "scenario.json")
         if not isinstance(scen, dict):
@@ -277,7 +274,7 @@ class WebMonitor:
                 e = decode_json(line, "event", MAX_RUN_FILE)
             except ProtocolError:
                 continue
-            if sample_problem("event", e) is None and _finite(e.get("t")):
+            if sample_problem("event", e) is None and finite_number(e.get("t")):
                 events.append(e)
         path = d / "maps.npz"
         try:
