@@ -451,9 +451,10 @@ def cmd_scenario_resolve(a: argparse.Namespace) -> int:
 def _host_uavs(text: str, count: int) -> list[int]:
     """``--uavs`` of a host: comma-separated ids, each in ASCII digits, of a UAV the scenario
     flies (or spawns), each once."""
+    from .launcher import MAX_PROCESSES
     from .settings import number_text
 
-    uavs: list[int] = []
+    uavs: dict[int, None] = {}  # in the order given, each once
     for part in text.split(",") if text else []:
         try:
             u = int(number_text(part, integer=True))
@@ -463,12 +464,10 @@ def _host_uavs(text: str, count: int) -> list[int]:
             raise ConfigError("--uavs", f"UAV {u} does not exist in the scenario (ids 0…{count - 1})")
         if u in uavs:
             raise ConfigError("--uavs", f"UAV {u} is listed twice")
-        uavs.append(u)
-    from .launcher import MAX_PROCESSES
-
+        uavs[u] = None
     if len(uavs) > MAX_PROCESSES:
         raise ConfigError("--uavs", f"{len(uavs)} agent processes exceed the limit of {MAX_PROCESSES} on one machine")
-    return uavs
+    return list(uavs)
 
 
 def cmd_host(a: argparse.Namespace) -> int:

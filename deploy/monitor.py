@@ -197,12 +197,34 @@ def run_tables(run_dir: Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarr
     return cols["metrics.csv"], cols["trajectory.csv"]
 
 
+def run_events(run_dir: Path, *, last: bool) -> list[dict[str, Any]]:
+    """The events of a run directory's ``events.jsonl`` that are a run's (an object naming its
+    event, at a finite time), from at most :data:`MAX_RUN_FILE` bytes of it — the last ones
+    (``last``) or the first; a missing or unreadable file has none."""
+    from sim_world.recording import open_regular
+
+    try:
+        with os.fdopen(open_regular(run_dir / "events.jsonl"), "rb") as f:
+            if last:
+                f.seek(max(0, f.seek(0, 2) - MAX_RUN_FILE))
+            lines = f.read(MAX_RUN_FILE).splitlines()
+    except OSError:
+        return []
+    out = []
+    for line in lines:
+        try:
+            e = decode_json(line, "event", MAX_RUN_FILE)
+        except ProtocolError:
+            continue
+        if isinstance(e, dict) and isinstance(e.get("event"), str) and finite_number(e.get("t")):
+            out.append(e)
+    return out
+
+
 def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
     """The last state of a finished (or dead) run, from its directory. A file that is
     missing, damaged or not what a run writes is one :class:`ConfigError` naming it; an
     event line or an agent entry that is not one is left out."""
-    from sim_world.recording import open_regular
-
     s = _run_json(run_dir / "summary.json")
     if not isinstance(s, dict):
         raise ConfigError(str(run_dir / "summary.json"), "not a JSON object")
@@ -213,8 +235,8 @@ def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
             for i, x, y, p, w, al in zip(tr["uav"][last], tr["x"][last], tr["y"][last], tr["phi"][last],
                                          tr["w"][last], tr["alive"][last], strict=True)]
     radio = {k: v if finite_number(v) else 0 for k, v in (("sent", s.get("messages_sent", 0)),
-                                                     ("delivered", s.get("messages_delivered", 0)),
-                                                     ("dropped", s.get("messages_dropped", 0)))}
+                                                          ("delivered", s.get("messages_delivered", 0)),
+                                                          ("dropped", s.get("messages_dropped", 0)))}
     swarm = {"tick": int(m["tick"][-1]), "t": float(m["t"][-1]), "coverage": float(m["coverage"][-1]),
              "instantaneous": float(m["instantaneous"][-1]), "alive": int(m["alive"][-1]), "uavs": uavs,
              "radio": radio}
@@ -230,19 +252,6 @@ def show_finished(run_dir: Path, out: TextIO = sys.stdout) -> int:
         if isinstance(nb, list) and all(type(j) is int for j in nb):
             a["neighbours"] = nb[:64]
         agents[int(k)] = a
-    events: deque[dict[str, Any]] = deque(maxlen=8)
-    try:
-        with os.fdopen(open_regular(run_dir / "events.jsonl"), "rb") as f:  # the last MAX_RUN_FILE bytes at most
-            f.seek(max(0, f.seek(0, 2) - MAX_RUN_FILE))
-            lines = f.read().splitlines()
-    except OSError:
-        lines = []
-    for line in lines:
-        try:
-            e = decode_json(line, "event", MAX_RUN_FILE)
-        except ProtocolError:
-            continue
-        if isinstance(e, dict) and isinstance(e.get("event"), str) and finite_number(e.get("t")):
-            events.append(e)
+    events: deque[dict[str, Any]] = deque(run_events(run_dir, last=True), maxlen=8)
     out.write(render(str(run_dir), swarm, agents, events, set(), ended=True) + "\n")
     return 0

@@ -41,7 +41,6 @@ REQUEST_TIMEOUT_S = 10.0  # a connection that sends nothing (or reads nothing) f
 MAX_UAVS_SHOWN = 100_000
 
 
-
 def sample_problem(kind: str, data: Any) -> str | None:
     """Why a telemetry sample of ``kind`` is not one the world publishes (None: it is). Anyone
     on the router may publish on the telemetry keys; the page draws what passes."""
@@ -256,26 +255,15 @@ class WebMonitor:
         anything is served: a missing, damaged or foreign file is one ConfigError naming it
         (as ``antiflock monitor RUN_DIR`` reads it); event lines that are not a run's are
         left out; non-finite numbers go as null (JSON has no NaN)."""
-        from sim_world.recording import finite, read_regular
+        from sim_world.recording import finite
 
-        from .monitor import MAX_RUN_FILE, _run_json, run_tables
+        from .monitor import _run_json, run_events, run_tables
 
         scen = _run_json(d / "scenario.json")
         if not isinstance(scen, dict):
             raise ConfigError(str(d / "scenario.json"), "not a JSON object")
         m, tr = run_tables(d)
-        events = []
-        try:
-            raw = read_regular(d / "events.jsonl", MAX_RUN_FILE)[:MAX_RUN_FILE]
-        except OSError:
-            raw = b""
-        for line in raw.splitlines():
-            try:
-                e = decode_json(line, "event", MAX_RUN_FILE)
-            except ProtocolError:
-                continue
-            if sample_problem("event", e) is None and finite_number(e.get("t")):
-                events.append(e)
+        events = [e for e in run_events(d, last=False) if sample_problem("event", e) is None]
         path = d / "maps.npz"
         try:
             with np.load(path, allow_pickle=False) as z:
